@@ -1,0 +1,274 @@
+"""The ground-side control loop: predictor + eq. (15) + command shaping.
+
+:class:`GroundController` is the one object that both the offline simulator
+and the real-time MAVLink ground station call once per tick with an explicit
+time and a measured reduced state; it returns the :class:`AttitudeCommand`
+to send.  No clocks, no I/O.
+
+Schemes
+-------
+``paper``  eq. (7) predictor feeding eq. (15) with a_d = s_d(t + tau).
+``fsa``    open-loop prediction over the stored inputs (no error injection).
+``none``   eq. (15) fed the measured state with a_d = s_d(t): the delay ignored.
+``ideal``  as ``none``; the simulator runs the plant with no delay (lower bound).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from gcs.backstepping import (
+    ASSUMPTION5_MARGIN_M_S2,
+    BacksteppingGains,
+    ControlOutput,
+    backstepping_control,
+)
+from gcs.predictor import OpenLoopPredictor, StatePredictor
+from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
+from gcs.stability import check_predictor_gains, paper_predictor_gain
+from gcs.trajectory import LemniscateMission
+
+SCHEMES = ("paper", "fsa", "none", "ideal")
+YAW_MODES = ("paper", "desired")
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Explicit limits of the ground station (NOTES item 15), reported when they act.
+
+    Attributes
+    ----------
+    max_tilt_rad : float
+        Largest commanded |roll| and |pitch| [rad].
+    max_up_accel_m_s2 : float
+        Largest upward acceleration command, -nu_z [m/s^2].
+    """
+
+    max_tilt_rad: float = math.radians(35.0)
+    max_up_accel_m_s2: float = 0.8 * GRAVITY_M_S2
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Settings of :class:`GroundController` (paper defaults, Section 5.1).
+
+    Attributes
+    ----------
+    scheme : str
+        One of ``SCHEMES``.
+    tau : float
+        Known input delay and prediction horizon [s].
+    predictor_gains : tuple of 8 floats or None
+        k_1..k_8 [1/s]; None means the paper's k_i = e^-1 / tau.
+    gains : BacksteppingGains
+        b_i, c_i of eq. (15).
+    yaw_mode : str
+        ``paper``: nu_psi travels as a yaw acceleration (offline only);
+        ``desired``: the vehicle gets the heading psi_d(t + tau) and its rate
+        (README, "how yaw travels").
+    limits : SafetyLimits
+    gravity : float
+    """
+
+    scheme: str = "paper"
+    tau: float = 0.1
+    predictor_gains: tuple[float, ...] | None = None
+    gains: BacksteppingGains = field(default_factory=BacksteppingGains)
+    yaw_mode: str = "paper"
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    gravity: float = GRAVITY_M_S2
+
+    def __post_init__(self) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"unknown scheme {self.scheme!r}; choose one of {', '.join(SCHEMES)}")
+        if self.yaw_mode not in YAW_MODES:
+            raise ValueError(f"unknown yaw mode {self.yaw_mode!r}; choose one of {', '.join(YAW_MODES)}")
+        if not (self.tau >= 0.0 and math.isfinite(self.tau)):
+            raise ValueError(f"tau must be a finite delay >= 0 s, got {self.tau}")
+        if self.uses_predictor:
+            check_predictor_gains(self.tau, self.resolved_predictor_gains)
+
+    @property
+    def uses_predictor(self) -> bool:
+        """True for the eq. (7) predictor scheme."""
+        return self.scheme == "paper" and self.tau > 0.0
+
+    @property
+    def resolved_predictor_gains(self) -> tuple[float, ...]:
+        """k_1..k_8 with the paper's default filled in."""
+        if self.predictor_gains is not None:
+            return tuple(self.predictor_gains)
+        if self.tau <= 0.0:
+            return (1.0,) * 8
+        return (paper_predictor_gain(self.tau),) * 8
+
+    @property
+    def horizon(self) -> float:
+        """How far ahead the controller looks (0 for ``none`` and ``ideal``)."""
+        return self.tau if self.scheme in ("paper", "fsa") else 0.0
+
+
+@dataclass(frozen=True)
+class AttitudeCommand:
+    """What the ground sends for one tick (Euler form; NED; radians).
+
+    Attributes
+    ----------
+    roll, pitch : float
+        phi_d, theta_d from eq. (4) [rad].
+    yaw : float
+        Heading target [rad].
+    roll_rate, pitch_rate, yaw_rate : float
+        Euler-rate feed-forward [rad/s].
+    thrust_accel : float
+        nu_z [m/s^2] (level thrust m (g - nu_z); the vehicle tilt-compensates, eq. 2).
+    yaw_accel : float or None
+        nu_psi [rad/s^2] in ``paper`` yaw mode, else None.
+    """
+
+    roll: float
+    pitch: float
+    yaw: float
+    roll_rate: float
+    pitch_rate: float
+    yaw_rate: float
+    thrust_accel: float
+    yaw_accel: float | None
+
+
+@dataclass(frozen=True)
+class ControllerStep:
+    """Everything one tick computed (for logs and figures)."""
+
+    t: float
+    command: AttitudeCommand
+    control: ControlOutput
+    fed_state: tuple[float, ...]
+    desired_now: tuple[float, float, float, float]
+    desired_future: tuple[float, float, float, float]
+    tilt_limited: bool
+    thrust_limited: bool
+
+
+@dataclass
+class GroundController:
+    """Predictor + backstepping + command shaping, one :meth:`update` per tick."""
+
+    config: ControllerConfig
+    mission: LemniscateMission = field(default_factory=LemniscateMission)
+    predictor: StatePredictor | None = field(default=None, init=False)
+    open_loop: OpenLoopPredictor | None = field(default=None, init=False)
+    tilt_limit_count: int = field(default=0, init=False)
+    thrust_limit_count: int = field(default=0, init=False)
+    assumption5_count: int = field(default=0, init=False)
+    _last_t: float | None = field(default=None, init=False)
+    _last_u: tuple[tuple[float, float], tuple[float, float]] = field(
+        default=((0.0, 0.0), (0.0, 0.0)), init=False
+    )
+    _last_angles: tuple[float, float] | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        if cfg.uses_predictor:
+            self.predictor = StatePredictor(cfg.tau, cfg.resolved_predictor_gains, cfg.gravity)
+        if cfg.scheme == "fsa":
+            self.open_loop = OpenLoopPredictor(cfg.tau, cfg.gravity)
+
+    @property
+    def time_offset(self) -> float:
+        """Mission time minus the time given to :meth:`update` (0 unless re-seeded)."""
+        return 0.0
+
+    def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
+        """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
+        if self.predictor is not None:
+            self.predictor.reset(t, measured_state)
+        self._last_t = t
+        self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
+        self._last_angles = None
+
+    def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
+        """Run one tick at ground time t with the latest measurement.
+
+        Parameters
+        ----------
+        t : float
+            Mission time of this tick [s].
+        measured_state : sequence of 8 floats
+            (z, psi, dz, dpsi, x, y, dx, dy) as measured.
+        measured_time : float, optional
+            When the measurement was taken (default t).
+        """
+        cfg = self.config
+        if self._last_t is None:
+            self.reset(t, measured_state)
+        dt = max(t - self._last_t, 0.0)
+        t_m = t if measured_time is None else measured_time
+        # advance the prediction to now with the input that was held since the last tick
+        if self.predictor is not None:
+            if dt > 0.0:
+                self.predictor.step(dt, *self._last_u)
+            self.predictor.measure(t_m, measured_state)
+            fed = list(self.predictor.predicted_state)
+            corrections = self.predictor.rate_corrections()
+        elif self.open_loop is not None:
+            fed = self.open_loop.predict(t, measured_state)
+            corrections = ((0.0, 0.0), (0.0, 0.0))
+        else:
+            fed = list(measured_state)
+            corrections = ((0.0, 0.0), (0.0, 0.0))
+        horizon = cfg.horizon
+        desired = self.mission.derivatives(t + horizon, order=2)  # a_d(t) = s_d(t + tau)
+        control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity)
+        if control.assumption5_violated:
+            self.assumption5_count += 1
+        command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)
+        if self.open_loop is not None:
+            self.open_loop.record(t, u1, u2)
+        self._last_u = (u1, u2)
+        self._last_t = t
+        now = self.mission.derivatives(t, order=0)[0]
+        return ControllerStep(
+            t=t,
+            command=command,
+            control=control,
+            fed_state=tuple(fed),
+            desired_now=tuple(now),
+            desired_future=tuple(desired[0]),
+            tilt_limited=tilt_lim,
+            thrust_limited=thrust_lim,
+        )
+
+    def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
+        cfg, lim = self.config, self.config.limits
+        nu_z, nu_psi = control.u1
+        thrust_limited = False
+        if nu_z < -lim.max_up_accel_m_s2:
+            nu_z = -lim.max_up_accel_m_s2
+            thrust_limited = True
+        nu_z = min(nu_z, cfg.gravity - ASSUMPTION5_MARGIN_M_S2)
+        roll, pitch = attitude_from_inputs(*control.u2)  # eq. (4)
+        tilt_limited = False
+        if abs(roll) > lim.max_tilt_rad or abs(pitch) > lim.max_tilt_rad:
+            roll = max(-lim.max_tilt_rad, min(lim.max_tilt_rad, roll))
+            pitch = max(-lim.max_tilt_rad, min(lim.max_tilt_rad, pitch))
+            tilt_limited = True
+        if tilt_limited:
+            self.tilt_limit_count += 1
+        if thrust_limited:
+            self.thrust_limit_count += 1
+        if self._last_angles is not None and dt > 0.0:
+            roll_rate = (roll - self._last_angles[0]) / dt
+            pitch_rate = (pitch - self._last_angles[1]) / dt
+        else:
+            roll_rate = pitch_rate = 0.0
+        self._last_angles = (roll, pitch)
+        if cfg.yaw_mode == "paper":
+            yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
+        else:
+            yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
+        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
+        u2 = inputs_from_attitude(roll, pitch)
+        return command, (nu_z, nu_psi), u2, tilt_limited, thrust_limited

@@ -1,0 +1,209 @@
+"""State predictors for the time-advanced model (6).
+
+* :class:`StatePredictor` is the paper's Luenberger-type predictor, eq. (7):
+  it integrates model (6) with the current inputs and corrects itself with
+  the *delayed* prediction error e_p(t - tau) = s(t) - a_p(t - tau).
+* :class:`OpenLoopPredictor` is the classical finite-spectrum-assignment
+  style prediction (scheme ``fsa``): from the current measurement it
+  integrates model (6) over the inputs sent during the last tau.
+
+State vectors use the ordering of :mod:`gcs.reduced_model`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.reduced_model import GRAVITY_M_S2, horizontal_accel
+from gcs.stability import check_predictor_gains
+
+
+def _interpolate(times: deque[float], states: deque[list[float]], t: float) -> list[float]:
+    """Linear interpolation in a time-ordered history (clamped at its ends)."""
+    if t <= times[0]:
+        return states[0]
+    if t >= times[-1]:
+        return states[-1]
+    j = bisect.bisect_right(times, t)
+    t0, t1 = times[j - 1], times[j]
+    w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+    s0, s1 = states[j - 1], states[j]
+    return [a + w * (b - a) for a, b in zip(s0, s1)]
+
+
+@dataclass
+class StatePredictor:
+    """Luenberger-type state predictor, eq. (7).
+
+    Parameters
+    ----------
+    tau : float
+        Prediction horizon, the input delay [s].
+    gains : sequence of 8 floats
+        k_1 .. k_8 (K_j = diag(k_2j-1, k_2j)) [1/s]; checked against Lemma 3.
+    gravity : float
+        g [m/s^2].
+
+    Notes
+    -----
+    Between calls the inputs and the injected error are held (zero-order
+    hold) and the double-integrator blocks are integrated exactly.
+    """
+
+    tau: float
+    gains: Sequence[float]
+    gravity: float = GRAVITY_M_S2
+    predicted_state: list[float] = field(default_factory=lambda: [0.0] * 8)
+    #: The error e_p(t - tau) injected in the last step, eq. (7).
+    injection: list[float] = field(default_factory=lambda: [0.0] * 8)
+    time: float = 0.0
+    _times: deque = field(default_factory=deque, repr=False)
+    _history: deque = field(default_factory=deque, repr=False)
+    _last_measurement: tuple[float, list[float]] | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.gains = tuple(float(k) for k in self.gains)
+        if len(self.gains) != 8:
+            raise ValueError(f"eq. (7) needs 8 predictor gains, got {len(self.gains)}")
+        check_predictor_gains(self.tau, self.gains)
+
+    def reset(self, t: float, measured_state: Sequence[float]) -> None:
+        """Seed the prediction with a measured state (as if it had been steady)."""
+        self.time = t
+        self.predicted_state = list(measured_state)
+        self.injection = [0.0] * 8
+        self._times = deque([t])
+        self._history = deque([list(measured_state)])
+        self._last_measurement = (t, list(measured_state))
+
+    def prediction_at(self, t: float) -> list[float]:
+        """The prediction a_p made at (past) time t, from the history."""
+        return _interpolate(self._times, self._history, t)
+
+    def measure(self, measured_time: float, measured_state: Sequence[float]) -> None:
+        """Give the predictor a measurement s(t_m) taken at t_m (ground clock).
+
+        The injected error becomes e_p(t_m - tau) = s(t_m) - a_p(t_m - tau),
+        compared with the prediction made for the moment the measurement was
+        taken; it is held until the next measurement.
+        """
+        self._last_measurement = (measured_time, list(measured_state))
+        self._update_injection()
+
+    def _update_injection(self) -> None:
+        if self._last_measurement is None:
+            return
+        t_m, s = self._last_measurement
+        old = self.prediction_at(t_m - self.tau)
+        # e_p(t_m - tau) = a(t_m - tau) - a_p(t_m - tau) = s(t_m) - a_p(t_m - tau)
+        self.injection = [a - b for a, b in zip(s, old)]
+
+    def rate_corrections(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """K_1 e_p1(t - tau) and K_3 e_p3(t - tau): the extra terms of da_p1/dt and da_p3/dt."""
+        k, e = self.gains, self.injection
+        return (k[0] * e[0], k[1] * e[1]), (k[4] * e[4], k[5] * e[5])
+
+    def step(self, dt: float, u1: Sequence[float], u2: Sequence[float]) -> list[float]:
+        """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt)."""
+        k, e, a = self.gains, self.injection, self.predicted_state
+        half_dt2 = 0.5 * dt * dt
+        # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
+        acc_z = u1[0] + k[2] * e[2]
+        acc_psi = u1[1] + k[3] * e[3]
+        # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau)
+        hx, hy = horizontal_accel(u1[0], a[1], u2, self.gravity)
+        acc_x = hx + k[6] * e[6]
+        acc_y = hy + k[7] * e[7]
+        new = [
+            a[0] + (a[2] + k[0] * e[0]) * dt + acc_z * half_dt2,
+            a[1] + (a[3] + k[1] * e[1]) * dt + acc_psi * half_dt2,
+            a[2] + acc_z * dt,
+            a[3] + acc_psi * dt,
+            a[4] + (a[6] + k[4] * e[4]) * dt + acc_x * half_dt2,
+            a[5] + (a[7] + k[5] * e[5]) * dt + acc_y * half_dt2,
+            a[6] + acc_x * dt,
+            a[7] + acc_y * dt,
+        ]
+        self.time += dt
+        self.predicted_state = new
+        self._times.append(self.time)
+        self._history.append(new)
+        keep_from = self.time - self.tau - 1.0  # a second of slack for late measurements
+        while len(self._times) > 2 and self._times[1] < keep_from:
+            self._times.popleft()
+            self._history.popleft()
+        return new
+
+
+@dataclass
+class OpenLoopPredictor:
+    """Open-loop (FSA-style) prediction over the stored inputs of the last tau.
+
+    Keeps the inputs sent during the last ``tau`` seconds and, given the
+    current measurement, integrates model (6) over them (each held for the
+    interval it was active; double integrators integrated exactly).
+    """
+
+    tau: float
+    gravity: float = GRAVITY_M_S2
+    _times: deque = field(default_factory=deque, repr=False)
+    _inputs: deque = field(default_factory=deque, repr=False)
+
+    def record(self, t: float, u1: Sequence[float], u2: Sequence[float]) -> None:
+        """Store the input sent at ground time t (it acts on the plant at t + tau)."""
+        self._times.append(t)
+        self._inputs.append((u1[0], u1[1], u2[0], u2[1]))
+        while len(self._times) > 1 and self._times[1] <= t - self.tau:
+            self._times.popleft()
+            self._inputs.popleft()
+
+    def predict(self, t: float, measured_state: Sequence[float]) -> list[float]:
+        """Predict the state at t + tau from s(t) and the inputs of [t - tau, t)."""
+        s = list(measured_state)
+        if self.tau <= 0.0 or not self._times:
+            return s
+        times = np.fromiter(self._times, float)
+        inputs = np.array(self._inputs)
+        start = np.maximum(times, t - self.tau)
+        end = np.append(times[1:], t)
+        mask = end > start
+        if not mask.any():
+            return s
+        h = (end - start)[mask]
+        u = inputs[mask]
+        # piece i acts on the plant from offset t0_i (0 = now) for h_i seconds
+        t0 = start[mask] - (t - self.tau)
+        mid = t0 + 0.5 * h
+        remaining = self.tau - mid  # mid-point of the piece to the horizon
+        horizon = self.tau
+        # model (6), blocks 1-2: exact double integration of held inputs
+        z = s[0] + s[2] * horizon + np.sum(u[:, 0] * h * remaining)
+        dz = s[2] + np.sum(u[:, 0] * h)
+        psi = s[1] + s[3] * horizon + np.sum(u[:, 1] * h * remaining)
+        dpsi = s[3] + np.sum(u[:, 1] * h)
+        # psi at each piece's mid-point (for G(psi_a) in block 4)
+        w = u[:, 1] * h
+        c0 = np.concatenate(([0.0], np.cumsum(w)))[:-1]
+        c1 = np.concatenate(([0.0], np.cumsum(w * mid)))[:-1]
+        psi_mid = s[1] + s[3] * mid + mid * c0 - c1 + 0.125 * u[:, 1] * h * h
+        # model (6), block 4: a4' = (nu_z - g) G(psi_a) u2
+        k = u[:, 0] - self.gravity
+        c, sn = np.cos(psi_mid), np.sin(psi_mid)
+        ax = k * (c * u[:, 2] + sn * u[:, 3])
+        ay = k * (sn * u[:, 2] - c * u[:, 3])
+        x = s[4] + s[6] * horizon + np.sum(ax * h * remaining)
+        y = s[5] + s[7] * horizon + np.sum(ay * h * remaining)
+        dx = s[6] + np.sum(ax * h)
+        dy = s[7] + np.sum(ay * h)
+        return [float(v) for v in (z, psi, dz, dpsi, x, y, dx, dy)]
+
+
+def measured_is_finite(state: Sequence[float]) -> bool:
+    """True when every component of a state vector is a finite number."""
+    return all(math.isfinite(v) for v in state)

@@ -1,0 +1,228 @@
+"""Configuration of the link emulator: connection strings and impairment settings.
+
+Everything here is pure (no sockets are opened); invalid input raises
+:class:`ConfigError` with a one-line, user-facing message.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import socket
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+#: Connection-string modes understood by :func:`parse_endpoint` (``udp`` is an alias of
+#: ``udpin``, as in pymavlink's ``mavutil``).
+MODES = ("udpin", "udpout")
+
+#: Largest payload of a single IPv4 UDP datagram.
+MAX_DATAGRAM = 65507
+
+
+class ConfigError(ValueError):
+    """Invalid command-line input; the message is shown to the user as one line."""
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """One side of the proxy, parsed from ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``.
+
+    Attributes
+    ----------
+    mode : str
+        ``"udpin"`` (the proxy binds ``ip:port`` and learns the peer from incoming
+        datagrams) or ``"udpout"`` (the proxy sends to ``ip:port`` from an ephemeral port).
+    host : str
+        Host as written by the user.
+    ip : str
+        Resolved IPv4 address.
+    port : int
+        UDP port (``0`` is allowed for ``udpin`` and means "any free port").
+    """
+
+    mode: str
+    host: str
+    ip: str
+    port: int
+
+    @property
+    def is_loopback(self) -> bool:
+        """Whether :attr:`ip` is a loopback address."""
+        return ipaddress.ip_address(self.ip).is_loopback
+
+    def with_port(self, port: int) -> Endpoint:
+        """Return a copy with another port (used once an ephemeral port is bound)."""
+        return Endpoint(self.mode, self.host, self.ip, port)
+
+    def __str__(self) -> str:
+        return f"{self.mode}:{self.ip}:{self.port}"
+
+
+def parse_endpoint(text: str, what: str) -> Endpoint:
+    """Parse a connection string such as ``udpin:127.0.0.1:14550``.
+
+    Parameters
+    ----------
+    text : str
+        The connection string.
+    what : str
+        Name of the option for error messages (``"ground"`` or ``"vehicle"``).
+
+    Returns
+    -------
+    Endpoint
+        The parsed and resolved endpoint.
+
+    Raises
+    ------
+    ConfigError
+        If the string is malformed, the port is out of range or the host cannot be
+        resolved to an IPv4 address.
+    """
+    parts = text.strip().split(":")
+    if len(parts) != 3:
+        raise ConfigError(
+            f"invalid --{what} {text!r}: expected udpin:HOST:PORT or udpout:HOST:PORT"
+        )
+    mode, host, port_text = (p.strip() for p in parts)
+    mode = mode.lower()
+    if mode == "udp":
+        mode = "udpin"
+    if mode not in MODES:
+        raise ConfigError(f"invalid --{what} {text!r}: mode must be udpin or udpout")
+    if not host:
+        raise ConfigError(f"invalid --{what} {text!r}: empty host")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConfigError(f"invalid --{what} {text!r}: port must be an integer") from None
+    low = 0 if mode == "udpin" else 1
+    if not low <= port <= 65535:
+        raise ConfigError(f"invalid --{what} {text!r}: port must be in {low}..65535")
+    return Endpoint(mode, host, _resolve_ipv4(host, text, what), port)
+
+
+def _resolve_ipv4(host: str, text: str, what: str) -> str:
+    """Resolve *host* to a dotted-quad IPv4 address or raise :class:`ConfigError`."""
+    try:
+        return str(ipaddress.IPv4Address(host))
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError):
+        infos = []
+    if not infos:
+        raise ConfigError(f"invalid --{what} {text!r}: cannot resolve host {host!r} (IPv4)")
+    return str(infos[0][4][0])
+
+
+@dataclass(frozen=True)
+class DirectionConfig:
+    """Impairments of one direction.
+
+    Attributes
+    ----------
+    delay : float
+        Base one-way delay in seconds.
+    jitter : float
+        Half-width in seconds of the uniform delay perturbation.
+    loss : float
+        Probability of dropping a datagram.
+    duplicate : float
+        Probability of sending an extra copy (with the same delay).
+    """
+
+    delay: float = 0.0
+    jitter: float = 0.0
+    loss: float = 0.0
+    duplicate: float = 0.0
+
+    def validate(self, name: str) -> None:
+        """Raise :class:`ConfigError` if a value is out of range.
+
+        Parameters
+        ----------
+        name : str
+            Direction name for the message (``"uplink"`` / ``"downlink"``).
+        """
+        for label, value in (("delay", self.delay), ("jitter", self.jitter)):
+            check_seconds(value, f"{name} {label}")
+        for label, value in (("loss", self.loss), ("duplicate", self.duplicate)):
+            check_probability(value, f"{name} {label}")
+
+
+def check_seconds(value: float, label: str) -> None:
+    """Raise :class:`ConfigError` unless *value* is a finite, non-negative duration."""
+    if not math.isfinite(value) or value < 0:
+        raise ConfigError(f"invalid {label} {value!r}: must be a finite number >= 0 (seconds)")
+    if value > 3600:
+        raise ConfigError(f"invalid {label} {value!r}: must be <= 3600 s")
+
+
+def check_probability(value: float, label: str) -> None:
+    """Raise :class:`ConfigError` unless *value* is a probability in [0, 1]."""
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise ConfigError(f"invalid {label} {value!r}: must be a probability in [0, 1]")
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Complete configuration of a link process.
+
+    Attributes
+    ----------
+    ground, vehicle : Endpoint
+        The two sides.
+    uplink, downlink : DirectionConfig
+        Impairments of ground -> vehicle and vehicle -> ground.
+    reorder : bool
+        Let jittered datagrams overtake each other (default: keep FIFO order).
+    seed : int
+        Seed of the per-direction random generators.
+    stats_json : str or None
+        Path of the statistics JSON document.
+    stats_interval : float
+        Seconds between periodic summaries (0 = off).
+    quiet : bool
+        Suppress the periodic and final summaries on stderr.
+    decode : bool
+        Count MAVLink message types (decoded off the hot path, in idle time).
+    kernel_timestamps : bool
+        Stamp arrivals with the kernel's receive time (``SO_TIMESTAMPNS``).
+    spin_ms : float
+        How long before a release the scheduler stops sleeping and busy-waits.
+    """
+
+    ground: Endpoint
+    vehicle: Endpoint
+    uplink: DirectionConfig = field(default_factory=lambda: DirectionConfig(delay=0.1))
+    downlink: DirectionConfig = field(default_factory=DirectionConfig)
+    reorder: bool = False
+    seed: int = 0
+    stats_json: str | None = None
+    stats_interval: float = 5.0
+    quiet: bool = False
+    decode: bool = True
+    kernel_timestamps: bool = True
+    spin_ms: float = 0.6
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` if any setting is out of range."""
+        self.uplink.validate("uplink")
+        self.downlink.validate("downlink")
+        check_seconds(self.stats_interval, "--stats-interval")
+        if not (math.isfinite(self.spin_ms) and 0.0 <= self.spin_ms <= 20.0):
+            raise ConfigError(f"invalid --spin-ms {self.spin_ms!r}: must be in [0, 20]")
+        if self.vehicle.mode == "udpin" and self.ground.mode == "udpin":
+            same = (self.vehicle.ip, self.vehicle.port) == (self.ground.ip, self.ground.port)
+            if same and self.ground.port != 0:
+                raise ConfigError("--ground and --vehicle cannot bind the same address")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return all settings as a JSON-serialisable dictionary."""
+        out = asdict(self)
+        out["ground"] = str(self.ground)
+        out["vehicle"] = str(self.vehicle)
+        return out

@@ -1,0 +1,274 @@
+"""Per-direction statistics of the link: counters, delay histograms, summaries, JSON.
+
+The forwarding loop only increments integers and appends two floats per released
+datagram to :class:`array.array` buffers (:meth:`DirectionStats.record`).  The buffers
+are folded into fixed-bin numpy histograms by :meth:`DirectionStats.flush`, which the
+proxy calls about once a second when it has idle time, so memory stays bounded on long
+runs and percentiles never require sorting all samples.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from array import array
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from link.config import DirectionConfig
+
+#: Late-release thresholds (seconds) that are counted separately.
+LATE_THRESHOLDS = (0.0005, 0.001)
+
+#: Histogram resolution (seconds); percentiles are exact to about half of this.
+BIN_WIDTH = 10e-6
+
+#: Scheduling error range covered by fine bins: [-ERROR_LOW, ERROR_HIGH] seconds.
+ERROR_LOW = 0.005
+ERROR_HIGH = 0.2
+
+#: Upper bound on the number of bins of one histogram.
+MAX_BINS = 200_000
+
+
+class Histogram:
+    """Fixed-bin histogram of durations with exact count, mean, min and max.
+
+    Values outside ``[lo, hi)`` are clipped into the edge bins; percentiles landing in
+    an edge bin return the exact min/max instead of the bin centre.
+
+    Parameters
+    ----------
+    lo, hi : float
+        Range of the bins (seconds).
+    width : float
+        Desired bin width (seconds); widened if the range would need more than
+        :data:`MAX_BINS` bins.
+    """
+
+    def __init__(self, lo: float, hi: float, width: float = BIN_WIDTH) -> None:
+        span = max(hi - lo, width)
+        self.width = max(width, span / MAX_BINS)
+        self.lo = lo
+        self.counts = np.zeros(int(math.ceil(span / self.width)) + 1, dtype=np.int64)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all samples."""
+        self.counts[:] = 0
+        self.total = 0
+        self.sum = 0.0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, values: np.ndarray) -> None:
+        """Add a batch of samples (seconds)."""
+        if values.size == 0:
+            return
+        idx = np.floor((values - self.lo) / self.width).astype(np.int64)
+        np.clip(idx, 0, self.counts.size - 1, out=idx)
+        self.counts += np.bincount(idx, minlength=self.counts.size)
+        self.total += int(values.size)
+        self.sum += float(values.sum())
+        self.min = min(self.min, float(values.min()))
+        self.max = max(self.max, float(values.max()))
+
+    def percentile(self, q: float) -> float | None:
+        """Return the *q*-th percentile (0..100) in seconds, or ``None`` if empty."""
+        if self.total == 0:
+            return None
+        cum = np.cumsum(self.counts)
+        idx = int(np.searchsorted(cum, q / 100.0 * self.total, side="left"))
+        if idx <= 0:
+            return self.min
+        if idx >= self.counts.size - 1:
+            return self.max
+        value = self.lo + (idx + 0.5) * self.width
+        return min(max(value, self.min), self.max)
+
+    @property
+    def mean(self) -> float | None:
+        """Mean in seconds, or ``None`` if empty."""
+        return self.sum / self.total if self.total else None
+
+    def summary_ms(self, with_mean: bool = True) -> dict[str, float | None]:
+        """Return ``{p50, p99, max[, mean, min]}`` in milliseconds (``None`` if empty)."""
+        out = {
+            "p50": _ms(self.percentile(50)),
+            "p99": _ms(self.percentile(99)),
+            "max": _ms(self.max if self.total else None),
+        }
+        if with_mean:
+            out["mean"] = _ms(self.mean)
+            out["min"] = _ms(self.min if self.total else None)
+        return out
+
+
+def _ms(value: float | None) -> float | None:
+    """Convert seconds to milliseconds rounded to 1 microsecond (``None`` passes)."""
+    return None if value is None else round(value * 1e3, 3)
+
+
+class DirectionStats:
+    """Counters and delay statistics of one direction.
+
+    Parameters
+    ----------
+    name : str
+        ``"uplink"`` or ``"downlink"``.
+    cfg : DirectionConfig
+        The direction's settings (used to size the delay histogram).
+
+    Notes
+    -----
+    *delay* is the actual send time minus the arrival time of the datagram; *delay
+    error* is the actual send time minus the scheduled release time (arrival + base
+    delay + jitter sample, pushed back to keep FIFO order), i.e. the scheduler's
+    lateness.  With no jitter the error equals ``delay - configured delay``.
+    """
+
+    def __init__(self, name: str, cfg: DirectionConfig) -> None:
+        self.name = name
+        self.packets_in = 0
+        self.packets_out = 0
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.dropped = 0
+        self.duplicated = 0
+        self.reordered = 0
+        self.late = [0] * len(LATE_THRESHOLDS)
+        self.no_destination = 0
+        self.socket_errors = 0
+        self.queue_max = 0
+        self.decode_skipped = 0
+        self.messages: Counter[str] = Counter()
+        self._delays = array("d")
+        self._errors = array("d")
+        low = max(0.0, cfg.delay - cfg.jitter) - ERROR_LOW
+        high = cfg.delay + cfg.jitter + ERROR_HIGH
+        self.delay = Histogram(low, high)
+        self.error = Histogram(-ERROR_LOW, ERROR_HIGH)
+        self.interval_error = Histogram(-ERROR_LOW, ERROR_HIGH)
+        self._interval_out = 0
+
+    def record(self, delay: float, error: float) -> None:
+        """Record one released datagram (hot path: two appends and two comparisons)."""
+        self._delays.append(delay)
+        self._errors.append(error)
+        if error > LATE_THRESHOLDS[0]:
+            self.late[0] += 1
+            if error > LATE_THRESHOLDS[1]:
+                self.late[1] += 1
+
+    @property
+    def pending_samples(self) -> int:
+        """Number of samples not yet folded into the histograms."""
+        return len(self._delays)
+
+    def flush(self) -> None:
+        """Fold the buffered samples into the histograms."""
+        if not self._delays:
+            return
+        delays, self._delays = self._delays, array("d")
+        errors, self._errors = self._errors, array("d")
+        err = np.frombuffer(errors, dtype=np.float64)
+        self.delay.add(np.frombuffer(delays, dtype=np.float64))
+        self.error.add(err)
+        self.interval_error.add(err)
+
+    def interval_line(self, seconds: float) -> str:
+        """Summarise the interval since the previous call in one short string."""
+        self.flush()
+        rate = (self.packets_out - self._interval_out) / seconds if seconds > 0 else 0.0
+        self._interval_out = self.packets_out
+        e = self.interval_error.summary_ms(with_mean=False)
+        self.interval_error.reset()
+        return (
+            f"{self.name} {rate:.0f}/s in {self.packets_in} out {self.packets_out} "
+            f"drop {self.dropped} dup {self.duplicated} reord {self.reordered} "
+            f"err p50 {_fmt(e['p50'])} p99 {_fmt(e['p99'])} max {_fmt(e['max'])} ms "
+            f"late {self.late[0]}"
+        )
+
+    def final_line(self) -> str:
+        """Summarise the whole run in one line."""
+        self.flush()
+        d = self.delay.summary_ms()
+        e = self.error.summary_ms(with_mean=False)
+        return (
+            f"{self.name}: in {self.packets_in} out {self.packets_out} "
+            f"({self.bytes_in} B -> {self.bytes_out} B) dropped {self.dropped} "
+            f"duplicated {self.duplicated} reordered {self.reordered}; "
+            f"delay p50 {_fmt(d['p50'])} p99 {_fmt(d['p99'])} max {_fmt(d['max'])} ms; "
+            f"error p50 {_fmt(e['p50'])} p99 {_fmt(e['p99'])} max {_fmt(e['max'])} ms; "
+            f"late>0.5ms {self.late[0]} late>1ms {self.late[1]}"
+        )
+
+    def to_dict(self, cfg: DirectionConfig, queued: int) -> dict[str, Any]:
+        """Return the JSON representation of this direction.
+
+        Parameters
+        ----------
+        cfg : DirectionConfig
+            The direction's settings (echoed under ``configured``).
+        queued : int
+            Datagrams currently waiting for release.
+        """
+        self.flush()
+        return {
+            "packets_in": self.packets_in,
+            "packets_out": self.packets_out,
+            "bytes_in": self.bytes_in,
+            "bytes_out": self.bytes_out,
+            "dropped": self.dropped,
+            "duplicated": self.duplicated,
+            "reordered": self.reordered,
+            "delay_ms": self.delay.summary_ms(),
+            "delay_error_ms": self.error.summary_ms(),
+            "late_over_0_5ms": self.late[0],
+            "late_over_1ms": self.late[1],
+            "no_destination": self.no_destination,
+            "socket_errors": self.socket_errors,
+            "queued": queued,
+            "queue_max": self.queue_max,
+            "configured": {
+                "delay_ms": cfg.delay * 1e3,
+                "jitter_ms": cfg.jitter * 1e3,
+                "loss": cfg.loss,
+                "duplicate": cfg.duplicate,
+            },
+            "messages": dict(sorted(self.messages.items())),
+            "decode_skipped": self.decode_skipped,
+        }
+
+
+def _fmt(value: float | None) -> str:
+    """Format a millisecond value for the one-line summaries."""
+    return "-" if value is None else f"{value:.2f}"
+
+
+def write_json_atomic(path: str, doc: dict[str, Any]) -> None:
+    """Write *doc* to *path* atomically (temporary file in the same folder + replace).
+
+    Raises
+    ------
+    OSError
+        If the folder is not writable.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".link-stats-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

@@ -1,0 +1,173 @@
+"""The onboard (embedded) attitude loop, eqs. (2)-(3), and its setpoint handling.
+
+The ground sends attitude targets (the eq. 4 angles), Euler-rate
+feed-forward and a thrust acceleration nu_z.  Eq. (3) also needs the second
+derivatives of the targets, which no wire format carries: the vehicle gets
+them by differencing successive received rate feed-forwards (backward
+difference over the arrival times, NOTES item 12).  When a setpoint carries
+no rates, the rates too come from differencing the angles.
+
+Yaw: the paper's reduced model takes nu_psi directly.  A real autopilot takes
+a heading, so yaw is tracked by a PD heading loop of the same form as eq. (3)
+unless the setpoint carries ``yaw_accel`` (the paper's nu_psi, offline only).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from sitl_vehicle.dynamics import h_dot_times_rates
+from sitl_vehicle.params import OnboardGains, VehicleParams
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle to (-pi, pi]."""
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+@dataclass(frozen=True)
+class AttitudeTarget:
+    """One setpoint as the vehicle receives it (Euler form, NED, radians).
+
+    Attributes
+    ----------
+    roll, pitch, yaw : float
+        Target attitude phi_d, theta_d, psi_d [rad].
+    euler_rates : tuple of float or None
+        Feed-forward d/dt (phi_d, theta_d, psi_d) [rad/s], or None.
+    thrust_accel : float
+        nu_z of eq. (2) [m/s^2, NED]; the thrust is m (g - nu_z)/(cos theta cos phi).
+    yaw_accel : float or None
+        nu_psi of the reduced model [rad/s^2]; when given it is applied
+        directly (paper mode) instead of the heading loop.
+    """
+
+    roll: float
+    pitch: float
+    yaw: float
+    euler_rates: tuple[float, float, float] | None
+    thrust_accel: float
+    yaw_accel: float | None = None
+
+
+@dataclass
+class AttitudeReference:
+    """Turns received setpoints into (angle, rate, acceleration) references.
+
+    Explicit time only: :meth:`receive` takes the arrival time.  The result
+    is held until the next setpoint (zero-order hold).
+    """
+
+    gap_s: float = 0.1
+    target: AttitudeTarget | None = None
+    received_at: float = -math.inf
+    angles: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accels: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def receive(self, t: float, target: AttitudeTarget) -> None:
+        """Take a new setpoint that arrived at time ``t`` [s]."""
+        angles = (target.roll, target.pitch, target.yaw)
+        dt = t - self.received_at
+        fresh = self.target is not None and 1e-5 < dt <= self.gap_s
+        if target.euler_rates is not None:
+            rates = tuple(target.euler_rates)
+        elif fresh:
+            rates = tuple(wrap_angle(a - b) / dt for a, b in zip(angles, self.angles))
+        else:
+            rates = (0.0, 0.0, 0.0)
+        if fresh:
+            accels = tuple((a - b) / dt for a, b in zip(rates, self.rates))
+        else:
+            accels = (0.0, 0.0, 0.0)
+        if self.target is not None and dt <= 1e-5:
+            # a second setpoint in the same instant replaces the first one
+            # without differencing over a zero interval
+            accels = self.accels
+        self.target = target
+        self.received_at = t
+        self.angles = angles
+        self.rates = rates  # type: ignore[assignment]
+        self.accels = accels  # type: ignore[assignment]
+
+
+def onboard_control(
+    state: Sequence[float],
+    reference: AttitudeReference,
+    params: VehicleParams,
+    gains: OnboardGains,
+) -> tuple[float, tuple[float, float, float]]:
+    """Thrust and torque from eqs. (2)-(3).
+
+    Parameters
+    ----------
+    state : sequence of float
+        Full state (see :mod:`sitl_vehicle.dynamics`).
+    reference : AttitudeReference
+        The current target with its derivatives.
+    params : VehicleParams
+        The parameters the vehicle *believes* (nominal mass and inertia).
+    gains : OnboardGains
+        k_p, k_d of eq. (3) and the heading loop.
+
+    Returns
+    -------
+    thrust_n : float
+        f of eq. (2), clamped to [0, max_thrust_n] [N].
+    torque_nm : tuple of float
+        nu of eq. (2), clamped to +-max_torque_nm [N m].
+    """
+    target = reference.target
+    assert target is not None, "onboard_control needs a target"
+    phi, theta, psi = state[6], state[7], state[8]
+    dphi, dtheta, dpsi = state[9], state[10], state[11]
+    (phi_d, theta_d, psi_d), (dphi_d, dtheta_d, dpsi_d), (ddphi_d, ddtheta_d, ddpsi_d) = (
+        reference.angles,
+        reference.rates,
+        reference.accels,
+    )
+    # eq. (3): nu_theta = theta_d'' + kp e + kd e'
+    nu_phi = ddphi_d + gains.kp_roll * (phi_d - phi) + gains.kd_roll * (dphi_d - dphi)
+    nu_theta = ddtheta_d + gains.kp_pitch * (theta_d - theta) + gains.kd_pitch * (dtheta_d - dtheta)
+    if target.yaw_accel is not None:
+        nu_psi = target.yaw_accel
+    else:  # heading loop of the same form (deviation: README, "how yaw travels")
+        nu_psi = ddpsi_d + gains.kp_yaw * wrap_angle(psi_d - psi) + gains.kd_yaw * (dpsi_d - dpsi)
+    # eq. (2), thrust with tilt compensation
+    ctilt = math.cos(theta) * math.cos(phi)
+    thrust = params.mass_kg * (params.gravity_m_s2 - target.thrust_accel) / max(ctilt, 0.05)
+    thrust = min(max(thrust, 0.0), params.max_thrust_n)
+    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (NOTES item 2)
+    sphi, cphi = math.sin(phi), math.cos(phi)
+    stheta, ctheta = math.sin(theta), math.cos(theta)
+    p = dphi - stheta * dpsi
+    q = cphi * dtheta + ctheta * sphi * dpsi
+    r = -sphi * dtheta + ctheta * cphi * dpsi
+    ixx, iyy, izz = params.ixx, params.iyy, params.izz
+    hd0, hd1, hd2 = h_dot_times_rates(phi, theta, dphi, dtheta, dpsi)
+    hn0 = nu_phi - stheta * nu_psi
+    hn1 = cphi * nu_theta + ctheta * sphi * nu_psi
+    hn2 = -sphi * nu_theta + ctheta * cphi * nu_psi
+    # omega x (I omega) = (q r (Izz - Iyy), p r (Ixx - Izz), p q (Iyy - Ixx))
+    tau0 = (izz - iyy) * q * r + ixx * (hd0 + hn0)
+    tau1 = (ixx - izz) * p * r + iyy * (hd1 + hn1)
+    tau2 = (iyy - ixx) * p * q + izz * (hd2 + hn2)
+    lim = params.max_torque_nm
+    torque = (
+        min(max(tau0, -lim[0]), lim[0]),
+        min(max(tau1, -lim[1]), lim[1]),
+        min(max(tau2, -lim[2]), lim[2]),
+    )
+    return thrust, torque
+
+
+def reduced_inputs_from_attitude(roll: float, pitch: float) -> tuple[float, float]:
+    """Inverse of eq. (4): (nu_x, nu_y) = (tan theta_d, tan phi_d / cos theta_d)."""
+    return math.tan(pitch), math.tan(roll) / math.cos(pitch)
+
+
+def attitude_from_reduced_inputs(nu_x: float, nu_y: float) -> tuple[float, float]:
+    """Eq. (4): theta_d = atan(nu_x), phi_d = atan(nu_y / sqrt(1 + nu_x^2)); returns (roll, pitch)."""
+    return math.atan(nu_y / math.sqrt(1.0 + nu_x * nu_x)), math.atan(nu_x)

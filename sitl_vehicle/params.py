@@ -1,0 +1,105 @@
+"""Vehicle and onboard-loop parameters (frozen dataclasses).
+
+The paper gives neither the vehicle's mass and inertia nor the inner-loop
+gains (``../shared/paper/NOTES.md`` items 11 and 12); these are plausible
+defaults for a 1 kg quadrotor, all of them user-settable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+GRAVITY_M_S2 = 9.81
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Physical parameters of the quadrotor of eq. (1).
+
+    Attributes
+    ----------
+    mass_kg : float
+        Mass m [kg].
+    ixx, iyy, izz : float
+        Principal moments of inertia I = diag(Ixx, Iyy, Izz) [kg m^2].
+    gravity_m_s2 : float
+        Gravitational acceleration g [m/s^2] (NED: +z is down).
+    max_thrust_n : float
+        Largest total rotor thrust f [N]; thrust is clamped to [0, max].
+        Normalised thrust on the wire is f / max_thrust_n.
+    max_torque_nm : tuple of float
+        Largest |torque| about body x, y, z [N m].
+    """
+
+    mass_kg: float = 1.0
+    ixx: float = 0.0082
+    iyy: float = 0.0082
+    izz: float = 0.0164
+    gravity_m_s2: float = GRAVITY_M_S2
+    max_thrust_n: float = 2.0 * 1.0 * GRAVITY_M_S2
+    max_torque_nm: tuple[float, float, float] = (2.0, 2.0, 0.5)
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n"):
+            value = getattr(self, name)
+            if not (value > 0 and value < float("inf")):
+                raise ValueError(f"vehicle parameter {name} must be positive and finite, got {value}")
+        if len(self.max_torque_nm) != 3 or not all(t > 0 for t in self.max_torque_nm):
+            raise ValueError(f"max_torque_nm must be three positive numbers, got {self.max_torque_nm}")
+
+    @property
+    def hover_thrust(self) -> float:
+        """Normalised thrust that holds a level hover, m g / f_max."""
+        return self.mass_kg * self.gravity_m_s2 / self.max_thrust_n
+
+    def with_mass_error(self, fraction: float) -> VehicleParams:
+        """Return a copy whose true mass is ``mass_kg * (1 + fraction)``."""
+        return replace(self, mass_kg=self.mass_kg * (1.0 + fraction))
+
+
+@dataclass(frozen=True)
+class OnboardGains:
+    """Gains of the onboard attitude loop, eq. (3), plus the yaw heading loop.
+
+    The defaults put each channel's error dynamics
+    ``e'' + kd e' + kp e = 0`` at a critically damped double root at
+    -sqrt(kp) rad/s (NOTES item 12: fast and well damped).
+
+    Attributes
+    ----------
+    kp_roll, kd_roll, kp_pitch, kd_pitch : float
+        k_p and k_d of eq. (3) for phi and theta [1/s^2, 1/s].
+    kp_yaw, kd_yaw : float
+        Gains of the yaw heading loop used when yaw travels as a heading
+        target (README, design: "how yaw travels") [1/s^2, 1/s].
+    derivative_gap_s : float
+        Setpoints further apart than this are not differentiated (the
+        feed-forward derivatives reset to zero) [s].
+    """
+
+    kp_roll: float = 900.0
+    kd_roll: float = 60.0
+    kp_pitch: float = 900.0
+    kd_pitch: float = 60.0
+    kp_yaw: float = 400.0
+    kd_yaw: float = 40.0
+    derivative_gap_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (value > 0 and value < float("inf")):
+                raise ValueError(f"onboard gain {f.name} must be positive and finite, got {value}")
+
+
+def dataclass_from_mapping(cls: Any, mapping: dict[str, Any]) -> Any:
+    """Build a frozen dataclass from a mapping, refusing unknown keys."""
+    known = {f.name for f in fields(cls)}
+    unknown = set(mapping) - known
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)} (known: {sorted(known)})")
+    values = dict(mapping)
+    if "max_torque_nm" in values:
+        values["max_torque_nm"] = tuple(float(v) for v in values["max_torque_nm"])
+    return cls(**values)
