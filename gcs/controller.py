@@ -164,9 +164,7 @@ class GroundController:
     thrust_limit_count: int = field(default=0, init=False)
     assumption5_count: int = field(default=0, init=False)
     _last_t: float | None = field(default=None, init=False)
-    _last_u: tuple[tuple[float, float], tuple[float, float]] = field(
-        default=((0.0, 0.0), (0.0, 0.0)), init=False
-    )
+    _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:

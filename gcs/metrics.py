@@ -7,6 +7,30 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+#: Columns of the time series (one row per control tick).
+COLUMNS = (
+    "t",
+    "x",
+    "y",
+    "z",
+    "psi",
+    "x_d",
+    "y_d",
+    "z_d",
+    "psi_d",
+    "x_p",
+    "y_p",
+    "z_p",
+    "psi_p",
+    "roll",
+    "pitch",
+    "roll_cmd",
+    "pitch_cmd",
+    "nu_z",
+    "nu_psi",
+    "tilt_deg",
+)
+
 #: The paper's evaluation window, eq. (17) active [s].
 METRICS_WINDOW_S = (5.0, 45.0)
 
@@ -66,7 +90,7 @@ def compute_metrics(
     failure: str | None,
     window: tuple[float, float] = METRICS_WINDOW_S,
 ) -> FlightMetrics:
-    """Metrics from a time series with at least the columns of :data:`gcs.offline.COLUMNS`.
+    """Metrics from a time series with at least the columns of :data:`COLUMNS`.
 
     A flight that ended before the window closed counts as unbounded unless
     it is marked otherwise by the caller (``diverged_at``).

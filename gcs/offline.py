@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from gcs.controller import ControllerConfig, GroundController
-from gcs.metrics import FlightMetrics, compute_metrics
+from gcs.metrics import COLUMNS, FlightMetrics, compute_metrics
 from gcs.trajectory import LemniscateMission
 from sitl_vehicle.dynamics import (
     CRASH_IMPACT_SPEED_M_S,
@@ -34,17 +34,6 @@ from sitl_vehicle.dynamics import (
 )
 from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget, onboard_control
 from sitl_vehicle.params import OnboardGains, VehicleParams
-
-#: Columns of the time series (one row per control tick).
-COLUMNS = (
-    "t",
-    "x", "y", "z", "psi",
-    "x_d", "y_d", "z_d", "psi_d",
-    "x_p", "y_p", "z_p", "psi_p",
-    "roll", "pitch",
-    "roll_cmd", "pitch_cmd", "nu_z", "nu_psi",
-    "tilt_deg",
-)
 
 
 @dataclass(frozen=True)
@@ -190,11 +179,22 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
             cmd = step.command
             rows.append(
                 (
-                    t, state[0], state[1], state[2], state[8],
+                    t,
+                    state[0],
+                    state[1],
+                    state[2],
+                    state[8],
                     *step.desired_now,
-                    step.fed_state[4], step.fed_state[5], step.fed_state[0], step.fed_state[1],
-                    state[6], state[7],
-                    cmd.roll, cmd.pitch, cmd.thrust_accel, step.control.u1[1],
+                    step.fed_state[4],
+                    step.fed_state[5],
+                    step.fed_state[0],
+                    step.fed_state[1],
+                    state[6],
+                    state[7],
+                    cmd.roll,
+                    cmd.pitch,
+                    cmd.thrust_accel,
+                    step.control.u1[1],
                     math.degrees(tilt_rad(state)),
                 )
             )

@@ -10,15 +10,29 @@ Re W0(n) < 0 iff -pi/2 < n < 0: the predictor converges iff tau k < pi/2.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 
 from scipy.special import lambertw
 
 LEMMA3_LIMIT = math.pi / 2.0
+#: The branch point of the Lambert W function, W(-1/e) = -1 on W0 and W-1.
+_BRANCH_POINT = -math.exp(-1.0)
 
 
 class UnstablePredictorGains(ValueError):
     """Raised when predictor gains violate Lemma 3 (tau k_i < pi/2)."""
+
+
+def _lambert_w(n: float, branch: int) -> complex:
+    """scipy's lambertw on one branch, with the branch point handled.
+
+    ``scipy.special.lambertw(-1/e)`` returns NaN, yet -1/e is exactly the
+    argument of the paper's gain choice (tau k = e^-1): there W0 = W-1 = -1.
+    """
+    if branch in (0, -1) and abs(n - _BRANCH_POINT) <= 4.0 * sys.float_info.epsilon * -_BRANCH_POINT:
+        return complex(-1.0)
+    return complex(lambertw(n, branch))
 
 
 def paper_predictor_gain(tau: float) -> float:
@@ -33,12 +47,12 @@ def rightmost_root(tau: float, k: float) -> complex:
     """
     if tau <= 0.0:
         return complex(-k)
-    return complex(lambertw(-tau * k, 0)) / tau
+    return _lambert_w(-tau * k, 0) / tau
 
 
 def spectrum(tau: float, k: float, branches: Sequence[int] = (0, -1, 1, -2, 2)) -> list[complex]:
     """Roots lambda = W_b(-tau k) / tau on the given Lambert-W branches, eq. (10) [1/s]."""
-    return [complex(lambertw(-tau * k, b)) / tau for b in branches]
+    return [_lambert_w(-tau * k, b) / tau for b in branches]
 
 
 def decay_rate(tau: float, k: float) -> float:

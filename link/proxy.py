@@ -54,6 +54,12 @@ IDLE_SLACK = 0.002
 FLUSH_PERIOD = 1.0
 #: Housekeeping is forced (even without idle time) when overdue by this much (s).
 FORCE_AFTER = 1.0
+#: The spin margin tracks this quantile of the measured select() wake-up lateness.
+SPIN_QUANTILE = 0.95
+#: Step (s) of the margin's quantile tracker.
+MARGIN_STEP = 5e-6
+#: Smallest spin margin (s).
+MIN_MARGIN = 20e-6
 #: Longest single ``select`` sleep (s).
 MAX_WAIT = 0.5
 #: Arrival stamps older than this (s) are considered bogus and replaced by "now".
@@ -224,10 +230,12 @@ class LinkProxy:
         self.config = config
         self._log = log or _stderr_line
         self._stopping = False
-        self._margin = config.spin_ms / 1e3
+        self._max_margin = config.spin_ms / 1e3
+        self._margin = min(self._max_margin, 0.2e-3)
         self._offset = 0.0
         self._stamp_fallbacks = 0
         self._spins = 0
+        self._housekeeping_max = 0.0
         self._sleeps = 0
         self.ground_address: Endpoint = config.ground
         self.vehicle_address: Endpoint = config.vehicle
@@ -413,13 +421,31 @@ class LinkProxy:
             else:  # within the spin margin: poll until the release time
                 timeout = 0.0
                 self._spins += 1
-            for s in sel(rlist, [], [], timeout)[0]:
+            t_sel = mono()
+            ready = sel(rlist, [], [], timeout)[0]
+            if timeout > 0.0 and not ready:
+                self._adapt_margin(mono() - t_sel - timeout)
+            for s in ready:
                 if s is gsock:
                     self._drain(gsock, up, down if learn_ground else None)
                 elif s is vsock:
                     self._drain(vsock, down, up if learn_vehicle else None)
                 else:
                     self._drain_wake()
+
+    def _adapt_margin(self, overshoot: float) -> None:
+        """Track the :data:`SPIN_QUANTILE` quantile of the ``select`` wake-up lateness.
+
+        Stochastic quantile estimation: the margin moves up by ``q * step`` when a wake-up
+        was later than the margin and down by ``(1 - q) * step`` otherwise; it is clamped
+        to ``[MIN_MARGIN, spin_ms]``.
+        """
+        m = self._margin
+        if overshoot > m:
+            m += SPIN_QUANTILE * MARGIN_STEP
+        else:
+            m -= (1.0 - SPIN_QUANTILE) * MARGIN_STEP
+        self._margin = min(max(m, MIN_MARGIN), self._max_margin)
 
     def _drain(self, sock: socket.socket, lane: Lane, learner: Lane | None) -> None:
         """Read up to :data:`RECV_BATCH` datagrams from *sock* into *lane*.
@@ -493,6 +519,7 @@ class LinkProxy:
             elapsed = now - self._next_report + interval
             self._next_report = now + interval
             self._report(elapsed)
+        self._housekeeping_max = max(self._housekeeping_max, time.monotonic() - now)
 
     def _report(self, elapsed: float) -> None:
         """Print the periodic line and refresh the JSON document."""
@@ -548,10 +575,12 @@ class LinkProxy:
             },
             "scheduler": {
                 "spin_ms": self.config.spin_ms,
+                "spin_margin_ms": round(self._margin * 1e3, 3),
                 "kernel_timestamps": self.config.kernel_timestamps,
                 "stamp_fallbacks": self._stamp_fallbacks,
                 "sleeps": self._sleeps,
                 "spin_polls": self._spins,
+                "housekeeping_max_ms": round(self._housekeeping_max * 1e3, 3),
             },
         }
 

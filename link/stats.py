@@ -13,6 +13,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 from array import array
 from collections import Counter
 from typing import Any
@@ -27,9 +28,10 @@ LATE_THRESHOLDS = (0.0005, 0.001)
 #: Histogram resolution (seconds); percentiles are exact to about half of this.
 BIN_WIDTH = 10e-6
 
-#: Scheduling error range covered by fine bins: [-ERROR_LOW, ERROR_HIGH] seconds.
-ERROR_LOW = 0.005
-ERROR_HIGH = 0.2
+#: Scheduling error range covered by the bins: [-ERROR_LOW, ERROR_HIGH] seconds; values
+#: outside are clipped (min/max stay exact).
+ERROR_LOW = 0.002
+ERROR_HIGH = 0.05
 
 #: Upper bound on the number of bins of one histogram.
 MAX_BINS = 200_000
@@ -69,7 +71,7 @@ class Histogram:
         """Add a batch of samples (seconds)."""
         if values.size == 0:
             return
-        idx = np.floor((values - self.lo) / self.width).astype(np.int64)
+        idx = ((values - self.lo) * (1.0 / self.width)).astype(np.intp)
         np.clip(idx, 0, self.counts.size - 1, out=idx)
         self.counts += np.bincount(idx, minlength=self.counts.size)
         self.total += int(values.size)
@@ -77,18 +79,27 @@ class Histogram:
         self.min = min(self.min, float(values.min()))
         self.max = max(self.max, float(values.max()))
 
+    def percentiles(self, qs: tuple[float, ...]) -> list[float | None]:
+        """Return the *qs*-th percentiles (0..100) in seconds (``None`` if empty)."""
+        if self.total == 0:
+            return [None] * len(qs)
+        cum = np.cumsum(self.counts)
+        out: list[float | None] = []
+        last = self.counts.size - 1
+        for q in qs:
+            idx = int(np.searchsorted(cum, q / 100.0 * self.total, side="left"))
+            if idx <= 0:
+                out.append(self.min)
+            elif idx >= last:
+                out.append(self.max)
+            else:
+                value = self.lo + (idx + 0.5) * self.width
+                out.append(min(max(value, self.min), self.max))
+        return out
+
     def percentile(self, q: float) -> float | None:
         """Return the *q*-th percentile (0..100) in seconds, or ``None`` if empty."""
-        if self.total == 0:
-            return None
-        cum = np.cumsum(self.counts)
-        idx = int(np.searchsorted(cum, q / 100.0 * self.total, side="left"))
-        if idx <= 0:
-            return self.min
-        if idx >= self.counts.size - 1:
-            return self.max
-        value = self.lo + (idx + 0.5) * self.width
-        return min(max(value, self.min), self.max)
+        return self.percentiles((q,))[0]
 
     @property
     def mean(self) -> float | None:
@@ -97,9 +108,10 @@ class Histogram:
 
     def summary_ms(self, with_mean: bool = True) -> dict[str, float | None]:
         """Return ``{p50, p99, max[, mean, min]}`` in milliseconds (``None`` if empty)."""
+        p50, p99 = self.percentiles((50.0, 99.0))
         out = {
-            "p50": _ms(self.percentile(50)),
-            "p99": _ms(self.percentile(99)),
+            "p50": _ms(p50),
+            "p99": _ms(p99),
             "max": _ms(self.max if self.total else None),
         }
         if with_mean:
@@ -272,3 +284,60 @@ def write_json_atomic(path: str, doc: dict[str, Any]) -> None:
         except OSError:
             pass
         raise
+
+
+class JsonWriter:
+    """Background writer of the statistics document.
+
+    The forwarding thread only builds the dictionary; serialisation and the file system
+    calls (which can take milliseconds) happen on this thread.  Only the newest pending
+    document is kept.
+
+    Parameters
+    ----------
+    path : str
+        Destination file.
+    on_error : callable
+        Called with a message if a write fails (once per distinct message).
+    """
+
+    def __init__(self, path: str, on_error: Any) -> None:
+        self.path = path
+        self._on_error = on_error
+        self._last_error = ""
+        self._pending: dict[str, Any] | None = None
+        self._closed = False
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name="link-stats-json", daemon=True)
+        self._thread.start()
+
+    def submit(self, doc: dict[str, Any]) -> None:
+        """Queue *doc* for writing (replaces a document not yet written)."""
+        with self._cond:
+            self._pending = doc
+            self._cond.notify()
+
+    def close(self) -> None:
+        """Write what is pending, then stop the thread."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                doc, self._pending = self._pending, None
+                closed = self._closed
+            if doc is not None:
+                try:
+                    write_json_atomic(self.path, doc)
+                except (OSError, ValueError) as exc:
+                    msg = f"cannot write {self.path}: {exc}"
+                    if msg != self._last_error:
+                        self._last_error = msg
+                        self._on_error(msg)
+            if closed:
+                return

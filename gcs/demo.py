@@ -1,0 +1,261 @@
+"""``gcs demo``: the paper's setup as three OS processes on 127.0.0.1.
+
+    gcs fly --connect udpout:127.0.0.1:G  ->  link (G -> V, uplink tau)  ->  sitl_vehicle udpin:127.0.0.1:V
+
+The launcher picks free ports, starts the vehicle and the link, waits for
+their ready lines, runs the ground station, then stops the others
+(SIGTERM, then SIGKILL), also on Ctrl-C or when one of them dies, and says
+which one died.  Afterwards it simulates the same settings offline and
+writes a side-by-side (comparison.png, keys ``offline_*`` in summary.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gcs.flight import FlightConfig
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    """A child process whose stderr is echoed with a prefix and watched for a ready line."""
+
+    name: str
+    argv: list[str]
+    ready_marker: str | None
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    ready: threading.Event = field(default_factory=threading.Event)
+    lines: list[str] = field(default_factory=list)
+
+    def start(self, echo: bool) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            bufsize=1,
+        )
+        threading.Thread(target=self._pump, args=(echo,), daemon=True).start()
+
+    def _pump(self, echo: bool) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        with self.log_path.open("w") as log:
+            for line in self.proc.stdout:
+                log.write(line)
+                log.flush()
+                self.lines.append(line.rstrip("\n"))
+                if self.ready_marker is None or self.ready_marker in line:
+                    self.ready.set()
+                if echo and ("\r" not in line):
+                    sys.stderr.write(f"[{self.name}] {line}")
+                    sys.stderr.flush()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(2.0)
+        return self.proc.returncode
+
+
+def _why(child: Child) -> str:
+    tail = [ln for ln in child.lines[-5:] if ln.strip()]
+    return f"{child.name} exited with code {child.proc.returncode}" + (f": {tail[-1]}" if tail else "")
+
+
+def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
+    """Launch the three processes, fly, shut down, compare with the offline simulation."""
+    out = config.out
+    out.mkdir(parents=True, exist_ok=True)
+    vehicle_port, ground_port = free_udp_port(), free_udp_port()
+    py = sys.executable
+    tau = config.controller.tau
+    vehicle = Child(
+        "sitl_vehicle",
+        [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}"],
+        "sitl_vehicle:",
+        out / "sitl_vehicle.log",
+    )
+    link = Child(
+        "link",
+        [
+            py,
+            "-m",
+            "link",
+            "--ground",
+            f"udpin:127.0.0.1:{ground_port}",
+            "--vehicle",
+            f"udpout:127.0.0.1:{vehicle_port}",
+            "--uplink-delay",
+            str(tau),
+            "--downlink-delay",
+            str(args.downlink_delay),
+            "--stats-json",
+            str(out / "link_stats.json"),
+        ],
+        "link:",
+        out / "link.log",
+    )
+    gcs_argv = [
+        py,
+        "-m",
+        "gcs",
+        "fly",
+        "--connect",
+        f"udpout:127.0.0.1:{ground_port}",
+        "--scheme",
+        config.controller.scheme,
+        "--tau",
+        str(tau),
+        "--duration",
+        str(config.duration_s),
+        "--rate",
+        str(config.rate_hz),
+        "--out",
+        str(out),
+    ]
+    for flag, value in (
+        ("--k", args.k),
+        ("--b", args.b),
+        ("--c", args.c),
+        ("--max-tilt-deg", args.max_tilt_deg),
+        ("--config", args.config),
+        ("--hover-thrust", args.hover_thrust),
+    ):
+        if value is not None:
+            gcs_argv += [flag, str(value)]
+    if args.quiet:
+        gcs_argv.append("--quiet")
+    ground = Child("gcs", gcs_argv, None, out / "gcs.log")
+    children = [vehicle, link]
+    died = None
+    interrupted = False
+    try:
+        for child in (vehicle, link):
+            child.start(echo=not args.quiet)
+            deadline = time.monotonic() + 20.0
+            while not child.ready.wait(0.1):
+                if not child.alive():
+                    raise RuntimeError(_why(child))
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{child.name} did not become ready within 20 s")
+        print(
+            f"demo: sitl_vehicle on udpin:127.0.0.1:{vehicle_port}, link ground udpin:127.0.0.1:{ground_port} "
+            f"(uplink {tau * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)",
+            file=sys.stderr,
+        )
+        ground.start(echo=True)
+        children.append(ground)
+        while ground.alive():
+            for child in (vehicle, link):
+                if not child.alive():
+                    died = _why(child)
+                    raise RuntimeError(died)
+            time.sleep(0.1)
+        time.sleep(0.2)  # let the echo thread drain
+    except KeyboardInterrupt:
+        interrupted = True
+        print("demo: interrupted, stopping the processes", file=sys.stderr)
+    except RuntimeError as exc:
+        died = str(exc)
+        print(f"demo: {died}; stopping the others", file=sys.stderr)
+    finally:
+        codes = {c.name: c.stop() for c in reversed(children)}
+    if interrupted:
+        return 130
+    if died:
+        return 4
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        print(f"demo: the ground station wrote no summary (exit codes {codes})", file=sys.stderr)
+        return 4
+    summary = json.loads(summary_path.read_text())
+    summary["exit_codes"] = codes
+    link_stats = out / "link_stats.json"
+    if link_stats.exists():
+        summary["link_stats"] = json.loads(link_stats.read_text())
+    if not args.no_offline:
+        summary.update(_offline_side_by_side(config, out))
+    from gcs.results import write_json
+
+    write_json(summary_path, summary)
+    rms = summary.get("rms_position_error_m")
+    off = summary.get("offline_rms_position_error_m")
+    line = f"demo: real-time RMS {rms * 1000:.2f} mm" if rms is not None else "demo: real-time RMS n/a"
+    if off is not None:
+        line += f", offline RMS {off * 1000:.2f} mm, ratio {summary['rms_ratio_realtime_to_offline']:.2f}"
+    line += f"; exit codes {codes}; results in {out}/"
+    print(line)
+    clean = all(code == 0 for name, code in codes.items() if name != "gcs")
+    return codes.get("gcs", 1) if clean else 4
+
+
+def _offline_side_by_side(config: FlightConfig, out: Path) -> dict:
+    """Simulate the flight's settings offline; comparison.png and offline_* keys."""
+    import numpy as np
+
+    from gcs.flight import FLIGHT_COLUMNS
+    from gcs.metrics import COLUMNS
+    from gcs.offline import SimulationConfig, config_summary, simulate
+    from gcs.results import write_json, write_series
+
+    sim_config = SimulationConfig(
+        controller=config.controller, duration_s=config.duration_s, control_rate_hz=config.rate_hz
+    )
+    print("demo: offline simulation of the same settings ...", file=sys.stderr)
+    result = simulate(sim_config)
+    offline_dir = out / "offline"
+    offline_dir.mkdir(exist_ok=True)
+    write_series(offline_dir / "timeseries.csv", result.series, COLUMNS)
+    off_summary = config_summary(sim_config)
+    off_summary.update(result.metrics.as_dict())
+    write_json(offline_dir / "summary.json", off_summary)
+    flown = np.genfromtxt(out / "timeseries.csv", delimiter=",", skip_header=1, ndmin=2)
+    from gcs import figures
+
+    assert FLIGHT_COLUMNS[: len(COLUMNS)] == COLUMNS
+    figures.plot_comparison(
+        {"real time (3 processes)": flown[:, : len(COLUMNS)], "offline simulation": result.series},
+        COLUMNS,
+        out / "comparison.png",
+    )
+    m = result.metrics
+    summary = json.loads((out / "summary.json").read_text())
+    flown_rms = summary.get("rms_position_error_m")
+    ratio = flown_rms / m.rms_position_error_m if flown_rms and m.rms_position_error_m else None
+    return {
+        "offline_rms_position_error_m": m.rms_position_error_m,
+        "offline_max_position_error_m": m.max_position_error_m,
+        "offline_rms_yaw_error_rad": m.rms_yaw_error_rad,
+        "offline_bounded": m.bounded,
+        "rms_ratio_realtime_to_offline": ratio,
+    }

@@ -1,0 +1,317 @@
+"""The real-time ground station: fly the Section 5 mission over MAVLink.
+
+Sequence: wait for the vehicle, pick the autopilot profile, request the
+telemetry streams, make thrust mean eq. (2) (ArduPilot: GUID_OPTIONS bit 3),
+read the hover thrust, switch to the attitude mode, arm, then run
+:class:`gcs.controller.GroundController` in a fixed-rate loop locked to the
+monotonic clock (late ticks are counted, missed slots skipped, the schedule
+never drifts), send SET_ATTITUDE_TARGET each tick, land, disarm, and write
+summary.json, timeseries.csv, flight.tlog and the figures.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from gcs.attitude import euler_rates_to_body_rates, quaternion_from_euler
+from gcs.autopilot import profile_for
+from gcs.controller import ControllerConfig, GroundController
+from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink
+from gcs.metrics import COLUMNS, compute_metrics
+from gcs.results import write_figures, write_json, write_series
+from gcs.trajectory import LemniscateMission
+
+FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust")
+CRASH_TILT_DEG = 80.0
+
+
+class FlightAborted(RuntimeError):
+    """Pre-flight check failed or the vehicle refused; the message says why."""
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """Settings of one real-time flight.
+
+    Attributes
+    ----------
+    connect : str
+        pymavlink connection string of the vehicle (or of the link in front of it).
+    autopilot : str
+        ``auto`` (from HEARTBEAT), ``ardupilot``.
+    controller : ControllerConfig
+        Scheme, tau, gains; yaw travels as the heading psi_d(t + tau).
+    duration_s : float
+        Mission length [s].
+    rate_hz : float
+        Ground loop rate [Hz].
+    stream_rate_hz : float
+        Requested ATTITUDE and LOCAL_POSITION_NED rate [Hz].
+    telemetry_timeout_s : float
+        Telemetry older than this ends the flight ("link lost") [s].
+    connect_timeout_s : float
+        How long to wait for the vehicle's first HEARTBEAT [s].
+    hover_thrust : float or None
+        Normalised hover thrust; None reads the autopilot's parameter.
+    set_thrust_option : bool
+        Set GUID_OPTIONS bit 3 when missing (else refuse to fly).
+    out : Path
+    quiet : bool
+    """
+
+    connect: str = "udpout:127.0.0.1:14550"
+    autopilot: str = "auto"
+    controller: ControllerConfig = field(default_factory=lambda: ControllerConfig(yaw_mode="desired"))
+    mission: LemniscateMission = field(default_factory=LemniscateMission)
+    duration_s: float = 50.0
+    rate_hz: float = 100.0
+    stream_rate_hz: float = 100.0
+    telemetry_timeout_s: float = 1.5
+    connect_timeout_s: float = 15.0
+    hover_thrust: float | None = None
+    set_thrust_option: bool = True
+    out: Path = Path("runs/fly")
+    quiet: bool = False
+
+
+def _say(config: FlightConfig, text: str) -> None:
+    if not config.quiet:
+        print(f"gcs: {text}", file=sys.stderr, flush=True)
+
+
+def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - returns (profile, hover)
+    """Connect, identify, configure and check the vehicle before take-off."""
+    client.wait_vehicle(config.connect_timeout_s)
+    tel = client.telemetry
+    profile = profile_for(config.autopilot, tel.autopilot)
+    _say(
+        config,
+        f"vehicle sysid {client.target_system} autopilot {profile.name} mode "
+        f"{profile.mode_name(tel.custom_mode or 0)} {'armed' if tel.armed else 'disarmed'}",
+    )
+    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+        result = client.set_message_interval(msg_id, config.stream_rate_hz)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}) answered {result}")
+    option = client.get_param(profile.thrust_option_param)
+    if option is None:
+        raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {profile.thrust_option_param}")
+    if not int(option) & profile.thrust_option_bit:
+        if not config.set_thrust_option:
+            raise FlightAborted(
+                f"{profile.thrust_option_param}={int(option)}: thrust would mean a climb rate, not eq. (2) thrust; "
+                f"set bit {profile.thrust_option_bit} or run without --no-set-thrust-option"
+            )
+        new = int(option) | profile.thrust_option_bit
+        echoed = client.set_param(profile.thrust_option_param, new)
+        if echoed is None or int(echoed) != new:
+            raise FlightAborted(f"could not set {profile.thrust_option_param}={new} (vehicle answered {echoed})")
+        _say(config, f"set {profile.thrust_option_param} {int(option)} -> {new} (thrust as thrust)")
+    hover = config.hover_thrust
+    if hover is None:
+        hover = client.get_param(profile.hover_param)
+        if hover is None or not (0.05 < hover < 0.95):
+            raise FlightAborted(f"no usable {profile.hover_param} from the vehicle (got {hover}); pass --hover-thrust")
+    timeout_s = client.get_param(profile.setpoint_timeout_param) or profile.default_setpoint_timeout_s
+    if 1.0 / config.rate_hz > 0.5 * timeout_s:
+        raise FlightAborted(
+            f"loop rate {config.rate_hz} Hz is too slow for the vehicle's setpoint timeout {timeout_s} s"
+        )
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end and tel.reduced_state() is None:
+        client.pump(0.05)
+    if tel.reduced_state() is None:
+        raise FlightAborted("no ATTITUDE and LOCAL_POSITION_NED telemetry within 5 s: no position estimate")
+    return profile, float(hover)
+
+
+def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> None:  # noqa: ANN001
+    """Switch to the attitude mode and arm; wait until the HEARTBEAT shows both."""
+    tel = client.telemetry
+    mode = profile.attitude_mode_number
+    result = client.command_long(mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise FlightAborted(f"vehicle refused mode {profile.attitude_mode} (MAV_RESULT {result})")
+    result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise FlightAborted(f"vehicle refused to arm (MAV_RESULT {result}): not armable")
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end and not (tel.armed and tel.custom_mode == mode):
+        client.pump(0.05)
+    if not (tel.armed and tel.custom_mode == mode):
+        raise FlightAborted(f"HEARTBEAT does not show armed in {profile.attitude_mode} after the ACKs")
+    _say(config, f"armed in {profile.attitude_mode}")
+
+
+def run_flight(config: FlightConfig) -> dict:
+    """Fly the mission; return the summary (also written to out/summary.json)."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    client = VehicleClient(config.connect, tlog_path=str(out / "flight.tlog"))
+    rows: list[tuple] = []
+    series_file = (out / "timeseries.csv").open("w")
+    series_file.write(",".join(FLIGHT_COLUMNS) + "\n")
+    summary: dict = {
+        "connect": config.connect,
+        "scheme": config.controller.scheme,
+        "tau_s": config.controller.tau,
+        "duration_s": config.duration_s,
+        "rate_hz": config.rate_hz,
+    }
+    failure = None
+    diverged_at = None
+    lateness: list[float] = []
+    late_ticks = skipped = 0
+    try:
+        profile, hover = preflight(client, config)
+        summary.update(autopilot=profile.name, hover_thrust=hover)
+        set_mode_and_arm(client, profile, config)
+        tel = client.telemetry
+        start_state = tel.reduced_state()
+        mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
+        controller = GroundController(config.controller, mission)
+        controller.reset(0.0, start_state)
+        period = 1.0 / config.rate_hz
+        t0 = time.monotonic()
+        n_ticks = int(round(config.duration_s * config.rate_hz))
+        next_sync = 0.0
+        next_report = 1.0
+        tick = 0
+        while tick < n_ticks:
+            scheduled = t0 + tick * period
+            while True:  # wait for the tick, reading telemetry as it arrives
+                client.poll()
+                left = scheduled - time.monotonic()
+                if left <= 0:
+                    break
+                client.wait_readable(left)
+            now = time.monotonic()
+            late = now - scheduled
+            if late > period:  # missed slots: skip them, keep the grid
+                missed = int(late / period)
+                skipped += missed
+                tick += missed
+                scheduled = t0 + tick * period
+                late = now - scheduled
+            lateness.append(late)
+            if late > 0.5 * period:
+                late_ticks += 1
+            t = scheduled - t0
+            measured = tel.reduced_state()
+            age = now - tel.position_time
+            if age > config.telemetry_timeout_s:
+                failure = f"telemetry lost: nothing for {age:.1f} s"
+                diverged_at = t
+                break
+            if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
+                failure = f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}"
+                diverged_at = t
+                break
+            if not tel.armed and t > 1.0:
+                failure = "vehicle disarmed during the mission"
+                diverged_at = t
+                break
+            step = controller.update(t, measured, measured_time=tel.position_time - t0)
+            cmd = step.command
+            q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
+            rates = euler_rates_to_body_rates(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
+            thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, hover)
+            client.send_attitude_target(q, rates, thrust)
+            roll, pitch = tel.attitude[0], tel.attitude[1]
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+            fed = step.fed_state
+            row = (
+                t,
+                measured[4],
+                measured[5],
+                measured[0],
+                measured[1],
+                *step.desired_now,
+                fed[4],
+                fed[5],
+                fed[0],
+                fed[1],
+                roll,
+                pitch,
+                cmd.roll,
+                cmd.pitch,
+                cmd.thrust_accel,
+                step.control.u1[1],
+                tilt,
+                late * 1000,
+                age * 1000,
+                thrust,
+            )
+            rows.append(row)
+            series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
+            if tilt > CRASH_TILT_DEG:
+                failure = "tilt past 80 deg"
+                diverged_at = t
+                break
+            if t >= next_sync:
+                client.send_timesync()
+                client.send_heartbeat()
+                series_file.flush()
+                next_sync += 1.0
+            if t >= next_report and not config.quiet:
+                err = math.dist((measured[4], measured[5], measured[0]), step.desired_now[:3])
+                rtt = client.measured_rtt()
+                sys.stderr.write(
+                    f"\rgcs: t={t:5.1f}/{config.duration_s:g} s  error {err * 100:6.2f} cm  "
+                    f"tilt {tilt:4.1f} deg  late {late_ticks}  rtt "
+                    f"{'-' if rtt is None else f'{rtt * 1000:.1f} ms'}   "
+                )
+                sys.stderr.flush()
+                next_report += 1.0
+            tick += 1
+        if not config.quiet:
+            sys.stderr.write("\n")
+        # landed (or aborted): idle thrust, then disarm
+        for _ in range(5):
+            client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
+            client.pump(0.02)
+        try:
+            result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,))
+            summary["disarm_result"] = int(result)
+        except ConnectionFailed as exc:
+            summary["disarm_result"] = str(exc)
+        summary["counts"] = dict(client.telemetry.counts)
+        summary["tilt_limited"] = controller.tilt_limit_count
+        summary["thrust_limited"] = controller.thrust_limit_count
+        summary["assumption5_violations"] = controller.assumption5_count
+    finally:
+        series_file.close()
+        rtt = client.measured_rtt()
+        client.close()
+    series = np.array(rows, dtype=float) if rows else np.empty((0, len(FLIGHT_COLUMNS)))
+    horizon = config.controller.horizon
+    metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, diverged_at, failure)
+    lat = np.array(lateness) * 1000 if lateness else np.zeros(1)
+    elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0
+    summary.update(metrics.as_dict())
+    summary.update(
+        achieved_rate_hz=(len(series) - 1) / elapsed if elapsed > 0 else 0.0,
+        late_ticks=late_ticks,
+        skipped_ticks=skipped,
+        lateness_ms={
+            "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)),
+            "max": float(lat.max()),
+        },
+        measured_rtt_s=rtt,
+        yaw_mode=config.controller.yaw_mode,
+        predictor_gains=list(config.controller.resolved_predictor_gains),
+        b=list(config.controller.gains.b),
+        c=list(config.controller.gains.c),
+    )
+    write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
+    figures = write_figures(out, series, FLIGHT_COLUMNS, horizon) if len(series) > 10 else []
+    summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *figures]
+    write_json(out / "summary.json", summary)
+    return summary

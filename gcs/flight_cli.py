@@ -1,0 +1,107 @@
+"""``gcs fly`` and ``gcs demo`` command lines."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from gcs.config import load_toml, positive_float
+
+AUTOPILOTS = ("auto", "ardupilot")
+
+
+def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callable) -> None:
+    """Register ``fly`` and ``demo``."""
+    fly = sub.add_parser("fly", help="fly the mission against a MAVLink vehicle (SITL, link, or a real autopilot)")
+    fly.add_argument(
+        "--connect",
+        default="udpout:127.0.0.1:14550",
+        help="pymavlink connection string (udpout:/udpin:/tcp:HOST:PORT or serial; "
+        "default udpout:127.0.0.1:14550, the link's ground port)",
+    )
+    fly.add_argument(
+        "--autopilot", choices=AUTOPILOTS, default="auto", help="autopilot profile (default: from HEARTBEAT)"
+    )
+    _add_flight_options(fly, add_controller_options)
+
+    demo = sub.add_parser("demo", help="start SITL, link and GCS as three processes, fly, compare with offline")
+    _add_flight_options(demo, add_controller_options)
+    demo.add_argument("--downlink-delay", type=float, default=0.0, help="link downlink delay [s] (default 0)")
+    demo.add_argument("--no-offline", action="store_true", help="skip the offline side-by-side")
+
+
+def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Callable) -> None:
+    add_controller_options(p, flight=True)
+    p.add_argument("--rate", type=positive_float, default=100.0, help="ground loop rate [Hz] (default 100)")
+    p.add_argument("--stream-rate", type=positive_float, default=100.0, help="telemetry rate to request [Hz]")
+    p.add_argument(
+        "--hover-thrust",
+        type=positive_float,
+        default=None,
+        help="normalised hover thrust (default: the autopilot's MOT_THST_HOVER)",
+    )
+    p.add_argument(
+        "--no-set-thrust-option",
+        action="store_true",
+        help="refuse to fly instead of setting GUID_OPTIONS bit 3 when it is missing",
+    )
+    p.add_argument("--connect-timeout", type=positive_float, default=15.0, help="wait for HEARTBEAT [s] (default 15)")
+    p.add_argument("--quiet", action="store_true", help="no live progress")
+
+
+def flight_config(args: argparse.Namespace):  # noqa: ANN201
+    """FlightConfig from the parsed options."""
+    from dataclasses import replace
+
+    from gcs.cli import controller_config
+    from gcs.flight import FlightConfig
+
+    toml = load_toml(args.config)
+    controller = controller_config(args, toml)
+    if controller.yaw_mode == "paper":
+        controller = replace(controller, yaw_mode="desired")  # nu_psi cannot travel on the wire
+    duration = args.duration if args.duration is not None else toml.get("simulation", {}).get("duration", 50.0)
+    return FlightConfig(
+        connect=getattr(args, "connect", "udpout:127.0.0.1:14550"),
+        autopilot=getattr(args, "autopilot", "auto"),
+        controller=controller,
+        duration_s=float(duration),
+        rate_hz=args.rate,
+        stream_rate_hz=args.stream_rate,
+        hover_thrust=args.hover_thrust,
+        set_thrust_option=not args.no_set_thrust_option,
+        connect_timeout_s=args.connect_timeout,
+        out=Path(args.out or f"runs/{args.command}"),
+        quiet=args.quiet,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch ``fly`` or ``demo``."""
+    from gcs.flight import FlightAborted, run_flight
+    from gcs.mavlink_client import ConnectionFailed
+
+    if args.command == "demo":
+        from gcs.demo import run_demo
+
+        return run_demo(args, flight_config(args))
+    config = flight_config(args)
+    try:
+        summary = run_flight(config)
+    except (FlightAborted, ConnectionFailed) as exc:
+        print(f"gcs: error: {exc}", file=sys.stderr)
+        return 1
+    ok = summary.get("bounded", False)
+    rms = summary.get("rms_position_error_m")
+    rtt = summary.get("measured_rtt_s")
+    rms_text = "n/a" if rms is None else f"{rms * 100:.2f} cm"
+    rtt_text = "n/a" if rtt is None else f"{rtt * 1000:.1f} ms"
+    state = "bounded" if ok else f"NOT bounded: {summary.get('failure')}"
+    print(
+        f"fly {config.controller.scheme}: tau={config.controller.tau:g} s, RMS position error {rms_text}, "
+        f"max tilt {summary.get('max_tilt_deg') or 0:.1f} deg, rate {summary['achieved_rate_hz']:.1f} Hz, "
+        f"late ticks {summary['late_ticks']}, rtt {rtt_text}, {state} -> {config.out}/"
+    )
+    return 0 if ok else 3
