@@ -212,7 +212,7 @@ class GroundController:
             fed = list(self.predictor.predicted_state)
             corrections = self.predictor.rate_corrections()
         elif self.open_loop is not None:
-            fed = self.open_loop.predict(t, measured_state)
+            fed = self.open_loop.predict(t, measured_state, t_m)  # from the measurement's time
             corrections = ((0.0, 0.0), (0.0, 0.0))
         else:
             fed = list(measured_state)

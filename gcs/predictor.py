@@ -23,6 +23,9 @@ import numpy as np
 from gcs.reduced_model import GRAVITY_M_S2, horizontal_accel
 from gcs.stability import check_predictor_gains
 
+#: Oldest measurement (relative to the ground's clock) the open-loop predictor can use [s].
+MAX_MEASUREMENT_AGE_S = 1.0
+
 
 def _interpolate(times: deque[float], states: deque[list[float]], t: float) -> list[float]:
     """Linear interpolation in a time-ordered history (clamped at its ends)."""
@@ -159,29 +162,43 @@ class OpenLoopPredictor:
         """Store the input sent at ground time t (it acts on the plant at t + tau)."""
         self._times.append(t)
         self._inputs.append((u1[0], u1[1], u2[0], u2[1]))
-        while len(self._times) > 1 and self._times[1] <= t - self.tau:
+        # inputs older than the oldest measurement can need are dropped in predict(); this
+        # only bounds the memory when predict() is not called
+        self._drop_before(t - self.tau - MAX_MEASUREMENT_AGE_S)
+
+    def _drop_before(self, t_from: float) -> None:
+        """Forget inputs replaced before t_from (keep the one active at t_from)."""
+        while len(self._times) > 1 and self._times[1] <= t_from:
             self._times.popleft()
             self._inputs.popleft()
 
-    def predict(self, t: float, measured_state: Sequence[float]) -> list[float]:
-        """Predict the state at t + tau from s(t) and the inputs of [t - tau, t)."""
+    def predict(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> list[float]:
+        """Predict the state at t + tau from s(t_m) and the inputs sent during [t_m - tau, t).
+
+        ``measured_time`` t_m (default t) is when the measurement was taken: with a
+        downlink delay the prediction integrates model (6) over t + tau - t_m, from the
+        measured state through every input that acts on the plant in [t_m, t + tau).
+        """
         s = list(measured_state)
         if self.tau <= 0.0 or not self._times:
             return s
+        t_m = t if measured_time is None else measured_time
+        t_from = t_m - self.tau  # inputs sent from here on act on the plant after t_m
+        self._drop_before(t_from)
         times = np.fromiter(self._times, float)
         inputs = np.array(self._inputs)
-        start = np.maximum(times, t - self.tau)
+        start = np.maximum(times, t_from)
         end = np.append(times[1:], t)
         mask = end > start
         if not mask.any():
             return s
         h = (end - start)[mask]
         u = inputs[mask]
-        # piece i acts on the plant from offset t0_i (0 = now) for h_i seconds
-        t0 = start[mask] - (t - self.tau)
+        # piece i acts on the plant from offset t0_i (0 = t_m) for h_i seconds
+        t0 = start[mask] - t_from
         mid = t0 + 0.5 * h
-        remaining = self.tau - mid  # mid-point of the piece to the horizon
-        horizon = self.tau
+        horizon = self.tau + (t - t_m)  # from the measurement to t + tau
+        remaining = horizon - mid  # mid-point of the piece to the horizon
         # model (6), blocks 1-2: exact double integration of held inputs
         z = s[0] + s[2] * horizon + np.sum(u[:, 0] * h * remaining)
         dz = s[2] + np.sum(u[:, 0] * h)

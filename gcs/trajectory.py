@@ -80,7 +80,7 @@ class LemniscateMission:
 
     start_s: float = 5.0
     end_s: float = 45.0
-    blend_s: float = 2.0
+    blend_s: float = 3.0
     takeoff_start_s: float = 0.5
     takeoff_s: float = 4.0
     landing_delay_s: float = 0.5
