@@ -83,6 +83,7 @@ def backstepping_control(
     rate_corrections: tuple[Sequence[float], Sequence[float]],
     gains: BacksteppingGains,
     gravity: float = GRAVITY_M_S2,
+    bias: Sequence[float] | None = None,
 ) -> ControlOutput:
     """Evaluate the control law (15).
 
@@ -98,6 +99,13 @@ def backstepping_control(
         without one): d/dt a_p1 = a_p2 + K1 e_p1(t - tau).
     gains : BacksteppingGains
     gravity : float
+    bias : sequence of 4 floats, optional
+        Estimated acceleration bias (z, psi, x, y) from an extended predictor
+        (beyond the paper).  On psi, x, y it is subtracted from the
+        acceleration commands.  On z it is a thrust-scale error (d_z is the
+        bias at hover, the true vertical acceleration is
+        nu_z + d_z (g - nu_z)/g): nu_z = (w - d_z)/(1 - d_z/g) realises the
+        law's w, and the thrust in the last row is scaled by (1 - d_z/g).
 
     Returns
     -------
@@ -119,6 +127,11 @@ def backstepping_control(
         u_a_dot[i] = ad1_ddot[i] + b[i] * c[i] * (1.0 - th * th) * (ad1_dot[i] - ap1_dot[i])
         e_s2 = u_a[i] - ap[2 + i]  # eq. (14)
         u1[i] = u_a_dot[i] + b[2 + i] * math.tanh(c[2 + i] * e_s2)  # eq. (15)
+        if bias is not None:
+            if i == 0:
+                u1[0] = (u1[0] - bias[0]) / (1.0 - bias[0] / gravity)
+            else:
+                u1[1] -= bias[1]
     # --- x, y: a_d3 = (x_d, y_d)
     ad3 = (d0[0], d0[1])
     ad3_dot = (d1[0], d1[1])
@@ -131,6 +144,8 @@ def backstepping_control(
         u_b_dot[i] = ad3_ddot[i] + b[4 + i] * c[4 + i] * (1.0 - th * th) * (ad3_dot[i] - ap3_dot[i])
         e_s4 = u_b[i] - ap[6 + i]
         v[i] = u_b_dot[i] + b[6 + i] * math.tanh(c[6 + i] * e_s4)
+        if bias is not None:
+            v[i] -= bias[2 + i]
     # Assumption 5: nu_z < g
     violated = False
     nu_z = u1[0]
@@ -139,7 +154,8 @@ def backstepping_control(
         u1[0] = nu_z
         violated = True
     gx, gy = g_times(ap[1], v)  # G(psi_p1)
-    inv = 1.0 / (nu_z - gravity)
+    scale = 1.0 - bias[0] / gravity if bias is not None else 1.0
+    inv = 1.0 / min((nu_z - gravity) * scale, -ASSUMPTION5_MARGIN_M_S2)
     u2 = (inv * gx, inv * gy)  # eq. (15), last row
     return ControlOutput(
         u1=(u1[0], u1[1]),

@@ -90,6 +90,8 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
     p.add_argument("--b", type=positive_float, default=None, help="every b_i of eq. (15) (default 2)")
     p.add_argument("--c", type=positive_float, default=None, help="every c_i of eq. (15) (default 5)")
     p.add_argument("--max-tilt-deg", type=positive_float, default=None, help="ground safety limit on tilt (default 35)")
+    p.add_argument("--estimate-bias", action="store_true", default=None,
+                   help="beyond the paper: estimate and cancel a constant acceleration bias (mass/hover-thrust error)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
 
 
@@ -117,7 +119,8 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     c = _gain_list(pick(args.c, table, "c", 5.0), "c")
     yaw_mode = pick(getattr(args, "yaw_mode", None), table, "yaw_mode", "paper")
     max_tilt = float(pick(args.max_tilt_deg, table, "max_tilt_deg", 35.0))
-    unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg"}
+    estimate_bias = bool(pick(args.estimate_bias, table, "estimate_bias", False))
+    unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -127,6 +130,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         gains=BacksteppingGains(b, c),
         yaw_mode=yaw_mode,
         limits=SafetyLimits(max_tilt_rad=math.radians(max_tilt)),
+        estimate_bias=estimate_bias,
     )
 
 
@@ -166,6 +170,8 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         "noise_pos",
         "noise_vel",
         "seed",
+        "jitter",
+        "measure_delay",
     }
     unknown = set(sim) - known
     if unknown:
@@ -186,6 +192,8 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         noise_pos_m=float(pick(args.noise_pos, sim, "noise_pos", 0.0)),
         noise_vel_m_s=float(pick(args.noise_vel, sim, "noise_vel", 0.0)),
         seed=int(pick(args.seed, sim, "seed", 0)),
+        jitter_s=float(pick(args.jitter, sim, "jitter", 0.0)),
+        measure_delay=bool(pick(args.measure_delay, sim, "measure_delay", False)),
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
     )
@@ -219,9 +227,20 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--mass-error", type=finite_float, default=None, help="true mass = nominal x (1 + F) (default 0)")
     sim.add_argument("--noise-pos", type=nonnegative_float, default=None, help="position noise std [m] (default 0)")
     sim.add_argument("--noise-vel", type=nonnegative_float, default=None, help="velocity noise std [m/s] (default 0)")
-    sim.add_argument("--seed", type=int, default=None, help="noise seed (default 0)")
+    sim.add_argument("--seed", type=int, default=None, help="noise and jitter seed (default 0)")
+    sim.add_argument("--jitter", type=nonnegative_float, default=None,
+                     help="uplink delay jitter, uniform +-S, FIFO kept [s] (default 0)")
+    sim.add_argument("--measure-delay", action="store_true", default=None,
+                     help="beyond the paper: horizon = measured round trip (uplink + downlink)")
     sim.add_argument("--no-figures", action="store_true", help="skip fig3-5")
     sim.add_argument("--quiet", action="store_true", help="no progress display")
+    sim.add_argument(
+        "--engine",
+        choices=("reference", "fast"),
+        default="reference",
+        help="reference: the scalar Python path; fast: the compiled twin (gcs.fastsim, same results) "
+        "(default reference)",
+    )
     add_vehicle_options(sim)
 
     sweep = sub.add_parser("sweep", help="tau sweep of all schemes: table (Markdown, CSV) and RMS-vs-tau plot")
@@ -231,6 +250,15 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--control-rate", type=positive_float, default=1000.0, help="ground loop rate [Hz]")
     sweep.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
     sweep.add_argument("--out", metavar="DIR", default="runs/sweep", help="output directory (default runs/sweep)")
+    sweep.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        metavar="N",
+        help="instead of the tau sweep: N randomised Monte-Carlo scenarios cycling through --schemes "
+        "(batch.csv, batch.md, batch.png)",
+    )
+    sweep.add_argument("--seed", type=int, default=0, help="seed of the --batch scenarios (default 0)")
 
     from gcs import flight_cli  # the MAVLink commands (fly, demo)
 
@@ -240,7 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``gcs simulate``: one offline run, results into --out."""
-    from gcs.offline import COLUMNS, config_summary, simulate
+    from gcs.offline import COLUMNS, config_summary
+
+    if args.engine == "fast":
+        from gcs.fastsim import simulate
+    else:
+        from gcs.offline import simulate
     from gcs.results import write_figures, write_json, write_series
 
     toml = load_toml(args.config)
@@ -252,11 +285,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary = config_summary(config)
     summary.update(result.metrics.as_dict())
     summary["sim_wall_s"] = result.sim_wall_s
+    summary["engine"] = args.engine
     summary["realtime_factor"] = result.series[-1, 0] / result.sim_wall_s if result.series.size else None
     summary.update(result.counters)
-    summary["estimate_bias"] = False
-    summary["measure_delay"] = False
-    summary["jitter_s"] = 0.0
     write_series(out / "timeseries.csv", result.series, COLUMNS)
     figures = [] if args.no_figures else write_figures(out, result.series, COLUMNS, config.controller.horizon)
     summary["files"] = ["summary.json", "timeseries.csv", *figures]

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from gcs.backstepping import (
     ASSUMPTION5_MARGIN_M_S2,
@@ -27,7 +27,7 @@ from gcs.backstepping import (
 )
 from gcs.predictor import OpenLoopPredictor, StatePredictor
 from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
-from gcs.stability import check_predictor_gains, paper_predictor_gain
+from gcs.stability import check_bias_gains, check_predictor_gains, default_bias_gain, paper_predictor_gain
 from gcs.trajectory import LemniscateMission
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
@@ -70,6 +70,11 @@ class ControllerConfig:
         (README, "how yaw travels").
     limits : SafetyLimits
     gravity : float
+    estimate_bias : bool
+        Beyond the paper: estimate a constant acceleration bias per channel in
+        the predictor and cancel it in the law (``paper`` scheme only).
+    bias_gains : tuple of 4 floats or None
+        l for (z, psi, x, y); None means :func:`gcs.stability.default_bias_gain`.
     """
 
     scheme: str = "paper"
@@ -79,6 +84,8 @@ class ControllerConfig:
     yaw_mode: str = "paper"
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     gravity: float = GRAVITY_M_S2
+    estimate_bias: bool = False
+    bias_gains: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -89,6 +96,19 @@ class ControllerConfig:
             raise ValueError(f"tau must be a finite delay >= 0 s, got {self.tau}")
         if self.uses_predictor:
             check_predictor_gains(self.tau, self.resolved_predictor_gains)
+            if self.estimate_bias:
+                k = self.resolved_predictor_gains
+                check_bias_gains(self.tau, (k[2], k[3], k[6], k[7]), self.resolved_bias_gains)
+
+    @property
+    def resolved_bias_gains(self) -> tuple[float, ...] | None:
+        """l for (z, psi, x, y), or None without bias estimation."""
+        if not (self.estimate_bias and self.uses_predictor):
+            return None
+        if self.bias_gains is not None:
+            return tuple(self.bias_gains)
+        k = self.resolved_predictor_gains
+        return tuple(default_bias_gain(v) for v in (k[2], k[3], k[6], k[7]))
 
     @property
     def uses_predictor(self) -> bool:
@@ -170,7 +190,9 @@ class GroundController:
     def __post_init__(self) -> None:
         cfg = self.config
         if cfg.uses_predictor:
-            self.predictor = StatePredictor(cfg.tau, cfg.resolved_predictor_gains, cfg.gravity)
+            self.predictor = StatePredictor(
+                cfg.tau, cfg.resolved_predictor_gains, cfg.gravity, bias_gains=cfg.resolved_bias_gains
+            )
         if cfg.scheme == "fsa":
             self.open_loop = OpenLoopPredictor(cfg.tau, cfg.gravity)
 
@@ -178,6 +200,19 @@ class GroundController:
     def time_offset(self) -> float:
         """Mission time minus the time given to :meth:`update` (0 unless re-seeded)."""
         return 0.0
+
+    def set_horizon(self, tau: float) -> None:
+        """Change the delay the ground compensates (e.g. to the measured round trip).
+
+        Predictor gains follow the paper's k = e^-1/tau unless they were set
+        explicitly; either way Lemma 3 is checked again.
+        """
+        cfg = replace(self.config, tau=tau)  # re-validates Lemma 3
+        self.config = cfg
+        if self.predictor is not None:
+            self.predictor.set_horizon(tau, cfg.resolved_predictor_gains)
+        if self.open_loop is not None:
+            self.open_loop.tau = tau
 
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
@@ -219,7 +254,8 @@ class GroundController:
             corrections = ((0.0, 0.0), (0.0, 0.0))
         horizon = cfg.horizon
         desired = self.mission.derivatives(t + horizon, order=2)  # a_d(t) = s_d(t + tau)
-        control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity)
+        bias = self.predictor.bias if self.predictor is not None and cfg.estimate_bias else None
+        control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias)
         if control.assumption5_violated:
             self.assumption5_count += 1
         command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)

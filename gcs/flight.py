@@ -27,7 +27,7 @@ from gcs.metrics import COLUMNS, compute_metrics
 from gcs.results import write_figures, write_json, write_series
 from gcs.trajectory import LemniscateMission
 
-FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust")
+FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
 CRASH_TILT_DEG = 80.0
 
 
@@ -217,7 +217,8 @@ def run_flight(config: FlightConfig) -> dict:
                 failure = "vehicle disarmed during the mission"
                 diverged_at = t
                 break
-            step = controller.update(t, measured, measured_time=tel.position_time - t0)
+            t_meas = tel.position_time - t0
+            step = controller.update(t, measured, measured_time=t_meas)
             cmd = step.command
             q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
             rates = euler_rates_to_body_rates(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
@@ -226,13 +227,15 @@ def run_flight(config: FlightConfig) -> dict:
             roll, pitch = tel.attitude[0], tel.attitude[1]
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
             fed = step.fed_state
+            # tracking error is measured against the desired state at the moment the sample was taken
+            desired_meas = mission.derivatives(t_meas, order=0)[0]
             row = (
                 t,
                 measured[4],
                 measured[5],
                 measured[0],
                 measured[1],
-                *step.desired_now,
+                *desired_meas,
                 fed[4],
                 fed[5],
                 fed[0],
@@ -247,6 +250,7 @@ def run_flight(config: FlightConfig) -> dict:
                 late * 1000,
                 age * 1000,
                 thrust,
+                t_meas,
             )
             rows.append(row)
             series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
@@ -260,7 +264,7 @@ def run_flight(config: FlightConfig) -> dict:
                 series_file.flush()
                 next_sync += 1.0
             if t >= next_report and not config.quiet:
-                err = math.dist((measured[4], measured[5], measured[0]), step.desired_now[:3])
+                err = math.dist((measured[4], measured[5], measured[0]), desired_meas[:3])
                 rtt = client.measured_rtt()
                 sys.stderr.write(
                     f"\rgcs: t={t:5.1f}/{config.duration_s:g} s  error {err * 100:6.2f} cm  "

@@ -99,6 +99,8 @@ def compute_metrics(
     if series.size == 0:
         return FlightMetrics(*(float("nan"),) * 5, False, diverged_at, failure or "no data", window)
     t = series[:, col["t"]]
+    # rows of a real flight carry the time the measurement was taken (desired is evaluated then too)
+    t_meas = series[:, col["t_meas"]] if "t_meas" in col else t
     pos = series[:, [col["x"], col["y"], col["z"]]]
     des = series[:, [col["x_d"], col["y_d"], col["z_d"]]]
     in_window = (t >= window[0]) & (t <= window[1])
@@ -106,8 +108,8 @@ def compute_metrics(
     yaw_err = np.angle(np.exp(1j * (series[:, col["psi_d"]] - series[:, col["psi"]])))[in_window]
     # prediction error: prediction made at t - horizon for t, against the actual position at t
     pred = series[:, [col["x_p"], col["y_p"], col["z_p"]]]
-    pred_at = np.column_stack([np.interp(t - horizon, t, pred[:, j]) for j in range(3)])
-    valid = in_window & (t - horizon >= t[0])
+    pred_at = np.column_stack([np.interp(t_meas - horizon, t, pred[:, j]) for j in range(3)])
+    valid = in_window & (t_meas - horizon >= t[0])
     pred_err = np.linalg.norm(pred_at - pos, axis=1)[valid]
     finite = np.isfinite(series).all()
     bounded = diverged_at is None and bool(finite)

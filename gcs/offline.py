@@ -58,6 +58,14 @@ class SimulationConfig:
         True mass = nominal (1 + mass_error); vehicle and ground believe nominal.
     noise_pos_m, noise_vel_m_s : float
         Standard deviation of Gaussian measurement noise (seeded).
+    jitter_s : float
+        Uplink delay jitter: each command's delay is uplink + U(-jitter, +jitter),
+        FIFO order kept (as the link does) [s].
+    measure_delay : bool
+        Beyond the paper: the ground sets its horizon to the measured round trip
+        (uplink + downlink, what TIMESYNC gives) and time-stamps measurements by
+        their arrival (it cannot know the downlink delay alone).  Without it the
+        horizon is controller.tau and measurement times are exact.
     seed : int
     vehicle : VehicleParams
         Nominal vehicle parameters.
@@ -74,6 +82,8 @@ class SimulationConfig:
     mass_error: float = 0.0
     noise_pos_m: float = 0.0
     noise_vel_m_s: float = 0.0
+    jitter_s: float = 0.0
+    measure_delay: bool = False
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     onboard: OnboardGains = field(default_factory=OnboardGains)
@@ -145,7 +155,12 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
     every = max(1, int(round(1.0 / (config.control_rate_hz * dt))))
     up_delay = config.plant_delay_s
     down_delay = config.downlink_delay_s
+    if config.measure_delay and config.controller.scheme in ("paper", "fsa"):
+        ctrl.set_horizon(up_delay + down_delay)  # the round trip TIMESYNC measures
+    stamp_offset = 0.0 if config.measure_delay else down_delay
     rng = random.Random(config.seed)
+    jitter_rng = random.Random(config.seed + 1)
+    last_release = -math.inf
     origin = config.mission.origin
     state = initial_state(origin[0], origin[1], 0.0, origin[2])
     reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
@@ -174,8 +189,13 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
                 ctrl_input = latest
             elif i == 0:
                 ctrl_input = (t, measured)
-            step = ctrl.update(t, ctrl_input[1], measured_time=ctrl_input[0] - down_delay)
-            uplink.append((t + up_delay, target_from_command(step.command)))
+            step = ctrl.update(t, ctrl_input[1], measured_time=ctrl_input[0] - stamp_offset)
+            release = t + up_delay
+            if config.jitter_s > 0:
+                release = max(t + max(up_delay + jitter_rng.uniform(-config.jitter_s, config.jitter_s), 0.0),
+                              last_release)
+            last_release = release
+            uplink.append((release, target_from_command(step.command)))
             cmd = step.command
             rows.append(
                 (
@@ -231,7 +251,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         thrust_limited=ctrl.thrust_limit_count,
         assumption5_violations=ctrl.assumption5_count,
     )
-    metrics = compute_metrics(series, COLUMNS, config.controller.horizon, diverged_at, reason)
+    metrics = compute_metrics(series, COLUMNS, ctrl.config.horizon, diverged_at, reason)
     return SimulationResult(config, series, metrics, sim_wall, counters)
 
 
@@ -254,6 +274,10 @@ def config_summary(config: SimulationConfig) -> dict:
         "mass_error": config.mass_error,
         "noise_pos_m": config.noise_pos_m,
         "noise_vel_m_s": config.noise_vel_m_s,
+        "jitter_s": config.jitter_s,
+        "measure_delay": config.measure_delay,
+        "estimate_bias": ctrl.estimate_bias,
+        "horizon_s": ctrl.tau if not config.measure_delay else config.plant_delay_s + config.downlink_delay_s,
         "seed": config.seed,
         "vehicle": asdict(config.vehicle),
         "onboard_gains": asdict(config.onboard),

@@ -52,6 +52,11 @@ class StatePredictor:
         k_1 .. k_8 (K_j = diag(k_2j-1, k_2j)) [1/s]; checked against Lemma 3.
     gravity : float
         g [m/s^2].
+    bias_gains : sequence of 4 floats or None
+        Beyond the paper (README, "bias estimation"): gains l of a constant
+        acceleration-bias state per velocity channel (z, psi, x, y),
+        d_hat' = l e_p(t - tau), added to the acceleration rows of eq. (7).
+        None (default) is the paper's predictor.
 
     Notes
     -----
@@ -62,6 +67,9 @@ class StatePredictor:
     tau: float
     gains: Sequence[float]
     gravity: float = GRAVITY_M_S2
+    bias_gains: Sequence[float] | None = None
+    #: Estimated acceleration bias (z, psi, x, y) [m/s^2, rad/s^2, m/s^2, m/s^2].
+    bias: list[float] = field(default_factory=lambda: [0.0] * 4)
     predicted_state: list[float] = field(default_factory=lambda: [0.0] * 8)
     #: The error e_p(t - tau) injected in the last step, eq. (7).
     injection: list[float] = field(default_factory=lambda: [0.0] * 8)
@@ -75,12 +83,26 @@ class StatePredictor:
         if len(self.gains) != 8:
             raise ValueError(f"eq. (7) needs 8 predictor gains, got {len(self.gains)}")
         check_predictor_gains(self.tau, self.gains)
+        if self.bias_gains is not None:
+            from gcs.stability import check_bias_gains
+
+            self.bias_gains = tuple(float(v) for v in self.bias_gains)
+            check_bias_gains(self.tau, (self.gains[2], self.gains[3], self.gains[6], self.gains[7]), self.bias_gains)
+
+    def set_horizon(self, tau: float, gains: Sequence[float]) -> None:
+        """Change the horizon (e.g. to a measured delay) keeping the prediction history."""
+        gains = tuple(float(k) for k in gains)
+        check_predictor_gains(tau, gains)
+        self.tau = tau
+        self.gains = gains
+        self._update_injection()
 
     def reset(self, t: float, measured_state: Sequence[float]) -> None:
         """Seed the prediction with a measured state (as if it had been steady)."""
         self.time = t
         self.predicted_state = list(measured_state)
         self.injection = [0.0] * 8
+        self.bias = [0.0] * 4
         self._times = deque([t])
         self._history = deque([list(measured_state)])
         self._last_measurement = (t, list(measured_state))
@@ -115,14 +137,21 @@ class StatePredictor:
     def step(self, dt: float, u1: Sequence[float], u2: Sequence[float]) -> list[float]:
         """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt)."""
         k, e, a = self.gains, self.injection, self.predicted_state
+        d = self.bias
         half_dt2 = 0.5 * dt * dt
+        g = self.gravity
         # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
-        acc_z = u1[0] + k[2] * e[2]
-        acc_psi = u1[1] + k[3] * e[3]
-        # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau)
-        hx, hy = horizontal_accel(u1[0], a[1], u2, self.gravity)
-        acc_x = hx + k[6] * e[6]
-        acc_y = hy + k[7] * e[7]
+        # (+ the bias: on z it is a thrust-scale error, d_z at hover, scaling with g - nu_z)
+        thrust_scale = 1.0 - d[0] / g
+        acc_z = u1[0] + k[2] * e[2] + d[0] * (g - u1[0]) / g
+        acc_psi = u1[1] + k[3] * e[3] + d[1]
+        # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
+        hx, hy = horizontal_accel(g + (u1[0] - g) * thrust_scale, a[1], u2, g)
+        acc_x = hx + k[6] * e[6] + d[2]
+        acc_y = hy + k[7] * e[7] + d[3]
+        if self.bias_gains is not None:
+            lz, lpsi, lx, ly = self.bias_gains
+            self.bias = [d[0] + lz * e[2] * dt, d[1] + lpsi * e[3] * dt, d[2] + lx * e[6] * dt, d[3] + ly * e[7] * dt]
         new = [
             a[0] + (a[2] + k[0] * e[0]) * dt + acc_z * half_dt2,
             a[1] + (a[3] + k[1] * e[1]) * dt + acc_psi * half_dt2,

@@ -9,6 +9,7 @@ Re W0(n) < 0 iff -pi/2 < n < 0: the predictor converges iff tau k < pi/2.
 
 from __future__ import annotations
 
+import cmath
 import math
 import sys
 from collections.abc import Sequence
@@ -85,6 +86,65 @@ def check_predictor_gains(tau: float, gains: Sequence[float]) -> None:
             raise UnstablePredictorGains(
                 f"Lemma 3 violated: tau*k_{i} = {tau:g} s * {k:g} 1/s = {tau * k:.4g} >= pi/2; "
                 f"the predictor diverges (need k_{i} < pi/(2 tau) = {LEMMA3_LIMIT / tau:.4g} 1/s)"
+            )
+
+
+def bias_channel_roots(tau: float, k: float, l: float, n_seeds: int = 24) -> list[complex]:
+    """Roots of lambda^2 + (k lambda + l) exp(-tau lambda) near the right half-plane.
+
+    The characteristic function of one velocity channel of the predictor with
+    a bias state (README, "bias estimation"): e2' = e_d - k e2(t - tau),
+    e_d' = -l e2(t - tau).  Newton's method from a grid of seeds covering
+    Re in [-6/tau, 2/tau], Im in [0, 40/tau] (roots of this retarded
+    quasi-polynomial recede to Re -> -inf along the chains, so the rightmost
+    ones lie in that box).
+    """
+    tau = max(tau, 1e-9)
+    roots: list[complex] = []
+    for i in range(n_seeds):
+        for j in range(6):
+            lam = complex(-6.0 / tau + j * 1.6 / tau, i * 40.0 / (tau * n_seeds))
+            for _ in range(60):
+                ex = cmath.exp(-tau * lam)
+                f = lam * lam + (k * lam + l) * ex
+                df = 2 * lam + k * ex - tau * (k * lam + l) * ex
+                if df == 0:
+                    break
+                step = f / df
+                lam -= step
+                if abs(step) < 1e-12 * (1 + abs(lam)):
+                    break
+            if abs(lam * lam + (k * lam + l) * cmath.exp(-tau * lam)) < 1e-8 * (1 + abs(lam) ** 2):
+                if all(abs(lam - r) > 1e-6 for r in roots):
+                    roots.append(lam)
+    return sorted(roots, key=lambda r: -r.real)
+
+
+def default_bias_gain(k: float) -> float:
+    """l = 0.4 k^2: the fastest-decaying choice of l / k^2 (the roots scale with 1/tau when k = e^-1/tau).
+
+    At k = e^-1/tau the rightmost root is about (-0.26 +- 0.17j) / tau; the pair
+    becomes unstable above l = 2.5 k^2 or so.
+    """
+    return 0.4 * k * k
+
+
+def check_bias_gains(tau: float, velocity_gains: Sequence[float], bias_gains: Sequence[float]) -> None:
+    """Refuse bias gains whose channel lambda^2 + (k lambda + l) e^(-tau lambda) has a root with Re >= 0.
+
+    This is the analogue of Lemma 3 for the extended predictor: with a
+    constant bias the velocity/bias error pair converges iff every root lies
+    in the open left half-plane (checked numerically, see :func:`bias_channel_roots`).
+    """
+    names = ("z", "psi", "x", "y")
+    for name, k, l in zip(names, velocity_gains, bias_gains):
+        if not (l > 0 and math.isfinite(l)):
+            raise UnstablePredictorGains(f"bias gain l_{name} must be positive, got {l}")
+        roots = bias_channel_roots(tau, k, l)
+        if roots and roots[0].real >= 0.0:
+            raise UnstablePredictorGains(
+                f"bias estimator unstable on {name}: lambda^2 + (k lambda + l) e^(-tau lambda) has a root at "
+                f"{roots[0]:.3g} (tau={tau:g} s, k={k:g}, l={l:g}); lower l"
             )
 
 

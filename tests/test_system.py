@@ -1,0 +1,140 @@
+"""The three programs as real processes on 127.0.0.1: vehicle, link, ground station.
+
+``gcs demo`` starts ``sitl_vehicle``, ``link`` and ``gcs fly`` as separate OS
+processes, flies, shuts them down and compares with the offline simulation.
+The default run flies a shortened mission (take-off and the first seconds
+of the lemniscate); the full 50 s missions are marked slow (CI runs them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_demo(out: Path, *extra: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
+    """``python -m gcs demo`` with the given options, results into ``out``."""
+    return subprocess.run(
+        [sys.executable, "-m", "gcs", "demo", "--out", str(out), "--quiet", *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    )
+
+
+def tlog_message_types(path: Path) -> dict[str, int]:
+    """Count the messages pymavlink reads back from a .tlog."""
+    log = mavutil.mavlink_connection(str(path))
+    counts: dict[str, int] = {}
+    while True:
+        msg = log.recv_match()
+        if msg is None:
+            break
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    return counts
+
+
+def no_stray_processes(out: Path) -> bool:
+    """No process is still running with this run's output directory on its command line."""
+    found = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    return found.stdout.strip() == ""
+
+
+def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    proc = run_demo(out, "--duration", "14")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    # the offline keys plus the real-time ones
+    for key in ("scheme", "tau_s", "duration_s", "metrics_window_s", "rms_position_error_m", "max_position_error_m",
+                "rms_yaw_error_rad", "rms_prediction_error_m", "max_tilt_deg", "bounded", "diverged_at_s",
+                "achieved_rate_hz", "late_ticks", "measured_rtt_s"):
+        assert key in summary, key
+    assert summary["bounded"] is True
+    # take-off and 9 s of the lemniscate: centimetre tracking through a 0.1 s uplink delay
+    assert summary["rms_position_error_m"] < 0.02
+    assert summary["rms_yaw_error_rad"] < 0.05
+    # real time: the loop ran at its rate without a storm of late ticks
+    assert 95.0 < summary["achieved_rate_hz"] < 105.0
+    assert summary["late_ticks"] < 0.05 * 14 * 100
+    # TIMESYNC through the link: uplink 0.1 s + downlink 0 s, within a few ms
+    assert summary["measured_rtt_s"] == pytest.approx(0.1, abs=0.006)
+    # every process ended cleanly
+    assert summary["exit_codes"] == {"gcs": 0, "link": 0, "sitl_vehicle": 0}
+    assert no_stray_processes(out)
+    # the link's own statistics: the uplink delay it applied
+    link = summary["link_stats"]["uplink"]
+    assert link["packets_out"] > 1000
+    # the tlog is readable and holds both directions
+    counts = tlog_message_types(out / "flight.tlog")
+    assert counts.get("SET_ATTITUDE_TARGET", 0) > 1000
+    assert counts.get("LOCAL_POSITION_NED", 0) > 1000
+    assert counts.get("ATTITUDE", 0) > 1000
+    # the time series loads in one call and the figures exist
+    data = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    assert data["t"][-1] > 13.0
+    for name in ("fig3.png", "fig4.png", "fig5.png", "comparison.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    # and the side-by-side with the offline simulation of the same settings
+    assert summary["offline_bounded"] is True
+    assert summary["rms_ratio_realtime_to_offline"] is not None
+
+
+def test_fly_refuses_unstable_gains_before_connecting(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "fly", "--tau", "0.1", "--k", "16", "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode == 2
+    assert "Lemma 3" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_fly_times_out_on_a_silent_endpoint(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "fly", "--connect", "udpout:127.0.0.1:9", "--connect-timeout", "2",
+         "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode != 0
+    assert "udpout:127.0.0.1:9" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_fly_rejects_an_unknown_connection_string(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "fly", "--connect", "carrier-pigeon:1", "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode != 0
+    assert "connection string" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_full_mission_real_time_within_twice_offline(tmp_path: Path) -> None:
+    out = tmp_path / "full"
+    proc = run_demo(out, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bounded"] is True
+    assert summary["rms_ratio_realtime_to_offline"] <= 2.0, summary
+    assert summary["late_ticks"] < 0.02 * 5000
+
+
+@pytest.mark.slow
+def test_no_prediction_fails_and_ends_cleanly(tmp_path: Path) -> None:
+    out = tmp_path / "none"
+    proc = run_demo(out, "--scheme", "none", "--no-offline", timeout=300)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bounded"] is False, summary
+    assert summary["failure"]
+    assert proc.returncode != 0
+    assert no_stray_processes(out)
+    assert (out / "fig5.png").exists()
