@@ -99,9 +99,15 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     py = sys.executable
     tau = config.controller.tau
+    uplink = tau if args.uplink_delay is None else args.uplink_delay
+    vehicle_argv = [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}", "--seed", str(args.seed)]
+    if args.mass_error:
+        vehicle_argv += ["--mass-error", str(args.mass_error)]
+    if args.noise_pos:
+        vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     vehicle = Child(
         "sitl_vehicle",
-        [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}"],
+        vehicle_argv,
         "sitl_vehicle:",
         out / "sitl_vehicle.log",
     )
@@ -116,11 +122,19 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
             "--vehicle",
             f"udpout:127.0.0.1:{vehicle_port}",
             "--uplink-delay",
-            str(tau),
+            str(uplink),
             "--downlink-delay",
             str(args.downlink_delay),
             "--stats-json",
             str(out / "link_stats.json"),
+            "--jitter",
+            str(args.jitter),
+            "--loss",
+            str(args.loss),
+            "--duplicate",
+            str(args.duplicate),
+            "--seed",
+            str(args.seed),
         ],
         "link:",
         out / "link.log",
@@ -153,8 +167,13 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]
-    if args.quiet:
-        gcs_argv.append("--quiet")
+    for flag, on in (
+        ("--quiet", args.quiet),
+        ("--estimate-bias", args.estimate_bias),
+        ("--measure-delay", args.measure_delay),
+    ):
+        if on:
+            gcs_argv.append(flag)
     ground = Child("gcs", gcs_argv, None, out / "gcs.log")
     children = [vehicle, link]
     died = None
@@ -204,7 +223,15 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     if link_stats.exists():
         summary["link_stats"] = json.loads(link_stats.read_text())
     if not args.no_offline:
-        summary.update(_offline_side_by_side(config, out))
+        plant = {
+            "uplink": uplink,
+            "downlink": args.downlink_delay,
+            "jitter": args.jitter,
+            "mass_error": args.mass_error,
+            "noise_pos": args.noise_pos,
+        }
+        summary.update(_offline_side_by_side(config, out, plant))
+        summary["plant"] = plant
     from gcs.results import write_json
 
     write_json(summary_path, summary)
@@ -219,7 +246,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     return codes.get("gcs", 1) if clean else 4
 
 
-def _offline_side_by_side(config: FlightConfig, out: Path) -> dict:
+def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     """Simulate the flight's settings offline; comparison.png and offline_* keys."""
     import numpy as np
 
@@ -229,7 +256,15 @@ def _offline_side_by_side(config: FlightConfig, out: Path) -> dict:
     from gcs.results import write_json, write_series
 
     sim_config = SimulationConfig(
-        controller=config.controller, duration_s=config.duration_s, control_rate_hz=config.rate_hz
+        controller=config.controller,
+        duration_s=config.duration_s,
+        control_rate_hz=config.rate_hz,
+        uplink_delay_s=plant.get("uplink"),
+        downlink_delay_s=plant.get("downlink", 0.0),
+        jitter_s=plant.get("jitter", 0.0),
+        mass_error=plant.get("mass_error", 0.0),
+        noise_pos_m=plant.get("noise_pos", 0.0),
+        measure_delay=config.measure_delay,
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)

@@ -61,6 +61,9 @@ class FlightConfig:
         Normalised hover thrust; None reads the autopilot's parameter.
     set_thrust_option : bool
         Set GUID_OPTIONS bit 3 when missing (else refuse to fly).
+    measure_delay : bool
+        Beyond the paper: set the predictor horizon to the TIMESYNC round trip
+        (uplink + downlink) and follow it during the flight.
     out : Path
     quiet : bool
     """
@@ -76,6 +79,7 @@ class FlightConfig:
     connect_timeout_s: float = 15.0
     hover_thrust: float | None = None
     set_thrust_option: bool = True
+    measure_delay: bool = False
     out: Path = Path("runs/fly")
     quiet: bool = False
 
@@ -128,6 +132,23 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         client.pump(0.05)
     if tel.reduced_state() is None:
         raise FlightAborted("no ATTITUDE and LOCAL_POSITION_NED telemetry within 5 s: no position estimate")
+    for _ in range(10):  # round trip through the link before flying
+        client.send_timesync()
+        client.pump(0.1)
+    rtt = client.measured_rtt()
+    if rtt is None:
+        _say(config, "warning: no TIMESYNC answers: the round trip is not measured")
+    else:
+        tau = config.controller.tau
+        if abs(rtt - tau) > max(0.005, 0.1 * tau):
+            _say(
+                config,
+                f"warning: configured tau {tau * 1000:.1f} ms but the measured round trip is "
+                f"{rtt * 1000:.1f} ms"
+                + ("; using the measurement" if config.measure_delay else " (--measure-delay uses it)"),
+            )
+        else:
+            _say(config, f"round trip {rtt * 1000:.1f} ms (tau {tau * 1000:.1f} ms)")
     return profile, float(hover)
 
 
@@ -176,6 +197,11 @@ def run_flight(config: FlightConfig) -> dict:
         start_state = tel.reduced_state()
         mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
         controller = GroundController(config.controller, mission)
+        horizons = []
+        rtt0 = client.measured_rtt()
+        if config.measure_delay and rtt0 is not None:
+            controller.set_horizon(rtt0)
+            horizons.append((0.0, rtt0))
         controller.reset(0.0, start_state)
         period = 1.0 / config.rate_hz
         t0 = time.monotonic()
@@ -259,6 +285,10 @@ def run_flight(config: FlightConfig) -> dict:
                 diverged_at = t
                 break
             if t >= next_sync:
+                rtt_now = client.measured_rtt()
+                if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
+                    controller.set_horizon(rtt_now)
+                    horizons.append((t, rtt_now))
                 client.send_timesync()
                 client.send_heartbeat()
                 series_file.flush()
@@ -286,6 +316,8 @@ def run_flight(config: FlightConfig) -> dict:
         except ConnectionFailed as exc:
             summary["disarm_result"] = str(exc)
         summary["counts"] = dict(client.telemetry.counts)
+        summary["horizon_changes"] = horizons
+        summary["horizon_s"] = controller.config.tau
         summary["tilt_limited"] = controller.tilt_limit_count
         summary["thrust_limited"] = controller.thrust_limit_count
         summary["assumption5_violations"] = controller.assumption5_count
@@ -294,7 +326,7 @@ def run_flight(config: FlightConfig) -> dict:
         rtt = client.measured_rtt()
         client.close()
     series = np.array(rows, dtype=float) if rows else np.empty((0, len(FLIGHT_COLUMNS)))
-    horizon = config.controller.horizon
+    horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
     metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, diverged_at, failure)
     lat = np.array(lateness) * 1000 if lateness else np.zeros(1)
     elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0
@@ -310,6 +342,8 @@ def run_flight(config: FlightConfig) -> dict:
         },
         measured_rtt_s=rtt,
         yaw_mode=config.controller.yaw_mode,
+        estimate_bias=config.controller.estimate_bias,
+        measure_delay=config.measure_delay,
         predictor_gains=list(config.controller.resolved_predictor_gains),
         b=list(config.controller.gains.b),
         c=list(config.controller.gains.c),

@@ -7,7 +7,16 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from gcs.config import load_toml, positive_float
+from gcs.config import load_toml, nonnegative_float, positive_float
+
+
+def probability(text: str) -> float:
+    """argparse type: a probability in [0, 1]."""
+    value = nonnegative_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
 
 AUTOPILOTS = ("auto", "ardupilot")
 
@@ -28,7 +37,22 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
 
     demo = sub.add_parser("demo", help="start SITL, link and GCS as three processes, fly, compare with offline")
     _add_flight_options(demo, add_controller_options)
-    demo.add_argument("--downlink-delay", type=float, default=0.0, help="link downlink delay [s] (default 0)")
+    demo.add_argument(
+        "--uplink-delay",
+        type=nonnegative_float,
+        default=None,
+        help="the link's true uplink delay [s] (default = --tau; alias --actual-tau)",
+    )
+    demo.add_argument("--actual-tau", type=nonnegative_float, default=None, dest="uplink_delay", help=argparse.SUPPRESS)
+    demo.add_argument(
+        "--downlink-delay", type=nonnegative_float, default=0.0, help="link downlink delay [s] (default 0)"
+    )
+    demo.add_argument("--jitter", type=nonnegative_float, default=0.0, help="link jitter +-S, both directions [s]")
+    demo.add_argument("--loss", type=probability, default=0.0, help="link loss probability, both directions")
+    demo.add_argument("--duplicate", type=probability, default=0.0, help="link duplication probability")
+    demo.add_argument("--mass-error", type=float, default=0.0, help="the SITL's true mass = nominal x (1 + F)")
+    demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
     demo.add_argument("--no-offline", action="store_true", help="skip the offline side-by-side")
 
 
@@ -48,6 +72,11 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         help="refuse to fly instead of setting GUID_OPTIONS bit 3 when it is missing",
     )
     p.add_argument("--connect-timeout", type=positive_float, default=15.0, help="wait for HEARTBEAT [s] (default 15)")
+    p.add_argument(
+        "--measure-delay",
+        action="store_true",
+        help="beyond the paper: horizon = measured TIMESYNC round trip (uplink + downlink)",
+    )
     p.add_argument("--quiet", action="store_true", help="no live progress")
 
 
@@ -72,6 +101,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         stream_rate_hz=args.stream_rate,
         hover_thrust=args.hover_thrust,
         set_thrust_option=not args.no_set_thrust_option,
+        measure_delay=args.measure_delay,
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),
         quiet=args.quiet,

@@ -1,0 +1,330 @@
+"""Command line of the simulated vehicle (``python -m sitl_vehicle`` / ``sitl_vehicle``).
+
+Precedence, lowest first: built-in defaults, ``--config`` file, command-line
+options, ``--param NAME=VALUE`` (applied last, in order).  Every airframe and
+onboard-loop setting is a parameter (``SIM_*``) that can also be changed at
+run time with PARAM_SET.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, NoReturn
+
+from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+EXIT_USAGE = 2
+PROG = "sitl_vehicle"
+DEFAULT_URL = "udpin:127.0.0.1:14560"
+
+
+class UsageError(Exception):
+    """Invalid command line or configuration (one line, exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors raise :class:`UsageError` instead of exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see --help)")
+
+
+#: CLI option -> parameter name (airframe and onboard loop).
+VEHICLE_OPTIONS = {
+    "mass": "SIM_MASS",
+    "ixx": "SIM_IXX",
+    "iyy": "SIM_IYY",
+    "izz": "SIM_IZZ",
+    "gravity": "SIM_GRAVITY",
+    "max_thrust": "SIM_THRUST_MAX",
+}
+GAIN_OPTIONS = {
+    "kp_roll": "SIM_ATT_KP_RLL",
+    "kd_roll": "SIM_ATT_KD_RLL",
+    "kp_pitch": "SIM_ATT_KP_PIT",
+    "kd_pitch": "SIM_ATT_KD_PIT",
+    "kp_yaw": "SIM_ATT_KP_YAW",
+    "kd_yaw": "SIM_ATT_KD_YAW",
+    "derivative_gap": "SIM_ATT_DGAP",
+}
+#: Top-level keys a --config file may hold (besides the [vehicle], [onboard], [params] tables).
+CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", "noise_pos",
+               "noise_vel", "seed", "quiet", "status_interval")
+
+
+def _param_list() -> str:
+    return ", ".join(SPEC_BY_NAME)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser."""
+    p = _Parser(
+        prog=PROG,
+        description="Simulated quadrotor speaking MAVLink 2 like ArduCopter (GUIDED_NOGPS, "
+        "SET_ATTITUDE_TARGET), full model eq. (1) at 1 kHz in real time.",
+        epilog=f"Parameters (--param / PARAM_SET): {_param_list()}. "
+        "Config file (TOML): top-level keys " + ", ".join(CONFIG_KEYS)
+        + "; tables [vehicle] (VehicleParams fields), [onboard] (OnboardGains fields), "
+        "[params] (NAME = value).",
+    )
+    p.add_argument("--mavlink", default=None, metavar="URL",
+                   help=f"endpoint, udpin:HOST:PORT or udpout:HOST:PORT (default {DEFAULT_URL})")
+    p.add_argument("--autopilot", default=None, choices=["ardupilot"],
+                   help="autopilot flavour on the wire (default ardupilot)")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id 1..255 (default 1)")
+    p.add_argument("--stream-rate-hz", type=float, default=None, metavar="HZ",
+                   help="rate of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED "
+                   "(default 100; 0 = off); ATTITUDE_TARGET min(50, HZ), SYS_STATUS 2, HEARTBEAT 1")
+    p.add_argument("--mass-error", type=float, default=None, metavar="F",
+                   help="true mass = nominal * (1 + F); the vehicle believes the nominal "
+                   "(SIM_MASS_ERR, default 0)")
+    p.add_argument("--noise-pos", type=float, default=None, metavar="M",
+                   help="std dev of Gaussian noise on reported position [m] (SIM_NOISE_POS)")
+    p.add_argument("--noise-vel", type=float, default=None, metavar="M",
+                   help="std dev of Gaussian noise on reported velocity [m/s] (SIM_NOISE_VEL)")
+    p.add_argument("--seed", type=int, default=None, help="telemetry noise seed (default 0)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter at start (repeatable, applied last)")
+    p.add_argument("--config", default=None, metavar="FILE.toml", help="configuration file")
+    p.add_argument("--quiet", action="store_true", default=None,
+                   help="no periodic or exit summaries (the startup line is still printed)")
+    p.add_argument("--status-interval", type=float, default=None, metavar="S",
+                   help="seconds between status lines on stderr (default 10, 0 = off)")
+    v = p.add_argument_group("airframe (nominal; also SIM_* parameters)")
+    v.add_argument("--mass", type=float, default=None, metavar="KG", help="mass (SIM_MASS, 1.0)")
+    for axis, default in (("ixx", 0.0082), ("iyy", 0.0082), ("izz", 0.0164)):
+        v.add_argument(f"--{axis}", type=float, default=None, metavar="KGM2",
+                       help=f"inertia (SIM_{axis.upper()}, {default})")
+    v.add_argument("--gravity", type=float, default=None, metavar="M_S2", help="g (SIM_GRAVITY, 9.81)")
+    v.add_argument("--max-thrust", type=float, default=None, metavar="N",
+                   help="largest total thrust; normalised thrust = f / this (SIM_THRUST_MAX, 19.62)")
+    v.add_argument("--max-torque", default=None, metavar="X,Y,Z",
+                   help="torque limits [N m] (SIM_TRQ_MAX_X/Y/Z, 2,2,0.5)")
+    g = p.add_argument_group("onboard attitude loop, eq. (3) (also SIM_ATT_* parameters)")
+    for opt, name in GAIN_OPTIONS.items():
+        spec = SPEC_BY_NAME[name]
+        g.add_argument(f"--{opt.replace('_', '-')}", type=float, default=None, metavar="V",
+                       help=f"{spec.doc} ({name}, {spec.default:g})")
+    return p
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything :func:`main` needs, after merging defaults, config file and CLI."""
+
+    mavlink: str = DEFAULT_URL
+    autopilot: str = "ardupilot"
+    sysid: int = 1
+    stream_rate_hz: float = 100.0
+    seed: int = 0
+    quiet: bool = False
+    status_interval: float = 10.0
+    params: tuple[tuple[str, float], ...] = ()
+
+
+def _parse_assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise UsageError(f"--param wants NAME=VALUE, got {text!r}")
+    try:
+        return name, float(value)
+    except ValueError:
+        raise UsageError(f"--param {name}: not a number: {value.strip()!r}") from None
+
+
+def _load_config(path: str) -> dict[str, Any]:
+    try:
+        with Path(path).open("rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise UsageError(f"cannot read --config {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"--config {path}: {exc}") from None
+    unknown = set(data) - set(CONFIG_KEYS) - {"vehicle", "onboard", "params"}
+    if unknown:
+        raise UsageError(f"--config {path}: unknown keys {sorted(unknown)}")
+    return data
+
+
+def _config_params(data: dict[str, Any], path: str) -> list[tuple[str, float]]:
+    """Parameter assignments from a config file's tables."""
+    from sitl_vehicle.params import OnboardGains, VehicleParams
+
+    out: list[tuple[str, float]] = []
+    by_field = {f: n for n, f in VEHICLE_FIELDS.items()}
+    vehicle = data.get("vehicle", {})
+    known_v = {f.name for f in fields(VehicleParams)}
+    for key, value in vehicle.items():
+        if key not in known_v:
+            raise UsageError(f"--config {path}: unknown [vehicle] key {key!r} (known: {sorted(known_v)})")
+        if key == "max_torque_nm":
+            if not isinstance(value, list) or len(value) != 3:
+                raise UsageError(f"--config {path}: max_torque_nm must be a list of 3 numbers")
+            out.extend(zip(TORQUE_PARAMS, (float(v) for v in value)))
+        else:
+            out.append((by_field[key], value))
+    by_gain = {f: n for n, f in GAIN_FIELDS.items()}
+    known_g = {f.name for f in fields(OnboardGains)}
+    for key, value in data.get("onboard", {}).items():
+        if key not in known_g:
+            raise UsageError(f"--config {path}: unknown [onboard] key {key!r} (known: {sorted(known_g)})")
+        out.append((by_gain[key], value))
+    for key, value in data.get("params", {}).items():
+        out.append((str(key), value))
+    for key, name in (("mass_error", "SIM_MASS_ERR"), ("noise_pos", "SIM_NOISE_POS"),
+                      ("noise_vel", "SIM_NOISE_VEL")):
+        if key in data:
+            out.append((name, data[key]))
+    return out
+
+
+def settings_from_args(argv: list[str] | None) -> Settings:
+    """Parse and merge the command line and config file.
+
+    Raises
+    ------
+    UsageError
+        On any invalid input (the parameter values are validated too).
+    """
+    args = build_parser().parse_args(argv)
+    data: dict[str, Any] = _load_config(args.config) if args.config else {}
+    params: list[tuple[str, float]] = _config_params(data, args.config) if data else []
+
+    def pick(name: str, default: Any) -> Any:
+        value = getattr(args, name)
+        if value is not None:
+            return value
+        return data.get(name, default)
+
+    for opt, name in (("mass_error", "SIM_MASS_ERR"), ("noise_pos", "SIM_NOISE_POS"),
+                      ("noise_vel", "SIM_NOISE_VEL")):
+        if getattr(args, opt) is not None:
+            params.append((name, getattr(args, opt)))
+    for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
+        if getattr(args, opt) is not None:
+            params.append((name, getattr(args, opt)))
+    if args.max_torque is not None:
+        try:
+            torques = [float(v) for v in args.max_torque.split(",")]
+        except ValueError:
+            raise UsageError(f"--max-torque wants X,Y,Z numbers, got {args.max_torque!r}") from None
+        if len(torques) != 3:
+            raise UsageError(f"--max-torque wants three numbers X,Y,Z, got {args.max_torque!r}")
+        params.extend(zip(TORQUE_PARAMS, torques))
+    params.extend(_parse_assignment(a) for a in args.param)
+
+    settings = Settings(
+        mavlink=str(pick("mavlink", DEFAULT_URL)),
+        autopilot=str(pick("autopilot", "ardupilot")),
+        sysid=pick("sysid", 1),
+        stream_rate_hz=pick("stream_rate_hz", 100.0),
+        seed=pick("seed", 0),
+        quiet=bool(pick("quiet", False)),
+        status_interval=pick("status_interval", 10.0),
+        params=tuple(params),
+    )
+    _validate(settings)
+    return settings
+
+
+def _validate(s: Settings) -> None:
+    from sitl_vehicle.endpoint import split_url
+    from sitl_vehicle.flavour import FLAVOURS
+    from sitl_vehicle.paramtable import ParamError, ParamTable
+
+    if s.autopilot not in FLAVOURS:
+        raise UsageError(f"--autopilot {s.autopilot!r} not supported (choose from {sorted(FLAVOURS)})")
+    if not isinstance(s.sysid, int) or not 1 <= s.sysid <= 255:
+        raise UsageError(f"--sysid must be 1..255, got {s.sysid!r}")
+    if not isinstance(s.seed, int):
+        raise UsageError(f"--seed must be an integer, got {s.seed!r}")
+    rate = s.stream_rate_hz
+    if not isinstance(rate, (int, float)) or not 0 <= rate <= 1000:
+        raise UsageError(f"--stream-rate-hz must be in [0, 1000], got {rate!r}")
+    interval = s.status_interval
+    if not isinstance(interval, (int, float)) or not 0 <= interval < 1e6:
+        raise UsageError(f"--status-interval must be >= 0, got {interval!r}")
+    try:
+        split_url(s.mavlink)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    table = ParamTable()
+    try:
+        table.set_many(s.params)
+    except ParamError as exc:
+        raise UsageError(f"parameter: {exc}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the simulated vehicle until SIGINT/SIGTERM.
+
+    Returns
+    -------
+    int
+        0 after a clean stop, 2 on invalid input or when the endpoint cannot
+        be opened (port in use).
+    """
+    try:
+        settings = settings_from_args(argv)
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USAGE
+
+    # clean stop on SIGINT/SIGTERM from here on, even during start-up
+    holder: dict[str, Any] = {"stop": False, "server": None}
+
+    def _stop(signum: int, frame: Any) -> None:
+        holder["stop"] = True
+        if holder["server"] is not None:
+            holder["server"].stop_requested = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+
+    from sitl_vehicle.autopilot import Autopilot
+    from sitl_vehicle.endpoint import is_loopback, split_url
+    from sitl_vehicle.flavour import FLAVOURS
+    from sitl_vehicle.paramtable import ParamTable
+    from sitl_vehicle.server import ServerConfig, SitlServer, StartupError, open_connection
+
+    _, host, _ = split_url(settings.mavlink)
+    if not is_loopback(host):
+        print(f"{PROG}: warning: {settings.mavlink} is not a loopback address; the simulated "
+              "vehicle will accept commands from the network", file=sys.stderr, flush=True)
+    try:
+        conn = open_connection(settings.mavlink, settings.sysid)
+    except StartupError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USAGE
+
+    table = ParamTable()
+    table.set_many(settings.params)
+    autopilot = Autopilot(FLAVOURS[settings.autopilot], table)
+    config = ServerConfig(url=settings.mavlink, sysid=settings.sysid,
+                          stream_rate_hz=float(settings.stream_rate_hz), seed=settings.seed,
+                          status_interval_s=float(settings.status_interval), quiet=settings.quiet)
+    server = SitlServer(config, autopilot, conn)
+    holder["server"] = server
+    server.stop_requested = holder["stop"]
+    print(f"{PROG}: {settings.autopilot} sysid {settings.sysid} on {settings.mavlink}",
+          file=sys.stderr, flush=True)
+    try:
+        server.run()
+    finally:
+        try:
+            conn.close()
+        except OSError:
+            pass
+    if not settings.quiet:
+        print(server.summary(), file=sys.stderr, flush=True)
+    return 0

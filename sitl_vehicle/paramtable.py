@@ -1,0 +1,235 @@
+"""The vehicle's parameter table (what PARAM_* messages and ``--param`` see).
+
+ArduPilot names where the meaning matches ArduCopter (GUID_OPTIONS,
+GUID_TIMEOUT, MOT_THST_HOVER, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED,
+DISARM_DELAY, PSC_POSZ_P, PSC_VELZ_P, WPNAV_ACCEL_Z); ``SIM_*`` names for the simulated
+airframe (:class:`~sitl_vehicle.params.VehicleParams`), its onboard attitude
+loop (:class:`~sitl_vehicle.params.OnboardGains`) and the telemetry noise.
+
+Values are floats on the wire (MAVLink PARAM_VALUE); integer-typed
+parameters are rounded on set, like ArduPilot's cast.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from sitl_vehicle.params import OnboardGains, VehicleParams
+
+# MAV_PARAM_TYPE values
+INT8 = 2
+INT16 = 4
+INT32 = 6
+REAL32 = 9
+
+_INT_LIMITS = {INT8: (-128, 127), INT16: (-32768, 32767), INT32: (-(2**31), 2**31 - 1)}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name (<= 16 chars), default, MAV_PARAM_TYPE, closed range, meaning."""
+
+    name: str
+    default: float
+    ptype: int
+    lo: float
+    hi: float
+    doc: str
+
+
+_V = VehicleParams()
+_G = OnboardGains()
+
+#: Parameter name -> VehicleParams field (torques handled separately).
+VEHICLE_FIELDS = {
+    "SIM_MASS": "mass_kg",
+    "SIM_IXX": "ixx",
+    "SIM_IYY": "iyy",
+    "SIM_IZZ": "izz",
+    "SIM_GRAVITY": "gravity_m_s2",
+    "SIM_THRUST_MAX": "max_thrust_n",
+}
+TORQUE_PARAMS = ("SIM_TRQ_MAX_X", "SIM_TRQ_MAX_Y", "SIM_TRQ_MAX_Z")
+#: Parameter name -> OnboardGains field.
+GAIN_FIELDS = {
+    "SIM_ATT_KP_RLL": "kp_roll",
+    "SIM_ATT_KD_RLL": "kd_roll",
+    "SIM_ATT_KP_PIT": "kp_pitch",
+    "SIM_ATT_KD_PIT": "kd_pitch",
+    "SIM_ATT_KP_YAW": "kp_yaw",
+    "SIM_ATT_KD_YAW": "kd_yaw",
+    "SIM_ATT_DGAP": "derivative_gap_s",
+}
+
+_BIG = 1e9
+
+SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("ANGLE_MAX", 3000, INT16, 100, 18000,
+              "lean angle limit on SET_ATTITUDE_TARGET [centideg]"),
+    ParamSpec("DISARM_DELAY", 10, INT8, 0, 127,
+              "auto-disarm after this long landed while armed [s], 0 = never"),
+    ParamSpec("GUID_OPTIONS", 0, INT32, 0, 2**31 - 1,
+              "bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
+    ParamSpec("GUID_TIMEOUT", 3.0, REAL32, 0.01, 3600.0,
+              "setpoint timeout in guided modes [s]; then level and hold altitude"),
+    ParamSpec("LAND_SPEED", 50, INT16, 10, 500, "descent speed in LAND [cm/s]"),
+    ParamSpec("MOT_THST_HOVER", _V.hover_thrust, REAL32, 0.0, 1.0,
+              "hover thrust the vehicle believes (m g / f_max of the nominal "
+              "airframe); informational, follows SIM_MASS/SIM_THRUST_MAX unless set"),
+    ParamSpec("PSC_POSZ_P", 1.0, REAL32, 0.0, 100.0,
+              "vertical position gain of the climb-rate loop [1/s]"),
+    ParamSpec("PSC_VELZ_P", 5.0, REAL32, 0.01, 100.0,
+              "vertical velocity gain of the climb-rate loop [1/s]"),
+    ParamSpec("SIM_ATT_DGAP", _G.derivative_gap_s, REAL32, 1e-4, 10.0,
+              "setpoints further apart are not differentiated [s]"),
+    ParamSpec("SIM_ATT_KD_PIT", _G.kd_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_d [1/s]"),
+    ParamSpec("SIM_ATT_KD_RLL", _G.kd_roll, REAL32, 1e-6, _BIG, "onboard roll k_d [1/s]"),
+    ParamSpec("SIM_ATT_KD_YAW", _G.kd_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_d [1/s]"),
+    ParamSpec("SIM_ATT_KP_PIT", _G.kp_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_p [1/s^2]"),
+    ParamSpec("SIM_ATT_KP_RLL", _G.kp_roll, REAL32, 1e-6, _BIG, "onboard roll k_p [1/s^2]"),
+    ParamSpec("SIM_ATT_KP_YAW", _G.kp_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_p [1/s^2]"),
+    ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),
+    ParamSpec("SIM_IXX", _V.ixx, REAL32, 1e-9, _BIG, "inertia I_xx [kg m^2]"),
+    ParamSpec("SIM_IYY", _V.iyy, REAL32, 1e-9, _BIG, "inertia I_yy [kg m^2]"),
+    ParamSpec("SIM_IZZ", _V.izz, REAL32, 1e-9, _BIG, "inertia I_zz [kg m^2]"),
+    ParamSpec("SIM_MASS", _V.mass_kg, REAL32, 1e-6, _BIG,
+              "nominal mass the vehicle believes [kg]"),
+    ParamSpec("SIM_MASS_ERR", 0.0, REAL32, -0.99, 10.0,
+              "true mass = SIM_MASS * (1 + SIM_MASS_ERR)"),
+    ParamSpec("SIM_NOISE_POS", 0.0, REAL32, 0.0, 100.0,
+              "std dev of Gaussian noise on LOCAL_POSITION_NED x,y,z [m]"),
+    ParamSpec("SIM_NOISE_VEL", 0.0, REAL32, 0.0, 100.0,
+              "std dev of Gaussian noise on LOCAL_POSITION_NED vx,vy,vz [m/s]"),
+    ParamSpec("SIM_THRUST_MAX", _V.max_thrust_n, REAL32, 1e-6, _BIG,
+              "largest total thrust f_max [N]; normalised thrust = f / f_max"),
+    ParamSpec("SIM_TRQ_MAX_X", _V.max_torque_nm[0], REAL32, 1e-9, _BIG, "roll torque limit [N m]"),
+    ParamSpec("SIM_TRQ_MAX_Y", _V.max_torque_nm[1], REAL32, 1e-9, _BIG, "pitch torque limit [N m]"),
+    ParamSpec("SIM_TRQ_MAX_Z", _V.max_torque_nm[2], REAL32, 1e-9, _BIG, "yaw torque limit [N m]"),
+    ParamSpec("WPNAV_ACCEL_Z", 100.0, REAL32, 10.0, 2000.0,
+              "vertical acceleration of the climb-rate target shaping [cm/s^2]"),
+    ParamSpec("WPNAV_SPEED_DN", 150.0, REAL32, 10.0, 2000.0,
+              "descent rate at SET_ATTITUDE_TARGET thrust 0 (climb-rate mode) [cm/s]"),
+    ParamSpec("WPNAV_SPEED_UP", 250.0, REAL32, 10.0, 2000.0,
+              "climb rate at SET_ATTITUDE_TARGET thrust 1 (climb-rate mode) [cm/s]"),
+)
+
+SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
+assert all(len(s.name) <= 16 for s in SPECS)
+
+
+class ParamError(ValueError):
+    """A parameter value or name was refused (the message says why)."""
+
+
+def float32(value: float) -> float:
+    """Round a float to the nearest IEEE single (what PARAM_VALUE carries)."""
+    import struct
+
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+class ParamTable:
+    """Current parameter values with validation.
+
+    The physical groups are validated by building the dataclasses they feed
+    (:meth:`vehicle_params`, :meth:`onboard_gains`), so a set that would make
+    them invalid is refused and nothing changes.
+    """
+
+    def __init__(self) -> None:
+        self._values: dict[str, float] = {s.name: self._coerce(s, s.default) for s in SPECS}
+        self._hover_explicit = False
+        self.version = 0  # bumped on every accepted change
+
+    # -- reading ---------------------------------------------------------
+    def names(self) -> tuple[str, ...]:
+        """All parameter names in index order."""
+        return tuple(s.name for s in SPECS)
+
+    def __len__(self) -> int:
+        return len(SPECS)
+
+    def __contains__(self, name: object) -> bool:
+        return name in SPEC_BY_NAME
+
+    def get(self, name: str) -> float:
+        """Current value (KeyError if unknown)."""
+        return self._values[name]
+
+    def index(self, name: str) -> int:
+        """Position of ``name`` in the table."""
+        return self.names().index(name)
+
+    def spec(self, name: str) -> ParamSpec:
+        """The specification of a parameter (KeyError if unknown)."""
+        return SPEC_BY_NAME[name]
+
+    def vehicle_params(self, values: dict[str, float] | None = None) -> VehicleParams:
+        """The nominal airframe the vehicle believes (SIM_* values)."""
+        v = self._values if values is None else values
+        kwargs = {field: float(v[p]) for p, field in VEHICLE_FIELDS.items()}
+        return VehicleParams(max_torque_nm=tuple(float(v[p]) for p in TORQUE_PARAMS), **kwargs)
+
+    def plant_params(self) -> VehicleParams:
+        """The true airframe (nominal with SIM_MASS_ERR applied)."""
+        return self.vehicle_params().with_mass_error(self._values["SIM_MASS_ERR"])
+
+    def onboard_gains(self, values: dict[str, float] | None = None) -> OnboardGains:
+        """Gains of the onboard attitude loop (SIM_ATT_* values)."""
+        v = self._values if values is None else values
+        return OnboardGains(**{field: float(v[p]) for p, field in GAIN_FIELDS.items()})
+
+    # -- writing ---------------------------------------------------------
+    @staticmethod
+    def _coerce(spec: ParamSpec, value: float) -> float:
+        if spec.ptype == REAL32:
+            return float32(float(value))
+        lo, hi = _INT_LIMITS[spec.ptype]
+        return float(min(max(int(round(value)), lo), hi))
+
+    def set(self, name: str, value: float) -> float:
+        """Set a parameter; returns the stored value.
+
+        Raises
+        ------
+        ParamError
+            Unknown name, non-finite value, out of range, or a value that
+            makes the airframe or gains invalid.  Nothing changes then.
+        """
+        spec = SPEC_BY_NAME.get(name)
+        if spec is None:
+            raise ParamError(f"unknown parameter {name}")
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ParamError(f"{name}: not a number: {value!r}") from None
+        if not math.isfinite(value):
+            raise ParamError(f"{name}: value must be finite, got {value}")
+        if not (spec.lo <= value <= spec.hi):
+            raise ParamError(f"{name}: {value:g} outside [{spec.lo:g}, {spec.hi:g}]")
+        stored = self._coerce(spec, value)
+        trial = dict(self._values)
+        trial[name] = stored
+        try:
+            if name in VEHICLE_FIELDS or name in TORQUE_PARAMS:
+                params = self.vehicle_params(trial)
+                if not self._hover_explicit:
+                    trial["MOT_THST_HOVER"] = float32(min(params.hover_thrust, 1.0))
+            elif name in GAIN_FIELDS:
+                self.onboard_gains(trial)
+            elif name == "SIM_MASS_ERR":
+                self.vehicle_params(trial).with_mass_error(stored)
+        except ValueError as exc:
+            raise ParamError(f"{name}: {exc}") from None
+        if name == "MOT_THST_HOVER":
+            self._hover_explicit = True
+        self._values = trial
+        self.version += 1
+        return stored
+
+    def set_many(self, items: Iterable[tuple[str, float]]) -> None:
+        """Set several parameters in order (stops at the first error)."""
+        for name, value in items:
+            self.set(name, value)

@@ -1,0 +1,614 @@
+"""The MAVLink side of the SITL vehicle and its real-time loop.
+
+:class:`SitlServer` owns the pymavlink endpoint, decodes what arrives,
+hands it to the :class:`~sitl_vehicle.autopilot.Autopilot`, sends telemetry
+on the :class:`~sitl_vehicle.telemetry.StreamScheduler` schedule, and runs
+the 1 kHz loop on a :class:`~sitl_vehicle.realtime.StepClock`:
+
+* wait (``select`` on the socket) until the next step is due, answering any
+  datagram that arrives meanwhile at once (TIMESYNC before the next step);
+* run every due step back to back (catch-up), polling the socket before each;
+* after the last step of a burst send the due telemetry (freshest sample).
+
+Every datagram is parsed on its own inside try/except: a bad packet is
+counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import random
+import select
+import socket
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+os.environ["MAVLINK20"] = "1"
+
+from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set first)
+
+from sitl_vehicle.autopilot import (  # noqa: E402
+    FORCE_ARM_MAGIC,
+    FORCE_DISARM_MAGIC,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_UNSUPPORTED,
+    SEV_WARNING,
+    Autopilot,
+)
+from sitl_vehicle.dynamics import euler_rates_to_body_rates  # noqa: E402
+from sitl_vehicle.endpoint import split_url  # noqa: E402
+from sitl_vehicle.onboard import wrap_angle  # noqa: E402
+from sitl_vehicle.paramtable import ParamError  # noqa: E402
+from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock  # noqa: E402
+from sitl_vehicle.telemetry import (  # noqa: E402
+    DATA_STREAM_GROUPS,
+    NAMES_BY_ID,
+    StreamScheduler,
+    default_intervals,
+)
+from sitl_vehicle.wire import (  # noqa: E402
+    SetpointRejected,
+    decode_set_attitude_target,
+    euler_to_quaternion,
+)
+
+DIALECT = "ardupilotmega"
+COMPONENT_ID = 1
+#: At most this many datagrams are handled per poll (the physics must go on).
+MAX_DATAGRAMS_PER_POLL = 200
+MSG_ID_AUTOPILOT_VERSION = 148
+MSG_ID_SET_MODE = 11
+#: Sentinel result of :meth:`SitlServer.handle_command`: the COMMAND_ACK was already sent.
+_ALREADY_ACKED = -1
+
+_m = mavutil.mavlink
+_SENSORS = (
+    _m.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _m.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _m.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _m.MAV_SYS_STATUS_AHRS
+    | _m.MAV_SYS_STATUS_PREARM_CHECK
+)
+_CAPABILITIES = (
+    _m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | _m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | _m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | _m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+
+
+class StartupError(RuntimeError):
+    """The endpoint could not be opened (bad URL, port in use, ...)."""
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Settings of the MAVLink side.
+
+    Attributes
+    ----------
+    url : str
+        pymavlink endpoint: ``udpin:HOST:PORT`` (default), ``udp:HOST:PORT``
+        (same) or ``udpout:HOST:PORT``.
+    sysid : int
+        MAVLink system id (component id is 1).
+    stream_rate_hz : float
+        Default rate of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED.
+    seed : int
+        Seed of the telemetry noise.
+    status_interval_s : float
+        Seconds between periodic status lines (0: none).
+    quiet : bool
+        No periodic or exit summaries (the startup line is still printed).
+    resync_after_s : float
+        Lateness after which the schedule jumps instead of catching up.
+    """
+
+    url: str = "udpin:127.0.0.1:14560"
+    sysid: int = 1
+    stream_rate_hz: float = 100.0
+    seed: int = 0
+    status_interval_s: float = 10.0
+    quiet: bool = False
+    resync_after_s: float = 0.5
+
+
+def open_connection(url: str, sysid: int) -> Any:
+    """Open the pymavlink endpoint (MAVLink 2, ardupilotmega).
+
+    pymavlink binds udpin sockets with SO_REUSEADDR, which on Linux would let
+    a second process share the port silently; the address is therefore probed
+    with a plain bind first so that "port in use" is reported.
+
+    Raises
+    ------
+    StartupError
+        Bad URL, unresolvable host or port in use.
+    """
+    try:
+        scheme, host, port = split_url(url)
+    except ValueError as exc:
+        raise StartupError(str(exc)) from None
+    if scheme == "udpin":
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            in_use = " (port in use)" if exc.errno == errno.EADDRINUSE else ""
+            raise StartupError(f"cannot bind {host}:{port}: {exc.strerror or exc}{in_use}") from None
+        finally:
+            probe.close()
+    try:
+        conn = mavutil.mavlink_connection(
+            f"{scheme}:{host}:{port}", source_system=sysid, source_component=COMPONENT_ID,
+            dialect=DIALECT, udp_timeout=10,
+        )
+    except (OSError, ValueError) as exc:
+        raise StartupError(f"cannot open {url}: {exc}") from None
+    conn.mav.robust_parsing = True
+    return conn
+
+
+class SitlServer:
+    """One simulated vehicle on one MAVLink endpoint.
+
+    Parameters
+    ----------
+    config : ServerConfig
+    autopilot : Autopilot
+    conn : pymavlink mavfile
+        From :func:`open_connection`.
+    log : text stream
+        Where status lines go (stderr).
+    clock : callable
+        Monotonic wall clock [s] (``time.monotonic``).
+    """
+
+    def __init__(self, config: ServerConfig, autopilot: Autopilot, conn: Any,
+                 log: TextIO = sys.stderr, clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.ap = autopilot
+        self.conn = conn
+        self.mav = conn.mav
+        self.log = log
+        self.clock_fn = clock
+        self.boot_wall = clock()
+        self.boot_ns = time.monotonic_ns()
+        self.step_clock = StepClock(origin=self.boot_wall, dt=autopilot.dt,
+                                    resync_after_s=config.resync_after_s)
+        self.streams = StreamScheduler(default_intervals(config.stream_rate_hz))
+        self.rng = random.Random(config.seed)
+        self.lateness = LatenessStats()
+        self.period_lateness = LatenessStats()
+        self.cpu = CpuMeter(self.boot_wall, time.process_time())
+        self.load_meter = CpuMeter(self.boot_wall, time.process_time())
+        self._times0 = os.times()
+        self.cpu_frac = 0.0
+        self.rx_datagrams = 0
+        self.rx_messages = 0
+        self.tx_messages = 0
+        self.stop_requested = False
+        self._sock = getattr(conn, "port", None)
+        self._handlers: dict[str, Callable[[Any, int], None]] = {
+            "HEARTBEAT": self._on_heartbeat,
+            "TIMESYNC": self._on_timesync,
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_MODE": self._on_set_mode,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "REQUEST_DATA_STREAM": self._on_request_data_stream,
+        }
+        self._next_status = self.boot_wall + config.status_interval_s
+
+    # ------------------------------------------------------------------ time
+    def vehicle_time(self) -> float:
+        """Vehicle time of the next physics step [s since boot]."""
+        return self.step_clock.sim_time()
+
+    def _time_boot_ms(self, t: float) -> int:
+        return int(t * 1000.0 + 0.5) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------ receive
+    def poll(self) -> int:
+        """Read and handle every pending datagram; returns how many were read."""
+        n = 0
+        conn, mav, counters = self.conn, self.mav, self.ap.counters
+        while n < MAX_DATAGRAMS_PER_POLL:
+            try:
+                data = conn.recv()
+            except OSError:
+                counters["socket_error"] += 1
+                break
+            if not data:
+                break
+            n += 1
+            recv_ns = time.monotonic_ns()
+            try:
+                msgs = mav.parse_buffer(data)
+            except Exception:  # noqa: BLE001 - a bad packet must never kill the vehicle
+                msgs = None
+                self._bad("bad_packet", "undecodable datagram")
+            if mav.buf_len() > 0:  # a datagram carries whole frames: drop a truncated tail
+                mav.buf = bytearray()
+                mav.buf_index = 0
+                mav.expected_length = _m.HEADER_LEN_V1 + 2
+                self._bad("bad_packet", "truncated MAVLink frame")
+            if not msgs:
+                continue
+            for msg in msgs:
+                self._dispatch(msg, recv_ns)
+        self.rx_datagrams += n
+        return n
+
+    def _bad(self, kind: str, what: str) -> None:
+        self.ap.count(kind, self.vehicle_time(), f"Bad packet: {what}", SEV_WARNING)
+
+    def _dispatch(self, msg: Any, recv_ns: int) -> None:
+        try:
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self._bad("bad_packet", "bad CRC or framing")
+                return
+            self.rx_messages += 1
+            handler = self._handlers.get(mtype)
+            if handler is None:
+                self.ap.counters["unhandled_message"] += 1
+                return
+            handler(msg, recv_ns)
+        except Exception as exc:  # noqa: BLE001 - never die of one message
+            self.ap.count("handler_error", self.vehicle_time(), "Internal error handling message")
+            if self.ap.limiter.allow("handler_error_log", self.vehicle_time()):
+                print(f"sitl_vehicle: error handling {msg!r:.120}: {exc!r}", file=self.log, flush=True)
+        self.flush_outbox()
+
+    def _for_us(self, msg: Any, component: bool = True) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        if ts not in (0, self.config.sysid):
+            self.ap.counters["other_target"] += 1
+            return False
+        if component:
+            tc = getattr(msg, "target_component", 0)
+            if tc not in (0, COMPONENT_ID):
+                self.ap.counters["other_target"] += 1
+                return False
+        return True
+
+    # ------------------------------------------------------------------ handlers
+    def _on_heartbeat(self, msg: Any, recv_ns: int) -> None:
+        self.ap.counters["gcs_heartbeat"] += 1
+
+    def _on_timesync(self, msg: Any, recv_ns: int) -> None:
+        if msg.tc1 != 0:
+            return  # an answer to a request we never send
+        self.mav.timesync_send(recv_ns - self.boot_ns, msg.ts1)
+        self.tx_messages += 1
+
+    def _ack(self, msg: Any, command: int, result: int) -> None:
+        if result == _ALREADY_ACKED:
+            return
+        self.mav.command_ack_send(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.tx_messages += 1
+
+    def _on_command_long(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._ack(msg, msg.command, self.handle_command(msg.command, params, msg))
+
+    def _on_command_int(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        self._ack(msg, msg.command, self.handle_command(msg.command, params, msg))
+
+    def handle_command(self, command: int, p: tuple[float, ...], msg: Any) -> int:
+        """Execute one MAV_CMD; returns the MAV_RESULT for the COMMAND_ACK."""
+        now = self.vehicle_time()
+        ap = self.ap
+        if command == _m.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                return ap.arm(now, force=p[1] == FORCE_ARM_MAGIC)
+            if p[0] == 0.0:
+                return ap.disarm(now, force=p[1] == FORCE_DISARM_MAGIC)
+            return MAV_RESULT_UNSUPPORTED
+        if command == _m.MAV_CMD_DO_SET_MODE:
+            if not math.isfinite(p[0]) or not int(p[0]) & _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return MAV_RESULT_DENIED
+            if not math.isfinite(p[1]):
+                return MAV_RESULT_DENIED
+            return ap.set_mode(now, int(p[1]))
+        if command == _m.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_message_interval(p[0], p[1], now)
+        if command == _m.MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = NAMES_BY_ID.get(int(p[0])) if math.isfinite(p[0]) else None
+            if name is None:
+                return MAV_RESULT_DENIED
+            interval = self.streams.interval(name)
+            self.mav.message_interval_send(int(p[0]), -1 if interval is None else int(interval * 1e6))
+            return MAV_RESULT_ACCEPTED
+        if command == _m.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            if msg_id != MSG_ID_AUTOPILOT_VERSION and msg_id not in NAMES_BY_ID:
+                ap.count("request_unsupported", now, f"No ap_message for mavlink id ({msg_id})")
+                return MAV_RESULT_DENIED
+            self._ack(msg, command, MAV_RESULT_ACCEPTED)
+            self._send_by_id(msg_id, now)
+            return _ALREADY_ACKED
+        if command == _m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            if p[0] != 1.0:
+                return MAV_RESULT_ACCEPTED
+            self._ack(msg, command, MAV_RESULT_ACCEPTED)
+            self._send_autopilot_version()
+            return _ALREADY_ACKED
+        ap.counters["command_unsupported"] += 1
+        return MAV_RESULT_UNSUPPORTED
+
+    def _set_message_interval(self, msg_id_f: float, interval_us: float, now: float) -> int:
+        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us)):
+            return MAV_RESULT_DENIED
+        name = NAMES_BY_ID.get(int(msg_id_f))
+        if name is None:
+            self.ap.count("interval_unsupported", now, f"No ap_message for mavlink id ({int(msg_id_f)})")
+            return MAV_RESULT_DENIED
+        us = int(interval_us)
+        if us == 0:
+            self.streams.reset(name, now)
+        elif us == -1:
+            self.streams.set_interval(name, None, now)
+        elif us > 0:
+            self.streams.set_interval(name, us * 1e-6, now)
+        else:
+            return MAV_RESULT_DENIED
+        return MAV_RESULT_ACCEPTED
+
+    def _on_set_mode(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg, component=False):
+            return
+        if msg.base_mode & _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = self.ap.set_mode(self.vehicle_time(), int(msg.custom_mode))
+        else:
+            result = MAV_RESULT_DENIED
+        # ArduPilot acks SET_MODE with a COMMAND_ACK whose command is the message id (11)
+        self._ack(msg, MSG_ID_SET_MODE, result)
+
+    def _on_request_data_stream(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        names = DATA_STREAM_GROUPS.get(msg.req_stream_id)
+        if names is None:
+            self.ap.counters["data_stream_unknown"] += 1
+            return
+        now = self.vehicle_time()
+        off = msg.start_stop == 0 or msg.req_message_rate == 0
+        for name in names:
+            self.streams.set_interval(name, None if off else 1.0 / msg.req_message_rate, now)
+
+    # -- parameters
+    def _send_param(self, name: str) -> None:
+        table = self.ap.params
+        self.mav.param_value_send(name.encode("ascii"), table.get(name), table.spec(name).ptype,
+                                  len(table), table.index(name))
+        self.tx_messages += 1
+
+    def _on_param_request_list(self, msg: Any, recv_ns: int) -> None:
+        if self._for_us(msg):
+            for name in self.ap.params.names():
+                self._send_param(name)
+
+    def _on_param_request_read(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        names = self.ap.params.names()
+        if msg.param_index >= 0:
+            if msg.param_index < len(names):
+                self._send_param(names[msg.param_index])
+                return
+            name = f"#{msg.param_index}"
+        else:
+            name = msg.param_id
+            if name in self.ap.params:
+                self._send_param(name)
+                return
+        self.ap.count("param_unknown", self.vehicle_time(), f"Unknown parameter {name}")
+
+    def _on_param_set(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        name = msg.param_id
+        now = self.vehicle_time()
+        try:
+            self.ap.set_param(name, msg.param_value)
+        except ParamError as exc:
+            kind = "param_unknown" if name not in self.ap.params else "param_rejected"
+            self.ap.count(kind, now, f"PARAM_SET refused: {exc}")
+            if name in self.ap.params:
+                self._send_param(name)  # the unchanged value
+            return
+        self.ap.counters["param_set"] += 1
+        self._send_param(name)
+
+    # -- setpoints
+    def _on_set_attitude_target(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        ap = self.ap
+        try:
+            result: Any = decode_set_attitude_target(
+                msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+                msg.thrust, ap.flavour.thrust_is_thrust(ap.guid_options), ap.speed_up, ap.speed_dn,
+            )
+        except SetpointRejected as exc:
+            result = exc
+        ap.handle_setpoint(self.vehicle_time(), result)
+
+    # ------------------------------------------------------------------ send
+    def flush_outbox(self) -> None:
+        """Send the queued STATUSTEXTs."""
+        out = self.ap.outbox
+        while out:
+            severity, text = out.pop(0)
+            self.mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
+            self.tx_messages += 1
+
+    def send_telemetry(self, t_state: float) -> None:
+        """Send the streams due at vehicle time ``t_state`` (the state's time)."""
+        due = self.streams.due(t_state)
+        for name in due:
+            self._send_stream(name, t_state)
+
+    def _send_by_id(self, msg_id: int, t: float) -> None:
+        if msg_id == MSG_ID_AUTOPILOT_VERSION:
+            self._send_autopilot_version()
+        else:
+            self._send_stream(NAMES_BY_ID[msg_id], t)
+
+    def _send_stream(self, name: str, t: float) -> None:
+        ap, mav = self.ap, self.mav
+        s = ap.state
+        ms = self._time_boot_ms(t)
+        if name == "ATTITUDE" or name == "ATTITUDE_QUATERNION":
+            p, q, r = euler_rates_to_body_rates(s[6], s[7], (s[9], s[10], s[11]))
+            yaw = wrap_angle(s[8])
+            if name == "ATTITUDE":
+                mav.attitude_send(ms, s[6], s[7], yaw, p, q, r)
+            else:
+                w, x, y, z = euler_to_quaternion(s[6], s[7], yaw)
+                mav.attitude_quaternion_send(ms, w, x, y, z, p, q, r)
+        elif name == "LOCAL_POSITION_NED":
+            sp, sv = ap.params.get("SIM_NOISE_POS"), ap.params.get("SIM_NOISE_VEL")
+            g = self.rng.gauss
+            if sp > 0.0 or sv > 0.0:
+                mav.local_position_ned_send(
+                    ms, s[0] + g(0.0, sp), s[1] + g(0.0, sp), s[2] + g(0.0, sp),
+                    s[3] + g(0.0, sv), s[4] + g(0.0, sv), s[5] + g(0.0, sv))
+            else:
+                mav.local_position_ned_send(ms, s[0], s[1], s[2], s[3], s[4], s[5])
+        elif name == "ATTITUDE_TARGET":
+            ref = ap.reference
+            if ref.target is not None:
+                roll, pitch, yaw = ref.angles
+                rates = euler_rates_to_body_rates(roll, pitch, ref.rates)
+            else:
+                roll, pitch, yaw = s[6], s[7], wrap_angle(s[8])
+                rates = (0.0, 0.0, 0.0)
+            mav.attitude_target_send(ms, 0, euler_to_quaternion(roll, pitch, wrap_angle(yaw)),
+                                     rates[0], rates[1], rates[2], ap.throttle_in)
+        elif name == "HEARTBEAT":
+            f = ap.flavour
+            mav.heartbeat_send(f.mav_type, f.mav_autopilot, f.base_mode(ap.mode, ap.armed), ap.mode,
+                               f.system_status(ap.armed, ap.crashed), 3)
+        elif name == "SYS_STATUS":
+            c = ap.counters
+            rejected = sum(v for k, v in c.items() if k.startswith("setpoint_") and k not in
+                           ("setpoint_accepted", "setpoint_timeout"))
+            enabled = _SENSORS | (_m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if ap.armed else 0)
+            health = 0 if ap.crashed else _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            mav.sys_status_send(
+                _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, enabled, health,
+                min(int(self.cpu_frac * 1000), 1000), 12600, -1, -1, 0,
+                min(c["bad_packet"], 65535), min(rejected, 65535),
+                min(self.lateness.late, 65535), min(self.step_clock.resyncs, 65535), 0)
+        self.tx_messages += 1
+
+    def _send_autopilot_version(self) -> None:
+        version = (4 << 24) | (6 << 16) | (0 << 8) | 255  # "4.6.0 official"-shaped
+        self.mav.autopilot_version_send(
+            _CAPABILITIES, version, 0, 0, 0, b"sitlpy\0\0", bytes(8), bytes(8), 0, 0,
+            self.config.sysid)
+        self.tx_messages += 1
+
+    # ------------------------------------------------------------------ loop
+    def _wait(self, timeout: float) -> None:
+        if timeout <= 0.0:
+            return
+        if self._sock is None:
+            time.sleep(timeout)
+            return
+        try:
+            readable, _, _ = select.select([self._sock], [], [], timeout)
+        except (OSError, ValueError):
+            time.sleep(timeout)
+            return
+        if readable:
+            self.poll()
+
+    def run_once(self) -> None:
+        """Wait for the next step (answering datagrams meanwhile) and run what is due."""
+        clock = self.step_clock
+        now = self.clock_fn()
+        n = clock.steps_due(now)
+        if n == 0:
+            self._wait(clock.due_time() - now)
+            return
+        ap = self.ap
+        for i in range(n):
+            self.poll()
+            t = clock.sim_time()
+            late = self.clock_fn() - clock.due_time()
+            self.lateness.record(late)
+            self.period_lateness.record(late)
+            ap.step(t)
+            clock.advance()
+            if ap.outbox:
+                self.flush_outbox()
+            if i == n - 1:
+                self.send_telemetry(t + ap.dt)
+
+    def run(self) -> None:
+        """Run until :attr:`stop_requested` is set (signal handler)."""
+        next_load = self.boot_wall + 1.0
+        while not self.stop_requested:
+            self.run_once()
+            wall = self.clock_fn()
+            if wall >= next_load:  # SYS_STATUS.load: CPU over the last second
+                next_load = wall + 1.0
+                self.cpu_frac = self.load_meter.sample(wall, time.process_time())
+            if self.config.status_interval_s > 0 and wall >= self._next_status:
+                self._next_status = wall + self.config.status_interval_s
+                cpu = self.cpu.sample(wall, time.process_time())
+                if not self.config.quiet:
+                    print(self.status_line(self.period_lateness, cpu), file=self.log, flush=True)
+                self.period_lateness = LatenessStats()
+
+    # ------------------------------------------------------------------ reports
+    def status_line(self, stats: LatenessStats, cpu_frac: float) -> str:
+        """One line: time, mode, arming, height, lateness, CPU, packets."""
+        ap = self.ap
+        c = ap.counters
+        return (
+            f"sitl_vehicle: t={self.vehicle_time():.1f}s {ap.mode_name} "
+            f"{'ARMED' if ap.armed else 'disarmed'}{' CRASHED' if ap.crashed else ''} "
+            f"z={ap.state[2]:.2f}m steps={stats.count} late={stats.late} "
+            f"p99={stats.percentile(0.99) * 1e3:.2f}ms max={stats.max_s * 1e3:.2f}ms "
+            f"resyncs={self.step_clock.resyncs} cpu={cpu_frac * 100:.1f}% "
+            f"rx={self.rx_messages} tx={self.tx_messages} bad={c['bad_packet']}"
+        )
+
+    def summary(self) -> str:
+        """Exit summary: overall status line plus every non-zero counter."""
+        wall = self.clock_fn()
+        cpu = self.cpu.overall(wall, time.process_time())
+        line = self.status_line(self.lateness, cpu).replace("sitl_vehicle:", "sitl_vehicle: exit:", 1)
+        t1 = os.times()
+        elapsed = max(wall - self.boot_wall, 1e-9)
+        user = (t1.user - self._times0.user) / elapsed * 100.0
+        system = (t1.system - self._times0.system) / elapsed * 100.0
+        counters = " ".join(f"{k}={v}" for k, v in sorted(self.ap.counters.items()) if v)
+        return (f"{line} (user {user:.1f}% sys {system:.1f}%) "
+                f"skipped_steps={self.step_clock.skipped_steps}\n"
+                f"sitl_vehicle: counters: {counters or 'none'}")
+

@@ -1,0 +1,182 @@
+"""SET_ATTITUDE_TARGET decoding and validation (ArduCopter rules), quaternion helpers.
+
+The checks follow ``GCS_MAVLINK_Copter::handle_message_set_attitude_target``
+(ArduCopter/GCS_MAVLink_Copter.cpp):
+
+* THROTTLE_IGNORE (bit 6) set -> rejected;
+* attitude used and ``| |q|^2 - 1 | >= 1e-3`` -> rejected (ArduPilot's
+  ``Quaternion::is_unit_length`` tests the squared norm);
+* body rates: all three used or all three ignored; a mix is rejected;
+* climb-rate meaning (GUID_OPTIONS bit 3 clear): thrust clamped to [0, 1],
+  0.5 -> hold, above -> (t - 0.5) * 2 * WPNAV_SPEED_UP, below ->
+  -(0.5 - t) * 2 * WPNAV_SPEED_DN;
+* thrust meaning (bit 3 set): ArduPilot clamps to [-1, 1] and the motors
+  floor it at 0; here it is clamped to [0, 1] directly (same effect).
+
+One addition: NaN or infinite values in any *used* field are rejected
+(ArduPilot passes NaN rates through to its rate controller).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+# ATTITUDE_TARGET_TYPEMASK bits
+BODY_ROLL_RATE_IGNORE = 1
+BODY_PITCH_RATE_IGNORE = 2
+BODY_YAW_RATE_IGNORE = 4
+THRUST_BODY_SET = 32
+THROTTLE_IGNORE = 64
+ATTITUDE_IGNORE = 128
+RATES_IGNORE = BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE | BODY_YAW_RATE_IGNORE
+
+#: GUID_OPTIONS bit: SET_ATTITUDE_TARGET thrust is thrust (not climb rate).
+GUID_OPTION_THRUST_AS_THRUST = 8
+
+
+@dataclass(frozen=True)
+class GuidedSetpoint:
+    """A validated SET_ATTITUDE_TARGET in the vehicle's terms.
+
+    Attributes
+    ----------
+    attitude : tuple of float or None
+        Target (roll, pitch, yaw) [rad] (ZYX Euler of the quaternion), or
+        None when the attitude is ignored (rate-only control).
+    body_rates : tuple of float or None
+        Body-rate feed-forward (p, q, r) [rad/s], or None when ignored.
+    use_thrust : bool
+        True: ``thrust`` is normalised collective thrust in [0, 1].
+        False: ``climb_rate`` is the demand.
+    thrust : float
+        Normalised thrust (used when ``use_thrust``).
+    climb_rate : float
+        Climb rate [m/s, positive up] (used when not ``use_thrust``).
+    """
+
+    attitude: tuple[float, float, float] | None
+    body_rates: tuple[float, float, float] | None
+    use_thrust: bool
+    thrust: float = 0.0
+    climb_rate: float = 0.0
+
+
+class SetpointRejected(ValueError):
+    """A SET_ATTITUDE_TARGET was refused; ``kind`` is a short counter key."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw) [rad] of a unit quaternion (w, x, y, z)."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.asin(1.0 if s > 1.0 else -1.0 if s < -1.0 else s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of ZYX Euler angles [rad]."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def climb_rate_from_thrust(thrust: float, speed_up_cm_s: float, speed_dn_cm_s: float) -> float:
+    """ArduCopter's climb-rate reading of the thrust field [m/s, positive up]."""
+    t = min(max(thrust, 0.0), 1.0)
+    if t == 0.5:
+        return 0.0
+    if t > 0.5:
+        return (t - 0.5) * 2.0 * speed_up_cm_s / 100.0
+    return -(0.5 - t) * 2.0 * speed_dn_cm_s / 100.0
+
+
+def _finite(values: Sequence[float]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def decode_set_attitude_target(
+    type_mask: int,
+    q: Sequence[float],
+    body_rates: Sequence[float],
+    thrust: float,
+    thrust_as_thrust: bool,
+    speed_up_cm_s: float,
+    speed_dn_cm_s: float,
+) -> GuidedSetpoint:
+    """Validate one SET_ATTITUDE_TARGET's fields and convert them.
+
+    Parameters
+    ----------
+    type_mask : int
+        ATTITUDE_TARGET_TYPEMASK bits.
+    q : sequence of 4 float
+        Attitude quaternion (w, x, y, z).
+    body_rates : sequence of 3 float
+        body_roll_rate, body_pitch_rate, body_yaw_rate [rad/s].
+    thrust : float
+        The thrust field.
+    thrust_as_thrust : bool
+        True: the thrust field is normalised thrust (ArduPilot: GUID_OPTIONS
+        bit 3, see :meth:`Flavour.thrust_is_thrust`); False: a climb rate.
+    speed_up_cm_s, speed_dn_cm_s : float
+        WPNAV_SPEED_UP, WPNAV_SPEED_DN [cm/s].
+
+    Raises
+    ------
+    SetpointRejected
+        With ``kind`` one of ``throttle_ignore``, ``bad_quaternion``,
+        ``mixed_rates``, ``non_finite``.
+    """
+    if type_mask & THROTTLE_IGNORE:
+        raise SetpointRejected("throttle_ignore", "THROTTLE_IGNORE set")
+    attitude = None
+    if not type_mask & ATTITUDE_IGNORE:
+        if not _finite(q):
+            raise SetpointRejected("non_finite", "quaternion not finite")
+        w, x, y, z = (float(v) for v in q)
+        norm2 = w * w + x * x + y * y + z * z
+        if not abs(norm2 - 1.0) < 1e-3:
+            raise SetpointRejected("bad_quaternion", f"quaternion not unit (|q|^2={norm2:.4g})")
+        n = math.sqrt(norm2)
+        attitude = quaternion_to_euler(w / n, x / n, y / n, z / n)
+    ignored = type_mask & RATES_IGNORE
+    rates = None
+    if ignored == 0:
+        if not _finite(body_rates):
+            raise SetpointRejected("non_finite", "body rates not finite")
+        rates = (float(body_rates[0]), float(body_rates[1]), float(body_rates[2]))
+    elif ignored != RATES_IGNORE:
+        raise SetpointRejected("mixed_rates", "body rates partly ignored")
+    if not math.isfinite(thrust):
+        raise SetpointRejected("non_finite", "thrust not finite")
+    if thrust_as_thrust:
+        return GuidedSetpoint(attitude, rates, True, thrust=min(max(float(thrust), 0.0), 1.0))
+    climb = climb_rate_from_thrust(float(thrust), speed_up_cm_s, speed_dn_cm_s)
+    return GuidedSetpoint(attitude, rates, False, climb_rate=climb)
+
+
+def limit_lean(roll: float, pitch: float, angle_max_rad: float) -> tuple[float, float, bool]:
+    """Scale (roll, pitch) so that their norm is at most ``angle_max_rad``.
+
+    ArduCopter's guided angle controller constrains the lean the same way
+    (``norm(roll, pitch) > ANGLE_MAX`` -> both scaled).  Returns the angles
+    and whether they were limited.
+    """
+    total = math.hypot(roll, pitch)
+    if total > angle_max_rad > 0.0:
+        k = angle_max_rad / total
+        return roll * k, pitch * k, True
+    return roll, pitch, False
