@@ -63,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-kernel-timestamps", dest="kernel_timestamps", action="store_false",
                    help="stamp arrivals in user space instead of with SO_TIMESTAMPNS")
     p.add_argument("--spin-ms", type=float, default=0.6, metavar="MS",
-                   help="busy-wait this long before each release (default 0.6)")
+                   help="upper bound of the adaptive busy-wait before each release "
+                   "(default 0.6; 0 = never spin)")
     return p
 
 

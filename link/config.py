@@ -192,7 +192,7 @@ class LinkConfig:
     kernel_timestamps : bool
         Stamp arrivals with the kernel's receive time (``SO_TIMESTAMPNS``).
     spin_ms : float
-        How long before a release the scheduler stops sleeping and busy-waits.
+        Upper bound of the adaptive busy-wait before each release (milliseconds).
     """
 
     ground: Endpoint

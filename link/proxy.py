@@ -4,38 +4,41 @@ Design
 ------
 One thread runs a ``select`` loop over the ground socket, the vehicle socket and a
 signal wake-up socket.  Every datagram is stamped on arrival (with the kernel's receive
-timestamp, ``SO_TIMESTAMPNS``, converted to ``time.monotonic()``; or with
+timestamp, ``SO_TIMESTAMPNS``, converted to the ``time.monotonic()`` clock; or with
 ``time.monotonic()`` right after ``recvmsg``), gets its release time
 ``arrival + delay + jitter`` (pushed back to the previous release of the same direction
-unless reordering is allowed) and is pushed on that direction's heap.  The loop sleeps in
-``select`` until ``spin_ms`` before the earliest release, then busy-polls (``select`` with
-a zero timeout, so arrivals are still served) until the release time and sends.
-Statistics folding, periodic reports, the JSON refresh and MAVLink decoding run only in
-idle gaps of the schedule, so they do not delay releases.
+unless reordering is allowed) and is pushed on that direction's heap (:mod:`link.lane`).
+
+The loop sleeps in ``select`` until a *spin margin* before the earliest release, then
+busy-polls (``select`` with a zero timeout, so arrivals are still served) until the
+release time and sends.  The margin adapts to the measured ``select`` wake-up lateness
+(it tracks its 95th percentile, capped by ``--spin-ms``), which keeps both the error and
+the CPU use low.  Statistics folding, the periodic report and MAVLink decoding are cut
+into small tasks that run in idle gaps of the schedule (or, if none come, forced one at a
+time); the JSON file is serialised and written by a helper thread.
 """
 
 from __future__ import annotations
 
 import ctypes
 import gc
-import heapq
-import math
 import os
-import random
 import select
 import signal
 import socket
 import struct
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from datetime import datetime, timezone
 from types import FrameType
 from typing import Any
 
-from link.config import ConfigError, DirectionConfig, Endpoint, LinkConfig
+from link.config import ConfigError, Endpoint, LinkConfig
 from link.decode import MessageCounter
-from link.stats import DirectionStats, write_json_atomic
+from link.lane import INF, Address, Lane
+from link.stats import BackgroundWriter, write_json_atomic
 
 #: Linux values (the ``socket`` module does not export them on every Python).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -48,164 +51,33 @@ RECV_BUFSIZE = 65536
 SOCKET_BUFFER = 4 * 1024 * 1024
 #: Datagrams read from one socket before the loop checks the schedule again.
 RECV_BATCH = 8
-#: Idle time (s) before the next release needed to do housekeeping or decoding.
-IDLE_SLACK = 0.002
-#: Seconds between folds of the delay samples into the histograms.
-FLUSH_PERIOD = 1.0
-#: Housekeeping is forced (even without idle time) when overdue by this much (s).
-FORCE_AFTER = 1.0
-#: The spin margin tracks this quantile of the measured select() wake-up lateness.
-SPIN_QUANTILE = 0.95
-#: Step (s) of the margin's quantile tracker.
-MARGIN_STEP = 5e-6
-#: Smallest spin margin (s).
-MIN_MARGIN = 20e-6
+#: Free time (s) before the next release (beyond the spin margin) needed to run a task.
+TASK_SLACK = 0.0005
+#: Free time (s) before the next release needed to decode MAVLink.
+DECODE_SLACK = 0.001
+#: Longest decoding burst (s) before the sockets are polled again.
+DECODE_BUDGET = 0.0002
+#: Seconds between housekeeping rounds (clock re-sync, due reports).
+HOUSEKEEPING_PERIOD = 1.0
+#: A queued task runs even without idle time once it has waited this long (s).
+FORCE_AFTER = 0.5
 #: Longest single ``select`` sleep (s).
 MAX_WAIT = 0.5
 #: Arrival stamps older than this (s) are considered bogus and replaced by "now".
 MAX_STAMP_AGE = 5.0
+#: The spin margin tracks this quantile of the measured ``select`` wake-up lateness.
+SPIN_QUANTILE = 0.95
+#: Step (s) of the margin's quantile tracker.
+MARGIN_STEP = 5e-6
+#: Smallest and initial spin margin (s).
+MIN_MARGIN = 20e-6
+INITIAL_MARGIN = 0.2e-3
+
+#: GIL switch interval (s); the default 5 ms would let the writer thread hold the GIL
+#: that long when the loop wakes up.
+SWITCH_INTERVAL = 0.0002
 
 _TIMESPEC = struct.Struct("@qq")
-INF = math.inf
-
-Address = tuple[str, int]
-
-
-class Lane:
-    """State of one direction: impairments, randomness, release queue, counters.
-
-    Parameters
-    ----------
-    name : str
-        ``"uplink"`` or ``"downlink"``.
-    cfg : DirectionConfig
-        The impairments.
-    seed : int
-        User seed; the generator is ``random.Random(f"{seed}/{name}")``.
-    fifo : bool
-        Keep the arrival order (no overtaking with jitter).
-    sock : socket.socket
-        Socket used to send this direction's datagrams.
-    dest : tuple or None
-        Fixed destination (``udpout`` peer) or ``None`` until learned (``udpin`` peer).
-    """
-
-    __slots__ = (
-        "name", "cfg", "random", "fifo", "sock", "dest", "stats", "heap", "delay",
-        "jitter", "loss", "duplicate", "last_release", "seq_in", "order", "max_seq_out",
-        "decoder",
-    )
-
-    def __init__(
-        self,
-        name: str,
-        cfg: DirectionConfig,
-        seed: int,
-        fifo: bool,
-        sock: socket.socket,
-        dest: Address | None,
-    ) -> None:
-        self.name = name
-        self.cfg = cfg
-        self.random = random.Random(f"{seed}/{name}").random
-        self.fifo = fifo
-        self.sock = sock
-        self.dest = dest
-        self.stats = DirectionStats(name, cfg)
-        self.heap: list[tuple[float, int, int, float, bytes]] = []
-        self.delay = cfg.delay
-        self.jitter = cfg.jitter
-        self.loss = cfg.loss
-        self.duplicate = cfg.duplicate
-        self.last_release = -INF
-        self.seq_in = 0
-        self.order = 0
-        self.max_seq_out = -1
-        self.decoder: MessageCounter | None = None
-
-    def ingest(self, data: bytes, stamp: float) -> None:
-        """Apply loss/jitter/duplication to one arrived datagram and queue it.
-
-        Three random numbers are drawn per datagram whatever the settings, so the drop
-        pattern for a given seed only depends on the arrival order.
-
-        Parameters
-        ----------
-        data : bytes
-            The datagram.
-        stamp : float
-            Arrival time (``time.monotonic()`` clock).
-        """
-        st = self.stats
-        st.packets_in += 1
-        st.bytes_in += len(data)
-        rnd = self.random
-        u_loss = rnd()
-        u_jitter = rnd()
-        u_dup = rnd()
-        if u_loss < self.loss:
-            st.dropped += 1
-            return
-        delay = self.delay
-        if self.jitter:
-            delay += (2.0 * u_jitter - 1.0) * self.jitter
-            if delay < 0.0:
-                delay = 0.0
-        release = stamp + delay
-        if self.fifo:
-            if release < self.last_release:
-                release = self.last_release
-            else:
-                self.last_release = release
-        seq = self.seq_in
-        self.seq_in = seq + 1
-        heap = self.heap
-        order = self.order
-        heapq.heappush(heap, (release, order, seq, stamp, data))
-        if u_dup < self.duplicate:
-            heapq.heappush(heap, (release, order + 1, seq, stamp, data))
-            st.duplicated += 1
-            order += 1
-        self.order = order + 1
-        if len(heap) > st.queue_max:
-            st.queue_max = len(heap)
-
-    def release_due(self, now: float) -> float:
-        """Send every queued datagram whose release time is <= *now*.
-
-        Returns
-        -------
-        float
-            Release time of the next queued datagram, ``inf`` if the queue is empty.
-        """
-        heap = self.heap
-        if not heap or heap[0][0] > now:
-            return heap[0][0] if heap else INF
-        st = self.stats
-        mono = time.monotonic
-        sendto = self.sock.sendto
-        while heap and heap[0][0] <= now:
-            release, _order, seq, stamp, data = heapq.heappop(heap)
-            dest = self.dest
-            if dest is None:
-                st.no_destination += 1
-                continue
-            sent = mono()
-            try:
-                sendto(data, dest)
-            except OSError:  # includes ConnectionRefused and a full send buffer
-                st.socket_errors += 1
-                continue
-            st.packets_out += 1
-            st.bytes_out += len(data)
-            if seq < self.max_seq_out:
-                st.reordered += 1
-            else:
-                self.max_seq_out = seq
-            st.record(sent - stamp, sent - release)
-            if self.decoder is not None:
-                self.decoder.offer(data)
-        return heap[0][0] if heap else INF
 
 
 class LinkProxy:
@@ -231,23 +103,30 @@ class LinkProxy:
         self._log = log or _stderr_line
         self._stopping = False
         self._max_margin = config.spin_ms / 1e3
-        self._margin = min(self._max_margin, 0.2e-3)
+        self._margin = min(self._max_margin, INITIAL_MARGIN)
         self._offset = 0.0
-        self._stamp_fallbacks = 0
-        self._spins = 0
-        self._housekeeping_max = 0.0
-        self._sleeps = 0
+        self._counters = {"stamp_fallbacks": 0, "sleeps": 0, "spin_polls": 0, "tasks": 0,
+                          "forced_tasks": 0}
+        self._task_max = 0.0
+        self._tasks: deque[Callable[[], None]] = deque()
+        self._task_since = INF
+        self._next_housekeeping = INF
+        self._next_report = INF
+        self._period = HOUSEKEEPING_PERIOD
+        self._last_report = 0.0
         self.ground_address: Endpoint = config.ground
         self.vehicle_address: Endpoint = config.vehicle
         self._socks: list[socket.socket] = []
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
+        self._writer: BackgroundWriter | None = None
+        self._parts: dict[str, dict[str, Any]] = {}
         self.up: Lane | None = None
         self.down: Lane | None = None
 
     # ------------------------------------------------------------------ setup
     def open(self) -> None:
-        """Create and bind the sockets.
+        """Create and bind the sockets and write the initial JSON document.
 
         Raises
         ------
@@ -263,10 +142,8 @@ class LinkProxy:
             self.close()
             raise
         fifo = not cfg.reorder
-        g_dest = _peer(cfg.ground)
-        v_dest = _peer(cfg.vehicle)
-        self.up = Lane("uplink", cfg.uplink, cfg.seed, fifo, vsock, v_dest)
-        self.down = Lane("downlink", cfg.downlink, cfg.seed, fifo, gsock, g_dest)
+        self.up = Lane("uplink", cfg.uplink, cfg.seed, fifo, vsock, _peer(cfg.vehicle))
+        self.down = Lane("downlink", cfg.downlink, cfg.seed, fifo, gsock, _peer(cfg.ground))
         if cfg.decode:
             for lane in (self.up, self.down):
                 lane.decoder = MessageCounter(lane.stats.messages)
@@ -281,7 +158,9 @@ class LinkProxy:
                 write_json_atomic(cfg.stats_json, self.stats_doc(final=False))
             except OSError as exc:
                 self.close()
-                raise ConfigError(f"cannot write --stats-json {cfg.stats_json}: {exc}") from None
+                raise ConfigError(
+                    f"cannot write --stats-json {cfg.stats_json}: {exc.strerror or exc}"
+                ) from None
 
     def _open_side(self, ep: Endpoint, what: str) -> tuple[socket.socket, Endpoint]:
         """Open the socket of one side; return it and the effective endpoint."""
@@ -349,6 +228,9 @@ class LinkProxy:
             self.open()
         restore = self._install_signals()
         _reduce_timer_slack()
+        # the writer thread must not hold the GIL for long when the loop wakes up
+        sys.setswitchinterval(SWITCH_INTERVAL)
+        self._writer = BackgroundWriter(self.config.stats_json, self._log)
         gc.collect()
         gc.freeze()
         self._sync_clock()
@@ -375,11 +257,12 @@ class LinkProxy:
         def handler(_signum: int, _frame: FrameType | None) -> None:
             self._stopping = True
 
+        assert self._wake_w is not None
         try:
-            old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
             old_fd = signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
         except ValueError:  # not the main thread: rely on stop()
             return lambda: None
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
         def restore() -> None:
             signal.set_wakeup_fd(old_fd)
@@ -393,34 +276,39 @@ class LinkProxy:
         assert self.up is not None and self.down is not None
         up, down = self.up, self.down
         gsock, vsock = self._socks
-        wake = self._wake_r
-        rlist = [gsock, vsock, wake]
+        rlist = [gsock, vsock, self._wake_r]
         mono = time.monotonic
         sel = select.select
         learn_ground = self.config.ground.mode == "udpin"
         learn_vehicle = self.config.vehicle.mode == "udpin"
+        counters = self._counters
         now = mono()
-        self._next_flush = now + FLUSH_PERIOD
         interval = self.config.stats_interval
+        self._period = min(HOUSEKEEPING_PERIOD, interval) if interval > 0 else HOUSEKEEPING_PERIOD
+        self._next_housekeeping = now + self._period
         self._next_report = now + interval if interval > 0 else INF
+        self._last_report = now
         while not self._stopping:
             now = mono()
             nxt = min(up.release_due(now), down.release_due(now))
+            if now >= self._next_housekeeping:
+                self._queue_housekeeping(now)
             wait = nxt - mono()
-            if wait > IDLE_SLACK:
-                self._idle(nxt)
-                wait = nxt - mono()
-            elif now - self._next_flush > FORCE_AFTER:
-                self._housekeeping(mono())
-            if nxt == INF:  # nothing queued: sleep until a datagram or housekeeping
-                timeout = min(MAX_WAIT, max(0.0, self._next_flush - mono()) + 1e-4)
-                self._sleeps += 1
-            elif wait > self._margin:
-                timeout = min(wait - self._margin, MAX_WAIT)
-                self._sleeps += 1
+            if self._tasks and (
+                wait > self._margin + TASK_SLACK or now - self._task_since > FORCE_AFTER
+            ):
+                self._run_task(forced=wait <= self._margin + TASK_SLACK)
+                continue
+            if wait > DECODE_SLACK and self._decode():
+                timeout = 0.0  # poll the sockets between decoding bursts
+            elif wait > self._margin:  # sleep until the spin margin, a datagram or
+                timeout = min(  # the next housekeeping round
+                    wait - self._margin, MAX_WAIT, self._next_housekeeping - now + 1e-4
+                )
+                counters["sleeps"] += 1
             else:  # within the spin margin: poll until the release time
                 timeout = 0.0
-                self._spins += 1
+                counters["spin_polls"] += 1
             t_sel = mono()
             ready = sel(rlist, [], [], timeout)[0]
             if timeout > 0.0 and not ready:
@@ -439,6 +327,11 @@ class LinkProxy:
         Stochastic quantile estimation: the margin moves up by ``q * step`` when a wake-up
         was later than the margin and down by ``(1 - q) * step`` otherwise; it is clamped
         to ``[MIN_MARGIN, spin_ms]``.
+
+        Parameters
+        ----------
+        overshoot : float
+            How much later than requested ``select`` returned (s).
         """
         m = self._margin
         if overshoot > m:
@@ -476,11 +369,10 @@ class LinkProxy:
                 if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS:
                     sec, nsec = _TIMESPEC.unpack_from(payload)
                     kernel = sec + nsec * 1e-9 - offset
-                    if kernel < now:
-                        if now - kernel < MAX_STAMP_AGE:
-                            stamp = kernel
-                        else:
-                            self._stamp_fallbacks += 1
+                    if now - MAX_STAMP_AGE < kernel < now:
+                        stamp = kernel
+                    elif kernel > now + 0.001 or kernel <= now - MAX_STAMP_AGE:
+                        self._counters["stamp_fallbacks"] += 1  # wall clock stepped?
                     break
             if learner is not None:
                 learner.dest = addr
@@ -496,41 +388,66 @@ class LinkProxy:
             pass
 
     # ------------------------------------------------------------------ idle work
-    def _idle(self, nxt: float) -> None:
-        """Use an idle gap before *nxt*: housekeeping, then MAVLink decoding."""
-        now = time.monotonic()
-        if now >= self._next_flush:
-            self._housekeeping(now)
+    def _queue_housekeeping(self, now: float) -> None:
+        """Queue the periodic tasks (each is short; they run in idle gaps)."""
+        self._next_housekeeping = now + self._period
+        if self._tasks:  # the previous round has not finished: skip this one
+            return
+        self._task_since = now
+        self._tasks.append(self._sync_clock)
+        if now >= self._next_report:
+            self._next_report = now + self.config.stats_interval
+            if not self.config.quiet:
+                self._tasks.append(self._report_line)
+            if self.config.stats_json:
+                self._tasks.extend((
+                    lambda: self._snapshot_lane("uplink"),
+                    lambda: self._snapshot_lane("downlink"),
+                    self._submit_json,
+                ))
+
+    def _run_task(self, forced: bool) -> None:
+        """Run the oldest queued task and account for its duration."""
+        t = time.monotonic()
+        self._tasks.popleft()()
+        done = time.monotonic()
+        self._task_max = max(self._task_max, done - t)
+        self._counters["tasks"] += 1
+        self._counters["forced_tasks"] += forced
+        self._task_since = done if self._tasks else INF
+
+    def _decode(self) -> bool:
+        """Decode MAVLink for at most :data:`DECODE_BUDGET`; return whether work was done."""
         assert self.up is not None and self.down is not None
-        deadline = min(nxt - self._margin - IDLE_SLACK / 2, time.monotonic() + 0.005)
+        worked = False
         for lane in (self.up, self.down):
             if lane.decoder is not None and lane.decoder.backlog:
-                lane.decoder.work(deadline)
+                lane.decoder.work(time.monotonic() + DECODE_BUDGET)
+                worked = True
+        return worked
 
-    def _housekeeping(self, now: float) -> None:
-        """Fold statistics, re-sync the clock offset, report when due."""
+    def _report_line(self) -> None:
+        """Print the periodic one-line summary."""
         assert self.up is not None and self.down is not None
-        self._next_flush = now + FLUSH_PERIOD
-        self.up.stats.flush()
-        self.down.stats.flush()
-        self._sync_clock()
-        if now >= self._next_report:
-            interval = self.config.stats_interval
-            elapsed = now - self._next_report + interval
-            self._next_report = now + interval
-            self._report(elapsed)
-        self._housekeeping_max = max(self._housekeeping_max, time.monotonic() - now)
+        now = time.monotonic()
+        elapsed, self._last_report = now - self._last_report, now
+        line = (
+            f"link: {now - self._t0:.0f}s {self.up.stats.interval_line(elapsed)} | "
+            f"{self.down.stats.interval_line(elapsed)} | cpu {self._cpu_percent():.0f}%"
+        )
+        if self._writer is not None:
+            self._writer.line(line)
 
-    def _report(self, elapsed: float) -> None:
-        """Print the periodic line and refresh the JSON document."""
-        assert self.up is not None and self.down is not None
-        if not self.config.quiet:
-            self._log(
-                f"link: {time.monotonic() - self._t0:.0f}s "
-                f"{self.up.stats.interval_line(elapsed)} | "
-                f"{self.down.stats.interval_line(elapsed)} | cpu {self._cpu_percent():.0f}%"
-            )
-        self._write_json(final=False)
+    def _snapshot_lane(self, name: str) -> None:
+        """Summarise one direction for the next JSON document (one short task)."""
+        lane = self.up if name == "uplink" else self.down
+        assert lane is not None
+        self._parts[name] = lane.stats.to_dict(lane.cfg, len(lane.heap))
+
+    def _submit_json(self) -> None:
+        """Hand the statistics document (from the snapshots) to the writer thread."""
+        if self._writer is not None:
+            self._writer.json(self._assemble(final=False))
 
     def _sync_clock(self) -> None:
         """Measure ``time.time() - time.monotonic()`` to convert kernel stamps."""
@@ -543,6 +460,10 @@ class LinkProxy:
                 best = t2 - t1
                 self._offset = real - (t1 + t2) / 2
 
+    def _warn(self, message: str) -> None:
+        """Print a warning line."""
+        self._log(f"link: warning: {message}")
+
     # ------------------------------------------------------------------ results
     def _cpu_percent(self) -> float:
         """CPU time of this process since start, in % of one core."""
@@ -552,22 +473,34 @@ class LinkProxy:
         return 100.0 * used / wall if wall > 0 else 0.0
 
     def stats_doc(self, final: bool = True) -> dict[str, Any]:
-        """Return the statistics document (see the README section of the link)."""
+        """Return the statistics document (``config``, ``uplink``, ``downlink``, ...).
+
+        Parameters
+        ----------
+        final : bool
+            Mark the document as the final one (written at exit).
+        """
         assert self.up is not None and self.down is not None
+        for lane in (self.up, self.down):
+            if lane.decoder is not None:
+                pending = len(lane.decoder.backlog) if final else 0
+                lane.stats.decode_skipped = lane.decoder.skipped + pending
+            self._parts[lane.name] = lane.stats.to_dict(lane.cfg, len(lane.heap))
+        return self._assemble(final)
+
+    def _assemble(self, final: bool) -> dict[str, Any]:
+        """Build the document around the latest per-direction snapshots."""
         cfg = self.config.to_dict()
         cfg["ground"] = str(self.ground_address)
         cfg["vehicle"] = str(self.vehicle_address)
         cpu = os.times()
-        for lane in (self.up, self.down):
-            if lane.decoder is not None:
-                lane.stats.decode_skipped = lane.decoder.skipped + len(lane.decoder.backlog)
         return {
             "config": cfg,
             "started_at": self._started_at,
             "duration_s": round(time.monotonic() - self._t0, 3),
             "final": final,
-            "uplink": self.up.stats.to_dict(self.config.uplink, len(self.up.heap)),
-            "downlink": self.down.stats.to_dict(self.config.downlink, len(self.down.heap)),
+            "uplink": self._parts["uplink"],
+            "downlink": self._parts["downlink"],
             "cpu": {
                 "user_s": round(cpu.user - self._cpu0.user, 3),
                 "system_s": round(cpu.system - self._cpu0.system, 3),
@@ -577,26 +510,20 @@ class LinkProxy:
                 "spin_ms": self.config.spin_ms,
                 "spin_margin_ms": round(self._margin * 1e3, 3),
                 "kernel_timestamps": self.config.kernel_timestamps,
-                "stamp_fallbacks": self._stamp_fallbacks,
-                "sleeps": self._sleeps,
-                "spin_polls": self._spins,
-                "housekeeping_max_ms": round(self._housekeeping_max * 1e3, 3),
+                "task_max_ms": round(self._task_max * 1e3, 3),
+                **self._counters,
             },
         }
 
-    def _write_json(self, final: bool) -> None:
-        """Write the JSON document if requested; report (not raise) I/O errors."""
-        path = self.config.stats_json
-        if not path:
-            return
-        try:
-            write_json_atomic(path, self.stats_doc(final=final))
-        except (OSError, ValueError) as exc:
-            self._log(f"link: warning: cannot write {path}: {exc}")
-
     def _finish(self) -> None:
         """Final summary, final JSON, close sockets."""
+        if self._writer is not None:
+            self._writer.close()  # before the final write, so it cannot overwrite it
+            self._writer = None
         if self.up is not None and self.down is not None:
+            if self.up.decoder is not None and self.down.decoder is not None:
+                self.up.decoder.work(time.monotonic() + 0.2)
+                self.down.decoder.work(time.monotonic() + 0.2)
             if not self.config.quiet:
                 wall = time.monotonic() - self._t0
                 self._log(
@@ -605,7 +532,11 @@ class LinkProxy:
                 )
                 self._log(f"link: {self.up.stats.final_line()}")
                 self._log(f"link: {self.down.stats.final_line()}")
-            self._write_json(final=True)
+            if self.config.stats_json:
+                try:
+                    write_json_atomic(self.config.stats_json, self.stats_doc(final=True))
+                except (OSError, ValueError) as exc:
+                    self._warn(f"cannot write {self.config.stats_json}: {exc}")
         self.close()
 
     def close(self) -> None:

@@ -1,10 +1,9 @@
 """Per-direction statistics of the link: counters, delay histograms, summaries, JSON.
 
-The forwarding loop only increments integers and appends two floats per released
-datagram to :class:`array.array` buffers (:meth:`DirectionStats.record`).  The buffers
-are folded into fixed-bin numpy histograms by :meth:`DirectionStats.flush`, which the
-proxy calls about once a second when it has idle time, so memory stays bounded on long
-runs and percentiles never require sorting all samples.
+The forwarding loop records each released datagram into fixed-bin histograms kept as
+plain Python lists (:meth:`DirectionStats.record`, about a microsecond), so memory stays
+bounded on long runs, nothing needs folding later and percentiles only need a cumulative
+sum over a few thousand bins (``itertools.accumulate`` + ``bisect``).
 """
 
 from __future__ import annotations
@@ -14,11 +13,11 @@ import math
 import os
 import tempfile
 import threading
-from array import array
-from collections import Counter
+from bisect import bisect_left
+from collections import Counter, deque
+from collections.abc import Callable
+from itertools import accumulate
 from typing import Any
-
-import numpy as np
 
 from link.config import DirectionConfig
 
@@ -29,12 +28,12 @@ LATE_THRESHOLDS = (0.0005, 0.001)
 BIN_WIDTH = 10e-6
 
 #: Scheduling error range covered by the bins: [-ERROR_LOW, ERROR_HIGH] seconds; values
-#: outside are clipped (min/max stay exact).
+#: outside are clipped into the edge bins (min/max stay exact).
 ERROR_LOW = 0.002
 ERROR_HIGH = 0.05
 
-#: Upper bound on the number of bins of one histogram.
-MAX_BINS = 200_000
+#: Upper bound on the number of bins of one histogram (wider bins beyond that).
+MAX_BINS = 10_000
 
 
 class Histogram:
@@ -52,50 +51,61 @@ class Histogram:
         :data:`MAX_BINS` bins.
     """
 
+    __slots__ = ("lo", "width", "inv", "last", "counts", "total", "sum", "min", "max")
+
     def __init__(self, lo: float, hi: float, width: float = BIN_WIDTH) -> None:
         span = max(hi - lo, width)
         self.width = max(width, span / MAX_BINS)
+        self.inv = 1.0 / self.width
         self.lo = lo
-        self.counts = np.zeros(int(math.ceil(span / self.width)) + 1, dtype=np.int64)
+        self.last = int(math.ceil(span / self.width))
         self.reset()
 
     def reset(self) -> None:
         """Forget all samples."""
-        self.counts[:] = 0
+        self.counts = [0] * (self.last + 1)
         self.total = 0
         self.sum = 0.0
         self.min = math.inf
         self.max = -math.inf
 
-    def add(self, values: np.ndarray) -> None:
-        """Add a batch of samples (seconds)."""
-        if values.size == 0:
-            return
-        idx = ((values - self.lo) * (1.0 / self.width)).astype(np.intp)
-        np.clip(idx, 0, self.counts.size - 1, out=idx)
-        self.counts += np.bincount(idx, minlength=self.counts.size)
-        self.total += int(values.size)
-        self.sum += float(values.sum())
-        self.min = min(self.min, float(values.min()))
-        self.max = max(self.max, float(values.max()))
+    def add(self, value: float) -> None:
+        """Add one sample (seconds); hot path."""
+        i = int((value - self.lo) * self.inv)
+        if i < 0:
+            i = 0
+        elif i > self.last:
+            i = self.last
+        self.counts[i] += 1
+        self.total += 1
+        self.sum += value
+        if value > self.max:
+            self.max = value
+        if value < self.min:
+            self.min = value
 
     def percentiles(self, qs: tuple[float, ...]) -> list[float | None]:
         """Return the *qs*-th percentiles (0..100) in seconds (``None`` if empty)."""
         if self.total == 0:
             return [None] * len(qs)
-        cum = np.cumsum(self.counts)
+        # only the bins between min and max can be non-zero
+        first = self._index(self.min)
+        cum = list(accumulate(self.counts[first : self._index(self.max) + 1]))
         out: list[float | None] = []
-        last = self.counts.size - 1
         for q in qs:
-            idx = int(np.searchsorted(cum, q / 100.0 * self.total, side="left"))
+            idx = first + bisect_left(cum, q / 100.0 * self.total)
             if idx <= 0:
                 out.append(self.min)
-            elif idx >= last:
+            elif idx >= self.last:
                 out.append(self.max)
             else:
                 value = self.lo + (idx + 0.5) * self.width
                 out.append(min(max(value, self.min), self.max))
         return out
+
+    def _index(self, value: float) -> int:
+        """Bin index of *value* (clipped)."""
+        return min(max(int((value - self.lo) * self.inv), 0), self.last)
 
     def percentile(self, q: float) -> float | None:
         """Return the *q*-th percentile (0..100) in seconds, or ``None`` if empty."""
@@ -158,8 +168,6 @@ class DirectionStats:
         self.queue_max = 0
         self.decode_skipped = 0
         self.messages: Counter[str] = Counter()
-        self._delays = array("d")
-        self._errors = array("d")
         low = max(0.0, cfg.delay - cfg.jitter) - ERROR_LOW
         high = cfg.delay + cfg.jitter + ERROR_HIGH
         self.delay = Histogram(low, high)
@@ -168,33 +176,25 @@ class DirectionStats:
         self._interval_out = 0
 
     def record(self, delay: float, error: float) -> None:
-        """Record one released datagram (hot path: two appends and two comparisons)."""
-        self._delays.append(delay)
-        self._errors.append(error)
+        """Record one released datagram (hot path, about a microsecond).
+
+        Parameters
+        ----------
+        delay : float
+            Send time minus arrival time (s).
+        error : float
+            Send time minus scheduled release time (s).
+        """
+        self.delay.add(delay)
+        self.error.add(error)
+        self.interval_error.add(error)
         if error > LATE_THRESHOLDS[0]:
             self.late[0] += 1
             if error > LATE_THRESHOLDS[1]:
                 self.late[1] += 1
 
-    @property
-    def pending_samples(self) -> int:
-        """Number of samples not yet folded into the histograms."""
-        return len(self._delays)
-
-    def flush(self) -> None:
-        """Fold the buffered samples into the histograms."""
-        if not self._delays:
-            return
-        delays, self._delays = self._delays, array("d")
-        errors, self._errors = self._errors, array("d")
-        err = np.frombuffer(errors, dtype=np.float64)
-        self.delay.add(np.frombuffer(delays, dtype=np.float64))
-        self.error.add(err)
-        self.interval_error.add(err)
-
     def interval_line(self, seconds: float) -> str:
         """Summarise the interval since the previous call in one short string."""
-        self.flush()
         rate = (self.packets_out - self._interval_out) / seconds if seconds > 0 else 0.0
         self._interval_out = self.packets_out
         e = self.interval_error.summary_ms(with_mean=False)
@@ -208,7 +208,6 @@ class DirectionStats:
 
     def final_line(self) -> str:
         """Summarise the whole run in one line."""
-        self.flush()
         d = self.delay.summary_ms()
         e = self.error.summary_ms(with_mean=False)
         return (
@@ -230,7 +229,6 @@ class DirectionStats:
         queued : int
             Datagrams currently waiting for release.
         """
-        self.flush()
         return {
             "packets_in": self.packets_in,
             "packets_out": self.packets_out,
@@ -274,9 +272,10 @@ def write_json_atomic(path: str, doc: dict[str, Any]) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".link-stats-", suffix=".tmp", dir=folder)
     try:
+        # one-shot dumps without indent uses the C encoder: short GIL hold
+        text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=2, allow_nan=False)
-            fh.write("\n")
+            fh.write(text + "\n")
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -286,58 +285,72 @@ def write_json_atomic(path: str, doc: dict[str, Any]) -> None:
         raise
 
 
-class JsonWriter:
-    """Background writer of the statistics document.
+class BackgroundWriter:
+    """Helper thread for everything that may block: the JSON file and stderr lines.
 
-    The forwarding thread only builds the dictionary; serialisation and the file system
-    calls (which can take milliseconds) happen on this thread.  Only the newest pending
-    document is kept.
+    The forwarding thread only builds the dictionary / the text; serialisation and the
+    file-system calls (which can take milliseconds), and writes to a stderr pipe that
+    nobody drains, happen here.  Only the newest pending JSON document is kept.
 
     Parameters
     ----------
-    path : str
-        Destination file.
-    on_error : callable
-        Called with a message if a write fails (once per distinct message).
+    path : str or None
+        Destination of the JSON document (``None``: lines only).
+    log : callable
+        Writes one line to stderr (called on this thread).
     """
 
-    def __init__(self, path: str, on_error: Any) -> None:
+    def __init__(self, path: str | None, log: Callable[[str], None]) -> None:
         self.path = path
-        self._on_error = on_error
+        self._log = log
         self._last_error = ""
-        self._pending: dict[str, Any] | None = None
+        self._doc: dict[str, Any] | None = None
+        self._lines: deque[str] = deque(maxlen=1000)
         self._closed = False
         self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name="link-stats-json", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="link-writer", daemon=True)
         self._thread.start()
 
-    def submit(self, doc: dict[str, Any]) -> None:
+    def json(self, doc: dict[str, Any]) -> None:
         """Queue *doc* for writing (replaces a document not yet written)."""
         with self._cond:
-            self._pending = doc
+            self._doc = doc
             self._cond.notify()
 
-    def close(self) -> None:
+    def line(self, text: str) -> None:
+        """Queue one stderr line."""
+        with self._cond:
+            self._lines.append(text)
+            self._cond.notify()
+
+    def close(self, timeout: float = 5.0) -> None:
         """Write what is pending, then stop the thread."""
         with self._cond:
             self._closed = True
             self._cond.notify()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=timeout)
 
     def _run(self) -> None:
         while True:
             with self._cond:
-                while self._pending is None and not self._closed:
+                while self._doc is None and not self._lines and not self._closed:
                     self._cond.wait()
-                doc, self._pending = self._pending, None
+                doc, self._doc = self._doc, None
+                lines = list(self._lines)
+                self._lines.clear()
                 closed = self._closed
-            if doc is not None:
-                try:
-                    write_json_atomic(self.path, doc)
-                except (OSError, ValueError) as exc:
-                    msg = f"cannot write {self.path}: {exc}"
-                    if msg != self._last_error:
-                        self._last_error = msg
-                        self._on_error(msg)
+            for text in lines:
+                self._log(text)
+            if doc is not None and self.path:
+                self._write(doc)
             if closed:
                 return
+
+    def _write(self, doc: dict[str, Any]) -> None:
+        try:
+            write_json_atomic(self.path or "", doc)
+        except (OSError, ValueError) as exc:
+            msg = f"link: warning: cannot write {self.path}: {exc}"
+            if msg != self._last_error:
+                self._last_error = msg
+                self._log(msg)

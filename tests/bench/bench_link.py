@@ -14,9 +14,12 @@ datagrams/s in each direction through a real ``python -m link`` subprocess.  Eac
 payload carries a sequence number and the wall-clock send time taken just before
 ``sendto``; arrivals are stamped by the kernel (``SO_TIMESTAMPNS``, the same clock), so
 the benchmark's own scheduling latency does not pollute the measurement.  Reported per
-direction: added-delay error (measured delay minus the configured delay) p50/p99/max,
-reordered, lost and duplicated datagrams, plus the proxy's own view (its JSON) and its
-CPU use from ``/proc/PID/stat``.
+direction: added-delay error (measured delay minus the configured delay) p50/p99/max and
+the count above 0.5 ms, reordered, lost and duplicated datagrams, plus the proxy's own
+view (``delay_error_ms`` of its JSON), its CPU use (``/proc/PID/stat`` utime+stime over
+the sending window, % of one core), how long it waited on a run queue and how often it
+was preempted (``/proc/PID/schedstat``, ``/proc/PID/status``): on a shared host the tail
+of the error follows the run-queue wait, not the proxy's own timing.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -130,21 +134,43 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
+def _sched(pid: int) -> tuple[float, int]:
+    """Time (s) *pid* waited on a run queue, and its involuntary context switches."""
+    with open(f"/proc/{pid}/schedstat", encoding="ascii") as fh:
+        run_delay = int(fh.read().split()[1]) * 1e-9
+    nvcsw = 0
+    with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith("nonvoluntary_ctxt_switches"):
+                nvcsw = int(line.split()[1])
+    return run_delay, nvcsw
+
+
 def _start_link(args: argparse.Namespace, vport: int, stats: str) -> tuple[subprocess.Popen, int]:
     """Start the link subprocess; return it and its ground port."""
     cmd = [
         sys.executable, "-m", "link",
         "--ground", "udpin:127.0.0.1:0", "--vehicle", f"udpout:127.0.0.1:{vport}",
         "--uplink-delay", str(args.uplink_delay), "--downlink-delay", str(args.downlink_delay),
-        "--stats-json", stats, "--stats-interval", "0", "--quiet", *args.link_args,
+        "--stats-json", stats, "--stats-interval", "0",
+        *([] if args.verbose else ["--quiet"]), *args.link_args,
     ]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     line = proc.stderr.readline()
     if "<->" not in line:
         proc.kill()
         raise SystemExit(f"link did not start: {line!r} {proc.stderr.read()}")
+    echo = sys.stderr if args.verbose else None
+    threading.Thread(target=_copy_lines, args=(proc.stderr, echo), daemon=True).start()
     ground = line.split()[2]  # "udpin:127.0.0.1:PORT"
     return proc, int(ground.split(":")[2])
+
+
+def _copy_lines(src: Any, dst: Any) -> None:
+    """Drain the link's stderr (so it never blocks), echoing it if *dst* is given."""
+    for line in src:
+        if dst is not None:
+            dst.write(line)
 
 
 def _handshake(g: socket.socket, v: socket.socket, gport: int, codec: Codec) -> Any:
@@ -171,8 +197,10 @@ def run_once(args: argparse.Namespace, codec: Codec) -> dict[str, Any]:
         link_v = _handshake(g, v, gport, codec)
         flows = (Flow(), Flow())
         ticks0, t0, cpu0 = _cpu_ticks(proc.pid), time.monotonic(), os.times()
+        sched0 = _sched(proc.pid)
         _pump(args, codec, g, v, ("127.0.0.1", gport), link_v, flows)
         ticks1, t1, cpu1 = _cpu_ticks(proc.pid), time.monotonic(), os.times()
+        sched1 = _sched(proc.pid)
         _drain(args, codec, g, v, flows)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
@@ -189,6 +217,8 @@ def run_once(args: argparse.Namespace, codec: Codec) -> dict[str, Any]:
         "rc": rc,
         "link_cpu": 100.0 * (ticks1 - ticks0) / CLK_TCK / wall,
         "bench_cpu": 100.0 * (cpu1.user - cpu0.user + cpu1.system - cpu0.system) / wall,
+        "runq_ms": (sched1[0] - sched0[0]) * 1e3,
+        "preempted": sched1[1] - sched0[1],
     }
     delays = (args.uplink_delay, args.downlink_delay)
     for d, name in enumerate(NAMES):
@@ -258,17 +288,23 @@ def _flow_figures(flow: Flow, delay: float) -> dict[str, float]:
     }
 
 
+HEADER = (
+    "run dir        sent   recv lost  dup reord |  e2e error ms: p50    p99    max >0.5ms "
+    "| link error ms: p50    p99    max | link cpu% runq-ms preempt | bench cpu%"
+)
+
+
 def _print_run(i: int, r: dict[str, Any]) -> None:
     """Print one run's table rows."""
     for name in NAMES:
         f = r[name]
         lk = r[name]["link"]["delay_error_ms"]
-        sched = r["scheduler"]
         print(
             f"{i:>3} {name:<8} {f['sent']:>6} {f['received']:>6} {f['lost']:>4} "
-            f"{f['reordered']:>4} {f['p50']:>7.3f} {f['p99']:>7.3f} {f['max']:>7.2f} "
-            f"{f['late_0_5']:>5} | {lk['p50']:>6.3f} {lk['p99']:>6.3f} {lk['max']:>7.2f} "
-            f"| {r['link_cpu']:>5.1f} {r['bench_cpu']:>5.1f} | {sched['spin_margin_ms']:.3f} {sched['housekeeping_max_ms']:.2f}"
+            f"{f['duplicates']:>4} {f['reordered']:>5} | {f['p50']:>19.3f} {f['p99']:>6.3f} "
+            f"{f['max']:>6.2f} {f['late_0_5']:>6} | {lk['p50']:>19.3f} {lk['p99']:>6.3f} "
+            f"{lk['max']:>6.2f} | {r['link_cpu']:>9.1f} {r['runq_ms']:>7.1f} "
+            f"{r['preempted']:>7} | {r['bench_cpu']:>10.1f}"
         )
 
 
@@ -283,6 +319,8 @@ def _print_spread(results: list[dict[str, Any]]) -> None:
         print(f"  {name:<8} link-internal p99 {min(vals):7.3f} .. {max(vals):7.3f} ms")
     cpu = [r["link_cpu"] for r in results]
     print(f"  link cpu {min(cpu):.1f} .. {max(cpu):.1f} % of one core")
+    margin = [r["scheduler"]["spin_margin_ms"] for r in results]
+    print(f"  adapted spin margin {min(margin):.3f} .. {max(margin):.3f} ms")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -300,6 +338,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--downlink-delay", type=float, default=0.05)
     p.add_argument("--size", type=int, default=40, help="payload bytes (raw mode)")
     p.add_argument("--mavlink", action="store_true", help="MAVLink SYSTEM_TIME payloads")
+    p.add_argument("--verbose", action="store_true", help="show the link's stderr")
     args = p.parse_args(argv)
     args.link_args = link_args
     return args
@@ -316,16 +355,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{'MAVLink SYSTEM_TIME' if args.mavlink else f'{args.size} B raw'}, "
         f"link args {args.link_args}"
     )
-    print(
-        "run dir        sent   recv lost reor  e2e-error ms: p50     p99     max  >0.5 "
-        "| link-err p50  p99    max | cpu% link bench"
-    )
+    print(f"host load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cpus)")
+    print(HEADER)
     results = []
     for i in range(1, args.runs + 1):
         r = run_once(args, codec)
         results.append(r)
         _print_run(i, r)
     _print_spread(results)
+    print(f"host load average at end: {os.getloadavg()[0]:.2f}")
     return 0 if all(r["rc"] == 0 for r in results) else 1
 
 
