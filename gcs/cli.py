@@ -90,6 +90,9 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
     p.add_argument("--b", type=positive_float, default=None, help="every b_i of eq. (15) (default 2)")
     p.add_argument("--c", type=positive_float, default=None, help="every c_i of eq. (15) (default 5)")
     p.add_argument("--max-tilt-deg", type=positive_float, default=None, help="ground safety limit on tilt (default 35)")
+    p.add_argument("--attitude-lag", type=nonnegative_float, default=None,
+                   help="beyond the paper: the autopilot's first-order roll/pitch lag T [s] to predict and lead "
+                   "(ArduCopter ATC_INPUT_TC: 0.15; default 0 = the paper's theta = theta_d)")
     p.add_argument("--estimate-bias", action="store_true", default=None,
                    help="beyond the paper: estimate and cancel a constant acceleration bias (mass/hover-thrust error)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
@@ -120,7 +123,9 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     yaw_mode = pick(getattr(args, "yaw_mode", None), table, "yaw_mode", "paper")
     max_tilt = float(pick(args.max_tilt_deg, table, "max_tilt_deg", 35.0))
     estimate_bias = bool(pick(args.estimate_bias, table, "estimate_bias", False))
-    unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias"}
+    attitude_lag = float(pick(args.attitude_lag, table, "attitude_lag", 0.0))
+    unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
+                            "attitude_lag"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -131,12 +136,14 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         yaw_mode=yaw_mode,
         limits=SafetyLimits(max_tilt_rad=math.radians(max_tilt)),
         estimate_bias=estimate_bias,
+        attitude_lag_s=attitude_lag,
     )
 
 
 def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     """Build the SimulationConfig (imports the offline simulator, which joins sitl_vehicle)."""
     from gcs.offline import SimulationConfig
+    from sitl_vehicle.onboard import ATTITUDE_RESPONSES
     from sitl_vehicle.params import OnboardGains, VehicleParams, dataclass_from_mapping
 
     sim = dict(toml.get("simulation", {}))
@@ -172,6 +179,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         "seed",
         "jitter",
         "measure_delay",
+        "attitude_response",
     }
     unknown = set(sim) - known
     if unknown:
@@ -194,6 +202,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         seed=int(pick(args.seed, sim, "seed", 0)),
         jitter_s=float(pick(args.jitter, sim, "jitter", 0.0)),
         measure_delay=bool(pick(args.measure_delay, sim, "measure_delay", False)),
+        attitude_tc_s=ATTITUDE_RESPONSES[pick(args.attitude_response, sim, "attitude_response", "paper")],
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
     )
@@ -230,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=None, help="noise and jitter seed (default 0)")
     sim.add_argument("--jitter", type=nonnegative_float, default=None,
                      help="uplink delay jitter, uniform +-S, FIFO kept [s] (default 0)")
+    sim.add_argument("--attitude-response", choices=("paper", "ardupilot", "px4"), default=None,
+                     help="the plant's attitude response ahead of eq. (3): paper (none), ardupilot (first-order "
+                     "0.15 s, ATC_INPUT_TC), px4 (first-order 1/6.5 s) (default paper)")
     sim.add_argument("--measure-delay", action="store_true", default=None,
                      help="beyond the paper: horizon = measured round trip (uplink + downlink)")
     sim.add_argument("--no-figures", action="store_true", help="skip fig3-5")
@@ -266,6 +278,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def identified_lag(series, columns, delay_s: float, window: tuple[float, float] = (5.0, 45.0)) -> dict | None:  # noqa: ANN001
+    """The first-order attitude lag identified from commanded vs flown roll/pitch (or None)."""
+
+    from gcs.identification import identify_attitude_lag
+
+    if series.size == 0:
+        return None
+    col = {n: i for i, n in enumerate(columns)}
+    t = series[:, col["t"]]
+    m = (t >= window[0]) & (t <= window[1])
+    est = identify_attitude_lag(
+        t[m], series[m][:, [col["roll_cmd"], col["pitch_cmd"]]], series[m][:, [col["roll"], col["pitch"]]], delay_s
+    )
+    return None if est is None else est.as_dict()
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``gcs simulate``: one offline run, results into --out."""
     from gcs.offline import COLUMNS, config_summary
@@ -285,6 +313,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary = config_summary(config)
     summary.update(result.metrics.as_dict())
     summary["sim_wall_s"] = result.sim_wall_s
+    summary["identified_attitude_lag"] = identified_lag(result.series, COLUMNS, config.plant_delay_s)
     summary["engine"] = args.engine
     summary["realtime_factor"] = result.series[-1, 0] / result.sim_wall_s if result.series.size else None
     summary.update(result.counters)

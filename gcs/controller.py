@@ -75,6 +75,11 @@ class ControllerConfig:
         the predictor and cancel it in the law (``paper`` scheme only).
     bias_gains : tuple of 4 floats or None
         l for (z, psi, x, y); None means :func:`gcs.stability.default_bias_gain`.
+    attitude_lag_s : float
+        Beyond the paper: the autopilot's first-order roll/pitch lag T [s]
+        (ArduCopter: ATC_INPUT_TC = 0.15).  The predictor integrates the lag
+        and the commanded angles lead the law's by T d/dt (the lag's inverse),
+        so the lagged attitude is the law's (``paper`` scheme only).
     """
 
     scheme: str = "paper"
@@ -86,6 +91,7 @@ class ControllerConfig:
     gravity: float = GRAVITY_M_S2
     estimate_bias: bool = False
     bias_gains: tuple[float, ...] | None = None
+    attitude_lag_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -94,6 +100,8 @@ class ControllerConfig:
             raise ValueError(f"unknown yaw mode {self.yaw_mode!r}; choose one of {', '.join(YAW_MODES)}")
         if not (self.tau >= 0.0 and math.isfinite(self.tau)):
             raise ValueError(f"tau must be a finite delay >= 0 s, got {self.tau}")
+        if not (0.0 <= self.attitude_lag_s < 2.0):
+            raise ValueError(f"attitude lag must be in [0, 2) s, got {self.attitude_lag_s}")
         if self.uses_predictor:
             check_predictor_gains(self.tau, self.resolved_predictor_gains)
             if self.estimate_bias:
@@ -186,12 +194,17 @@ class GroundController:
     _last_t: float | None = field(default=None, init=False)
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
+    _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
         if cfg.uses_predictor:
             self.predictor = StatePredictor(
-                cfg.tau, cfg.resolved_predictor_gains, cfg.gravity, bias_gains=cfg.resolved_bias_gains
+                cfg.tau,
+                cfg.resolved_predictor_gains,
+                cfg.gravity,
+                bias_gains=cfg.resolved_bias_gains,
+                attitude_lag_s=cfg.attitude_lag_s,
             )
         if cfg.scheme == "fsa":
             self.open_loop = OpenLoopPredictor(cfg.tau, cfg.gravity)
@@ -214,6 +227,15 @@ class GroundController:
         if self.open_loop is not None:
             self.open_loop.tau = tau
 
+    def set_attitude_lag(self, lag_s: float) -> None:
+        """Start modelling the autopilot's first-order attitude lag (e.g. once identified in flight)."""
+        self.config = replace(self.config, attitude_lag_s=lag_s)
+        if self.predictor is not None:
+            self.predictor.attitude_lag_s = lag_s
+            if self._last_angles is not None:
+                self.predictor.attitude = list(self._last_angles)
+        self._last_law_angles = None
+
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
         if self.predictor is not None:
@@ -221,6 +243,7 @@ class GroundController:
         self._last_t = t
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
+        self._last_law_angles = None
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -284,6 +307,15 @@ class GroundController:
             thrust_limited = True
         nu_z = min(nu_z, cfg.gravity - ASSUMPTION5_MARGIN_M_S2)
         roll, pitch = attitude_from_inputs(*control.u2)  # eq. (4)
+        if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor:
+            # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
+            if self._last_law_angles is not None and dt > 0.0:
+                lead_roll = cfg.attitude_lag_s * (roll - self._last_law_angles[0]) / dt
+                lead_pitch = cfg.attitude_lag_s * (pitch - self._last_law_angles[1]) / dt
+            else:
+                lead_roll = lead_pitch = 0.0
+            self._last_law_angles = (roll, pitch)
+            roll, pitch = roll + lead_roll, pitch + lead_pitch
         tilt_limited = False
         if abs(roll) > lim.max_tilt_rad or abs(pitch) > lim.max_tilt_rad:
             roll = max(-lim.max_tilt_rad, min(lim.max_tilt_rad, roll))

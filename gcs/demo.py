@@ -105,6 +105,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         vehicle_argv += ["--mass-error", str(args.mass_error)]
     if args.noise_pos:
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
+    if args.attitude_response != "paper":
+        vehicle_argv += ["--attitude-response", args.attitude_response]
     vehicle = Child(
         "sitl_vehicle",
         vehicle_argv,
@@ -164,6 +166,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         ("--max-tilt-deg", args.max_tilt_deg),
         ("--config", args.config),
         ("--hover-thrust", args.hover_thrust),
+        ("--attitude-lag", args.attitude_lag),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]
@@ -171,6 +174,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         ("--quiet", args.quiet),
         ("--estimate-bias", args.estimate_bias),
         ("--measure-delay", args.measure_delay),
+        ("--identify-attitude-lag", args.identify_attitude_lag),
     ):
         if on:
             gcs_argv.append(flag)
@@ -229,6 +233,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
             "jitter": args.jitter,
             "mass_error": args.mass_error,
             "noise_pos": args.noise_pos,
+            "attitude_response": args.attitude_response,
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
@@ -254,6 +259,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     from gcs.metrics import COLUMNS
     from gcs.offline import SimulationConfig, config_summary, simulate
     from gcs.results import write_json, write_series
+    from sitl_vehicle.onboard import ATTITUDE_RESPONSES
 
     sim_config = SimulationConfig(
         controller=config.controller,
@@ -265,6 +271,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         mass_error=plant.get("mass_error", 0.0),
         noise_pos_m=plant.get("noise_pos", 0.0),
         measure_delay=config.measure_delay,
+        attitude_tc_s=ATTITUDE_RESPONSES[plant.get("attitude_response", "paper")],
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)

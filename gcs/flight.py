@@ -64,6 +64,11 @@ class FlightConfig:
     measure_delay : bool
         Beyond the paper: set the predictor horizon to the TIMESYNC round trip
         (uplink + downlink) and follow it during the flight.
+    identify_attitude_lag : bool
+        Beyond the paper: fit the autopilot's first-order roll/pitch lag to
+        ATTITUDE against the commands over ``identify_window_s`` (mission
+        time) and from then on predict and lead it.  The fit is reported
+        in any case.
     out : Path
     quiet : bool
     """
@@ -80,6 +85,8 @@ class FlightConfig:
     hover_thrust: float | None = None
     set_thrust_option: bool = True
     measure_delay: bool = False
+    identify_attitude_lag: bool = False
+    identify_window_s: tuple[float, float] = (5.0, 12.0)
     out: Path = Path("runs/fly")
     quiet: bool = False
 
@@ -170,6 +177,48 @@ def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> No
     _say(config, f"armed in {profile.attitude_mode}")
 
 
+def _identify(rows: list[tuple], window: tuple[float, float], delay_s: float) -> dict | None:
+    """Fit the attitude lag on the rows whose time lies in ``window`` (None if not excited)."""
+    from gcs.identification import identify_attitude_lag
+
+    if not rows:
+        return None
+    data = np.array(rows, dtype=float)
+    col = {n: i for i, n in enumerate(FLIGHT_COLUMNS)}
+    t = data[:, col["t"]]
+    m = (t >= window[0]) & (t <= window[1])
+    est = identify_attitude_lag(
+        t[m], data[m][:, [col["roll_cmd"], col["pitch_cmd"]]], data[m][:, [col["roll"], col["pitch"]]], delay_s
+    )
+    return None if est is None else est.as_dict()
+
+
+def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) -> None:  # noqa: ANN001
+    """After the mission: idle on the ground, or hand over to the autopilot's LAND mode if airborne."""
+    tel = client.telemetry
+    client.poll()
+    on_ground = tel.position is not None and tel.position[2] > -0.05 and abs(tel.position[5]) < 0.1
+    if on_ground or not tel.armed:
+        for _ in range(5):
+            client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
+            client.pump(0.02)
+        summary["ended"] = "landed"
+        return
+    _say(config, "mission over while airborne: switching to LAND")
+    try:
+        client.command_long(
+            mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, profile.land_mode_number)
+        )
+    except ConnectionFailed as exc:
+        _say(config, f"warning: LAND not acknowledged: {exc}")
+    end = time.monotonic() + 15.0
+    while time.monotonic() < end and tel.armed:
+        client.pump(0.1)
+        if tel.position is not None and tel.position[2] > -0.02 and abs(tel.position[5]) < 0.05:
+            break
+    summary["ended"] = "LAND mode"
+
+
 def run_flight(config: FlightConfig) -> dict:
     """Fly the mission; return the summary (also written to out/summary.json)."""
     out = Path(config.out)
@@ -197,6 +246,7 @@ def run_flight(config: FlightConfig) -> dict:
         start_state = tel.reduced_state()
         mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
         controller = GroundController(config.controller, mission)
+        identified = None
         horizons = []
         rtt0 = client.measured_rtt()
         if config.measure_delay and rtt0 is not None:
@@ -284,6 +334,14 @@ def run_flight(config: FlightConfig) -> dict:
                 failure = "tilt past 80 deg"
                 diverged_at = t
                 break
+            if identified is None and t >= config.identify_window_s[1]:
+                identified = _identify(rows, config.identify_window_s, client.measured_rtt() or config.controller.tau)
+                summary["identified_attitude_lag_in_flight"] = identified
+                if identified and config.identify_attitude_lag and config.controller.uses_predictor:
+                    controller.set_attitude_lag(identified["time_constant_s"])
+                    _say(config, f"\nidentified attitude lag {identified['time_constant_s'] * 1000:.0f} ms "
+                                 f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
+                identified = identified or {}
             if t >= next_sync:
                 rtt_now = client.measured_rtt()
                 if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
@@ -306,10 +364,7 @@ def run_flight(config: FlightConfig) -> dict:
             tick += 1
         if not config.quiet:
             sys.stderr.write("\n")
-        # landed (or aborted): idle thrust, then disarm
-        for _ in range(5):
-            client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
-            client.pump(0.02)
+        finish(client, profile, config, summary)
         try:
             result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,))
             summary["disarm_result"] = int(result)
@@ -348,6 +403,8 @@ def run_flight(config: FlightConfig) -> dict:
         b=list(config.controller.gains.b),
         c=list(config.controller.gains.c),
     )
+    summary["identified_attitude_lag"] = _identify(rows, (5.0, 45.0), rtt or config.controller.tau)
+    summary["attitude_lag_s"] = config.controller.attitude_lag_s
     write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
     figures = write_figures(out, series, FLIGHT_COLUMNS, horizon) if len(series) > 10 else []
     summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *figures]

@@ -53,6 +53,12 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     demo.add_argument("--mass-error", type=float, default=0.0, help="the SITL's true mass = nominal x (1 + F)")
     demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
+    demo.add_argument(
+        "--attitude-response",
+        choices=("paper", "ardupilot", "px4"),
+        default="paper",
+        help="the SITL's attitude response ahead of eq. (3) (default paper)",
+    )
     demo.add_argument("--no-offline", action="store_true", help="skip the offline side-by-side")
 
 
@@ -72,6 +78,11 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         help="refuse to fly instead of setting GUID_OPTIONS bit 3 when it is missing",
     )
     p.add_argument("--connect-timeout", type=positive_float, default=15.0, help="wait for HEARTBEAT [s] (default 15)")
+    p.add_argument(
+        "--identify-attitude-lag",
+        action="store_true",
+        help="beyond the paper: fit the autopilot's attitude lag in flight (5-12 s) and predict it from then on",
+    )
     p.add_argument(
         "--measure-delay",
         action="store_true",
@@ -102,6 +113,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         hover_thrust=args.hover_thrust,
         set_thrust_option=not args.no_set_thrust_option,
         measure_delay=args.measure_delay,
+        identify_attitude_lag=args.identify_attitude_lag,
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),
         quiet=args.quiet,

@@ -32,7 +32,7 @@ from sitl_vehicle.dynamics import (
     rk4_step,
     tilt_rad,
 )
-from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget, onboard_control
+from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget, FirstOrderShaping, onboard_control
 from sitl_vehicle.params import OnboardGains, VehicleParams
 
 
@@ -66,6 +66,9 @@ class SimulationConfig:
         (uplink + downlink, what TIMESYNC gives) and time-stamps measurements by
         their arrival (it cannot know the downlink delay alone).  Without it the
         horizon is controller.tau and measurement times are exact.
+    attitude_tc_s : float
+        The vehicle's attitude response ahead of eq. (3): first-order shaping
+        time constant (0 = the paper's loop; 0.15 = ArduCopter's ATC_INPUT_TC) [s].
     seed : int
     vehicle : VehicleParams
         Nominal vehicle parameters.
@@ -84,6 +87,7 @@ class SimulationConfig:
     noise_vel_m_s: float = 0.0
     jitter_s: float = 0.0
     measure_delay: bool = False
+    attitude_tc_s: float = 0.0
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     onboard: OnboardGains = field(default_factory=OnboardGains)
@@ -164,6 +168,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
     origin = config.mission.origin
     state = initial_state(origin[0], origin[1], 0.0, origin[2])
     reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
+    shaping = FirstOrderShaping(config.attitude_tc_s)
     uplink: deque[tuple[float, AttitudeTarget]] = deque()
     downlink: deque[tuple[float, list[float]]] = deque()
     rows = []
@@ -224,7 +229,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         if reference.target is None:
             thrust, torque = 0.0, (0.0, 0.0, 0.0)  # armed, idle, waiting for setpoints
         else:
-            thrust, torque = onboard_control(state, reference, believed, config.onboard)
+            thrust, torque = onboard_control(state, shaping.apply(dt, reference), believed, config.onboard)
         state = rk4_step(state, thrust, torque, plant, dt)
         contact = apply_ground_contact(state, thrust, plant)
         state = contact.state
@@ -276,6 +281,7 @@ def config_summary(config: SimulationConfig) -> dict:
         "noise_vel_m_s": config.noise_vel_m_s,
         "jitter_s": config.jitter_s,
         "measure_delay": config.measure_delay,
+        "attitude_tc_s": config.attitude_tc_s,
         "estimate_bias": ctrl.estimate_bias,
         "horizon_s": ctrl.tau if not config.measure_delay else config.plant_delay_s + config.downlink_delay_s,
         "seed": config.seed,

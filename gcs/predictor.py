@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.reduced_model import GRAVITY_M_S2, horizontal_accel
+from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, horizontal_accel, inputs_from_attitude
 from gcs.stability import check_predictor_gains
 
 #: Oldest measurement (relative to the ground's clock) the open-loop predictor can use [s].
@@ -57,6 +57,12 @@ class StatePredictor:
         acceleration-bias state per velocity channel (z, psi, x, y),
         d_hat' = l e_p(t - tau), added to the acceleration rows of eq. (7).
         None (default) is the paper's predictor.
+    attitude_lag_s : float
+        Beyond the paper (README, "lag-aware prediction"): the vehicle's
+        roll/pitch follow the commanded eq. (4) angles through a first-order
+        lag with this time constant [s]; the predictor integrates that lag
+        and uses the lagged angles in the a_p4 row of eq. (7).  0 (default)
+        is the paper's assumption theta = theta_d.
 
     Notes
     -----
@@ -68,6 +74,9 @@ class StatePredictor:
     gains: Sequence[float]
     gravity: float = GRAVITY_M_S2
     bias_gains: Sequence[float] | None = None
+    attitude_lag_s: float = 0.0
+    #: Predicted (roll, pitch) of a vehicle whose attitude lags its target (first order) [rad].
+    attitude: list[float] = field(default_factory=lambda: [0.0, 0.0])
     #: Estimated acceleration bias (z, psi, x, y) [m/s^2, rad/s^2, m/s^2, m/s^2].
     bias: list[float] = field(default_factory=lambda: [0.0] * 4)
     predicted_state: list[float] = field(default_factory=lambda: [0.0] * 8)
@@ -103,6 +112,7 @@ class StatePredictor:
         self.predicted_state = list(measured_state)
         self.injection = [0.0] * 8
         self.bias = [0.0] * 4
+        self.attitude = [0.0, 0.0]
         self._times = deque([t])
         self._history = deque([list(measured_state)])
         self._last_measurement = (t, list(measured_state))
@@ -136,6 +146,7 @@ class StatePredictor:
 
     def step(self, dt: float, u1: Sequence[float], u2: Sequence[float]) -> list[float]:
         """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt)."""
+        u2_command = u2
         k, e, a = self.gains, self.injection, self.predicted_state
         d = self.bias
         half_dt2 = 0.5 * dt * dt
@@ -145,6 +156,12 @@ class StatePredictor:
         thrust_scale = 1.0 - d[0] / g
         acc_z = u1[0] + k[2] * e[2] + d[0] * (g - u1[0]) / g
         acc_psi = u1[1] + k[3] * e[3] + d[1]
+        if self.attitude_lag_s > 0.0:  # the autopilot's first-order attitude lag (beyond the paper)
+            u2 = inputs_from_attitude(*self.attitude)
+            roll_cmd, pitch_cmd = attitude_from_inputs(*u2_command)
+            decay = math.exp(-dt / self.attitude_lag_s)
+            self.attitude = [roll_cmd + (self.attitude[0] - roll_cmd) * decay,
+                             pitch_cmd + (self.attitude[1] - pitch_cmd) * decay]
         # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
         hx, hy = horizontal_accel(g + (u1[0] - g) * thrust_scale, a[1], u2, g)
         acc_x = hx + k[6] * e[6] + d[2]

@@ -45,7 +45,13 @@ from sitl_vehicle.dynamics import (
     rk4_step,
 )
 from sitl_vehicle.flavour import Flavour
-from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget, onboard_control, wrap_angle
+from sitl_vehicle.onboard import (
+    AttitudeReference,
+    AttitudeTarget,
+    FirstOrderShaping,
+    onboard_control,
+    wrap_angle,
+)
 from sitl_vehicle.paramtable import ParamTable
 from sitl_vehicle.wire import GuidedSetpoint, SetpointRejected, limit_lean
 
@@ -199,6 +205,7 @@ class Autopilot:
         self.landed_since: float | None = 0.0
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.shaping.reset()
 
     # ------------------------------------------------------------------ params
     def refresh_params(self) -> None:
@@ -217,6 +224,9 @@ class Autopilot:
         self.kpos = p.get("PSC_POSZ_P")
         self.kvel = p.get("PSC_VELZ_P")
         self.shape_accel = p.get("WPNAV_ACCEL_Z") / 100.0
+        tc = p.get("ATC_INPUT_TC")
+        if not hasattr(self, "shaping") or self.shaping.time_constant_s != tc:
+            self.shaping = FirstOrderShaping(tc)
         self.accel_limit = 0.5 * self.believed.gravity_m_s2
         if hasattr(self, "reference"):
             self.reference.gap_s = self.gains.derivative_gap_s
@@ -332,6 +342,7 @@ class Autopilot:
         self.armed = True
         self.crashed = False
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.shaping.reset()
         self.vertical.reset()
         self.demand = None
         self.timed_out = False
@@ -357,6 +368,7 @@ class Autopilot:
         self.armed = False
         self.demand = None
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.shaping.reset()
         self.vertical.reset()
         self.thrust_n = 0.0
         self.throttle_in = 0.0
@@ -424,7 +436,9 @@ class Autopilot:
             self.throttle_in = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
         a, pt, yw = ref.angles
         ref.target = AttitudeTarget(a, pt, yw, None, nu_z)
-        return onboard_control(s, ref, b, self.gains)
+        # the autopilot's own attitude response ahead of eq. (3) (ATC_INPUT_TC; 0 = the paper's loop)
+        shaped = self.shaping.apply(self.dt, ref)
+        return onboard_control(s, shaped, b, self.gains)
 
     def step(self, now: float) -> None:
         """Advance the airframe by one step ``dt`` starting at vehicle time ``now``."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sitl_vehicle.onboard import ATTITUDE_RESPONSES
 from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
 
 if sys.version_info >= (3, 11):
@@ -58,7 +59,7 @@ GAIN_OPTIONS = {
 }
 #: Top-level keys a --config file may hold (besides the [vehicle], [onboard], [params] tables).
 CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", "noise_pos",
-               "noise_vel", "seed", "quiet", "status_interval")
+               "noise_vel", "seed", "quiet", "status_interval", "attitude_response")
 
 
 def _param_list() -> str:
@@ -92,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-vel", type=float, default=None, metavar="M",
                    help="std dev of Gaussian noise on reported velocity [m/s] (SIM_NOISE_VEL)")
     p.add_argument("--seed", type=int, default=None, help="telemetry noise seed (default 0)")
+    p.add_argument("--attitude-response", default=None, choices=sorted(ATTITUDE_RESPONSES),
+                   help="attitude response ahead of eq. (3): paper (none), ardupilot (first-order input "
+                   "shaping, ATC_INPUT_TC = 0.15 s), px4 (first-order, T = 1/MC_ROLL_P = 0.154 s); "
+                   "sets ATC_INPUT_TC (default paper)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter at start (repeatable, applied last)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="configuration file")
@@ -210,6 +215,11 @@ def settings_from_args(argv: list[str] | None) -> Settings:
                       ("noise_vel", "SIM_NOISE_VEL")):
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))
+    response = args.attitude_response or data.get("attitude_response")
+    if response is not None:
+        if response not in ATTITUDE_RESPONSES:
+            raise UsageError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSES)})")
+        params.insert(0, ("ATC_INPUT_TC", ATTITUDE_RESPONSES[response]))
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))

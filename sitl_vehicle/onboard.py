@@ -171,3 +171,55 @@ def reduced_inputs_from_attitude(roll: float, pitch: float) -> tuple[float, floa
 def attitude_from_reduced_inputs(nu_x: float, nu_y: float) -> tuple[float, float]:
     """Eq. (4): theta_d = atan(nu_x), phi_d = atan(nu_y / sqrt(1 + nu_x^2)); returns (roll, pitch)."""
     return math.atan(nu_y / math.sqrt(1.0 + nu_x * nu_x)), math.atan(nu_x)
+
+
+@dataclass
+class FirstOrderShaping:
+    """Attitude-response model of a real autopilot, ahead of the paper's eq. (3) loop.
+
+    Beyond the paper (issue: "real autopilots steer slower than eq. 3"):
+    ArduCopter shapes the attitude target with its input time constant
+    ATC_INPUT_TC (0.15 s by default) before its attitude controller; PX4's
+    attitude P loop (MC_ROLL_P = 6.5) gives a first-order response with
+    T = 1 / 6.5 s.  Both are modelled as a first-order lag of roll and pitch
+    targets, theta_f' = (theta_d - theta_f) / T, whose rate and acceleration
+    become the eq. (3) feed-forward.  Yaw is not shaped.
+
+    Attributes
+    ----------
+    time_constant_s : float
+        T [s]; 0 disables the stage (the paper's pure eq. 3).
+    """
+
+    time_constant_s: float
+    angles: tuple[float, float] = (0.0, 0.0)
+    rates: tuple[float, float] = (0.0, 0.0)
+
+    def reset(self, roll: float = 0.0, pitch: float = 0.0) -> None:
+        """Start from a level (or given) attitude at rest."""
+        self.angles = (roll, pitch)
+        self.rates = (0.0, 0.0)
+
+    def apply(self, dt: float, reference: AttitudeReference) -> AttitudeReference:
+        """Advance the lag by ``dt`` toward ``reference`` and return the shaped reference."""
+        tc = self.time_constant_s
+        if tc <= 0.0 or reference.target is None:
+            return reference
+        decay = math.exp(-dt / tc)
+        targets = reference.angles[:2]
+        new = tuple(t + (f - t) * decay for f, t in zip(self.angles, targets))
+        rates = tuple((t - f) / tc for f, t in zip(new, targets))
+        accels = tuple((tr - r) / tc for r, tr in zip(rates, reference.rates[:2]))
+        self.angles, self.rates = new, rates  # type: ignore[assignment]
+        return AttitudeReference(
+            gap_s=reference.gap_s,
+            target=reference.target,
+            received_at=reference.received_at,
+            angles=(new[0], new[1], reference.angles[2]),
+            rates=(rates[0], rates[1], reference.rates[2]),
+            accels=(accels[0], accels[1], reference.accels[2]),
+        )
+
+
+#: Attitude-response presets: ``--attitude-response NAME`` -> first-order time constant [s].
+ATTITUDE_RESPONSES = {"paper": 0.0, "ardupilot": 0.15, "px4": 1.0 / 6.5}

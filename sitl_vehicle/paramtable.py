@@ -98,6 +98,9 @@ SPECS: tuple[ParamSpec, ...] = (
               "nominal mass the vehicle believes [kg]"),
     ParamSpec("SIM_MASS_ERR", 0.0, REAL32, -0.99, 10.0,
               "true mass = SIM_MASS * (1 + SIM_MASS_ERR)"),
+    ParamSpec("ATC_INPUT_TC", 0.0, REAL32, 0.0, 1.0,
+              "attitude input shaping time constant [s] ahead of eq. (3); 0 = the paper's loop "
+              "(--attitude-response ardupilot sets 0.15, ArduCopter's default)"),
     ParamSpec("SIM_NOISE_POS", 0.0, REAL32, 0.0, 100.0,
               "std dev of Gaussian noise on LOCAL_POSITION_NED x,y,z [m]"),
     ParamSpec("SIM_NOISE_VEL", 0.0, REAL32, 0.0, 100.0,
