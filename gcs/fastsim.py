@@ -16,28 +16,42 @@ in the same floating-point order, so that it gives the same trajectory:
   prediction (``fsa``), or the measured state (``none``, ``ideal``), the
   law (15), the command shaping with the safety limits, both yaw modes;
 * mission (17) with its take-off, blends and landing;
-* mass error and Gaussian measurement noise.
+* mass error, Gaussian measurement noise, uplink jitter;
+* beyond the paper, as in the reference: the measured-delay horizon
+  (``SimulationConfig.measure_delay``) and the bias-estimating predictor
+  (``ControllerConfig.estimate_bias``).
 
 Agreement
 ---------
 The kernel evaluates every expression in the reference's order, calls the
-same C math library (``sin``, ``cos``, ``tanh``, ``atan``, ...) and gets
-every constant that the reference computes with Python's ``**`` from
-Python, so for the ``paper``, ``none`` and ``ideal`` schemes it is
-bit-for-bit identical to the reference (checked in ``tests/test_fastsim.py``).
-For ``fsa`` the reference evaluates ``cos`` and ``sin`` of its piecewise
-yaw with numpy, whose SIMD kernels may round differently from the C
-library in the last bit; the sums use numpy's pairwise summation, which is
-replicated exactly.  The difference stays below 1e-12 m over a 50 s mission.
+same C math library (``sin``, ``cos``, ``tanh``, ``atan``, ...), gets every
+constant that the reference computes with Python's ``**`` from Python, and
+replicates numpy's pairwise summation where the reference uses ``np.sum``
+(scheme ``fsa``), so it reproduces the reference bit for bit on the
+development machine (x86-64, numpy 2.4, numba 0.68): every column of the
+series, the metrics and the counters, for every scheme, both yaw modes, mass
+error, noise, and uplink/downlink delays.  The one place where the two could
+part on another platform is ``fsa``'s ``np.cos``/``np.sin``, which numpy may
+evaluate with its own SIMD code instead of the C library (last-bit
+differences); ``tests/test_fastsim.py`` therefore asks for 1e-9 on every
+column rather than bit equality.
 
 Noise
 -----
 The reference draws ``random.Random(seed).gauss`` six times per control
-tick.  Here the same Mersenne-Twister stream is produced in bulk by numpy
+tick (and ``random.Random(seed + 1).uniform`` once per command for the
+jitter).  Here the same Mersenne-Twister stream is produced in bulk by numpy
 (``RandomState`` seeded with the *state* of ``random.Random(seed)``: both
 turn two 32-bit words into a double the same way), and the kernel applies
 the Box-Muller transform of :meth:`random.Random.gauss`, pairs and caching
-included, so the noise sequence is identical.
+included, so the noise sequence is identical (the jitter uses the same
+bulk stream and ``random.uniform``'s formula).
+
+Keeping in step
+---------------
+Any change of behaviour in the reference modules has to be mirrored in
+:func:`_kernel`; ``tests/test_fastsim.py`` runs both paths on short missions
+for every scheme and fails on any drift.
 
 Compilation
 -----------
@@ -52,6 +66,7 @@ import math
 import random
 import time
 from collections.abc import Callable
+from dataclasses import MISSING, fields, is_dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -73,6 +88,29 @@ REASONS = {
 }
 _TWOPI = 2.0 * math.pi  # random.TWOPI
 _RAD_TO_DEG = 180.0 / math.pi  # CPython's math.degrees factor
+#: The series columns the kernel writes (checked against gcs.metrics.COLUMNS at run time).
+KERNEL_COLUMNS = (
+    "t",
+    "x",
+    "y",
+    "z",
+    "psi",
+    "x_d",
+    "y_d",
+    "z_d",
+    "psi_d",
+    "x_p",
+    "y_p",
+    "z_p",
+    "psi_p",
+    "roll",
+    "pitch",
+    "roll_cmd",
+    "pitch_cmd",
+    "nu_z",
+    "nu_psi",
+    "tilt_deg",
+)
 #: Seconds the last :func:`warm_up` took (compile or cache load), None before.
 JIT_SECONDS: float | None = None
 
@@ -152,9 +190,7 @@ def _desired(
 # full model, eq. (1) (sitl_vehicle.dynamics)
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _derivative(
-    s: np.ndarray, f: float, t0: float, t1: float, t2: float, veh: np.ndarray, out: np.ndarray
-) -> None:
+def _derivative(s: np.ndarray, f: float, t0: float, t1: float, t2: float, veh: np.ndarray, out: np.ndarray) -> None:
     """Right-hand side of eq. (1) into out."""
     m, ixx, iyy, izz, g = veh[0], veh[1], veh[2], veh[3], veh[4]
     phi, theta, psi = s[6], s[7], s[8]
@@ -229,9 +265,7 @@ def _tilt(s: np.ndarray) -> float:
 # onboard loop, eqs. (2)-(3) (sitl_vehicle.onboard.onboard_control)
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _onboard(
-    s: np.ndarray, ref: np.ndarray, yaw_paper: bool, bel: np.ndarray, onb: np.ndarray
-) -> tuple:
+def _onboard(s: np.ndarray, ref: np.ndarray, yaw_paper: bool, bel: np.ndarray, onb: np.ndarray) -> tuple:
     """Thrust f and torque nu of eq. (2) with the attitude law (3).
 
     ref = [angles(3), rates(3), accels(3), thrust_accel, yaw_accel, received_at].
@@ -444,8 +478,21 @@ def _open_loop_predict(
 
 
 @njit(cache=True)
-def _backstepping(des: np.ndarray, ap: np.ndarray, corr: np.ndarray, b: np.ndarray, c: np.ndarray, g: float) -> tuple:
-    """The law (15) with the predicted errors (14); returns (nu_z, nu_psi, nu_x, nu_y, assumption5_violated)."""
+def _backstepping(
+    des: np.ndarray,
+    ap: np.ndarray,
+    corr: np.ndarray,
+    b: np.ndarray,
+    c: np.ndarray,
+    g: float,
+    has_bias: bool,
+    bias: np.ndarray,
+) -> tuple:
+    """The law (15) with the predicted errors (14); returns (nu_z, nu_psi, nu_x, nu_y, assumption5_violated).
+
+    With ``has_bias`` the estimated bias (beyond the paper, gcs.backstepping) is cancelled:
+    on z as a thrust-scale error, on psi, x, y subtracted from the acceleration commands.
+    """
     # --- z, psi: a_d1 = (z_d, psi_d); d/dt a_p1 = a_p2 + K1 e_p1(t - tau), eq. (7), first row
     u1_0 = 0.0
     u1_1 = 0.0
@@ -458,9 +505,9 @@ def _backstepping(des: np.ndarray, ap: np.ndarray, corr: np.ndarray, b: np.ndarr
         e_s2 = u_a - ap[2 + i]  # eq. (14)
         u = u_a_dot + b[2 + i] * math.tanh(c[2 + i] * e_s2)  # eq. (15)
         if i == 0:
-            u1_0 = u
+            u1_0 = (u - bias[0]) / (1.0 - bias[0] / g) if has_bias else u
         else:
-            u1_1 = u
+            u1_1 = u - bias[1] if has_bias else u
     # --- x, y: a_d3 = (x_d, y_d); eq. (7), third row
     v0 = 0.0
     v1 = 0.0
@@ -472,6 +519,8 @@ def _backstepping(des: np.ndarray, ap: np.ndarray, corr: np.ndarray, b: np.ndarr
         u_b_dot = ad3_ddot + b[4 + i] * c[4 + i] * (1.0 - th * th) * (ad3_dot - ap3_dot)
         e_s4 = u_b - ap[6 + i]  # eq. (14)
         v = u_b_dot + b[6 + i] * math.tanh(c[6 + i] * e_s4)  # eq. (15)
+        if has_bias:
+            v -= bias[2 + i]
         if i == 0:
             v0 = v
         else:
@@ -485,7 +534,10 @@ def _backstepping(des: np.ndarray, ap: np.ndarray, corr: np.ndarray, b: np.ndarr
     cp, sp = math.cos(ap[1]), math.sin(ap[1])  # G(psi_p1)
     gx = cp * v0 + sp * v1
     gy = sp * v0 - cp * v1
-    inv = 1.0 / (nu_z - g)
+    scale = 1.0 - bias[0] / g if has_bias else 1.0
+    den = (nu_z - g) * scale
+    den = -ASSUMPTION5_MARGIN_M_S2 if -ASSUMPTION5_MARGIN_M_S2 < den else den  # min(den, -margin)
+    inv = 1.0 / den
     return nu_z, u1_1, inv * gx, inv * gy, violated  # eq. (15), last row
 
 
@@ -496,11 +548,13 @@ def _kernel(
     fed_mode: int,
     yaw_paper: bool,
     noisy: bool,
+    has_bias: bool,
     sim: np.ndarray,
     ctl: np.ndarray,
     kg: np.ndarray,
     bg: np.ndarray,
     cg: np.ndarray,
+    lg: np.ndarray,
     mis: np.ndarray,
     amp: np.ndarray,
     omg: np.ndarray,
@@ -511,6 +565,7 @@ def _kernel(
     bel: np.ndarray,
     onb: np.ndarray,
     uniforms: np.ndarray,
+    jitter_u: np.ndarray,
     rows: np.ndarray,
 ) -> tuple:
     """The closed loop of :func:`gcs.offline.simulate`; fills ``rows`` (one per control tick).
@@ -519,12 +574,15 @@ def _kernel(
     tilt-limited, thrust-limited and Assumption-5 counts).
     """
     dt, up_delay, down_delay, noise_pos, noise_vel = sim[0], sim[1], sim[2], sim[3], sim[4]
+    stamp_offset, jitter, att_tc = sim[5], sim[6], sim[7]
+    att_lag, lead_on = ctl[5], ctl[6] > 0.0  # predictor's attitude lag; lead in the command shaping
     tau, horizon, g_c, max_tilt, max_up = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4]
     gap = onb[6]
     n_ticks = rows.shape[0]
     # vehicle: initial_state(origin x, origin y, 0, origin psi)
     x = np.zeros(12)
     x[0], x[1], x[8] = mis[10], mis[11], mis[12]
+    tilt_x = _tilt(x)  # tilt of the current state (the crash check's value is reused by the next row)
     work = np.empty((5, 12))
     # link queues (FIFO: arrival times never decrease)
     dl_t = np.empty(n_ticks)
@@ -548,10 +606,14 @@ def _kernel(
     lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0  # last (u1, u2)
     has_angles = False
     last_roll, last_pitch = 0.0, 0.0
+    has_law_angles = False
+    law_roll, law_pitch = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = np.zeros(8)
     inj = np.zeros(8)
+    bias = np.zeros(4)  # estimated acceleration bias (z, psi, x, y), beyond the paper
+    p_att = np.zeros(2)  # predicted (roll, pitch) of the lagging vehicle, beyond the paper
     p_time = 0.0
     hist_t = np.empty(n_ticks + 1)
     hist_s = np.empty((n_ticks + 1, 8))
@@ -565,12 +627,15 @@ def _kernel(
     sc = np.empty((9, n_ticks if fed_mode == FED_OPEN_LOOP else 1))
     # onboard setpoint reference (AttitudeReference)
     ref = np.zeros(12)
+    ref_sh = np.zeros(12)  # the shaped reference (attitude_tc_s > 0)
+    sh_ang = np.zeros(2)
     ref_has = False
     ref_at = -math.inf
     # noise: random.Random.gauss (Box-Muller in pairs) over the pre-drawn uniforms
     n_uniform = 0
     gauss_next = 0.0
     has_gauss_next = False
+    last_release = -math.inf
     row = 0
     diverged = -1
     reason = 0
@@ -613,7 +678,7 @@ def _kernel(
                 ci_t = t
                 for j in range(8):
                     ci_s[j] = meas[j]
-            t_m = ci_t - down_delay
+            t_m = ci_t - stamp_offset  # 0 with measure_delay: stamped by arrival
             # ---- GroundController.update(t, ci_s, measured_time=t_m)
             if not has_last_t:  # reset: seed the prediction with the measurement
                 p_time = t
@@ -621,6 +686,10 @@ def _kernel(
                     ap[j] = ci_s[j]
                     inj[j] = 0.0
                     hist_s[0, j] = ci_s[j]
+                for j in range(4):
+                    bias[j] = 0.0
+                p_att[0], p_att[1] = 0.0, 0.0
+                has_law_angles = False
                 hist_t[0] = t
                 h_head = 0
                 h_tail = 1
@@ -635,15 +704,31 @@ def _kernel(
                     # eq. (7): advance a_p by dtc with (u1, u2) and e_p(t - tau) held (exact double integrators)
                     half_dt2 = 0.5 * dtc * dtc
                     # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
-                    acc_z = lu0 + kg[2] * inj[2]
-                    acc_psi = lu1 + kg[3] * inj[3]
-                    # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau)
+                    # (+ the bias: on z a thrust-scale error, d_z at hover, scaling with g - nu_z)
+                    thrust_scale = 1.0 - bias[0] / g_c
+                    acc_z = lu0 + kg[2] * inj[2] + bias[0] * (g_c - lu0) / g_c
+                    acc_psi = lu1 + kg[3] * inj[3] + bias[1]
+                    pu2, pu3 = lu2, lu3
+                    if att_lag > 0.0:  # the autopilot's first-order attitude lag (beyond the paper)
+                        pu2 = math.tan(p_att[1])  # inputs_from_attitude(lagged roll, pitch)
+                        pu3 = math.tan(p_att[0]) / math.cos(p_att[1])
+                        roll_c = math.atan(lu3 / math.sqrt(1.0 + lu2 * lu2))  # eq. (4) of the command
+                        pitch_c = math.atan(lu2)
+                        decay = math.exp(-dtc / att_lag)
+                        p_att[0] = roll_c + (p_att[0] - roll_c) * decay
+                        p_att[1] = pitch_c + (p_att[1] - pitch_c) * decay
+                    # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
                     cpsi, spsi = math.cos(ap[1]), math.sin(ap[1])
-                    gx = cpsi * lu2 + spsi * lu3
-                    gy = spsi * lu2 - cpsi * lu3
-                    kz = lu0 - g_c
-                    acc_x = kz * gx + kg[6] * inj[6]
-                    acc_y = kz * gy + kg[7] * inj[7]
+                    gx = cpsi * pu2 + spsi * pu3
+                    gy = spsi * pu2 - cpsi * pu3
+                    kz = (g_c + (lu0 - g_c) * thrust_scale) - g_c
+                    acc_x = kz * gx + kg[6] * inj[6] + bias[2]
+                    acc_y = kz * gy + kg[7] * inj[7] + bias[3]
+                    if has_bias:  # d_hat' = l e_p(t - tau)
+                        bias[0] = bias[0] + lg[0] * inj[2] * dtc
+                        bias[1] = bias[1] + lg[1] * inj[3] * dtc
+                        bias[2] = bias[2] + lg[2] * inj[6] * dtc
+                        bias[3] = bias[3] + lg[3] * inj[7] * dtc
                     n0 = ap[0] + (ap[2] + kg[0] * inj[0]) * dtc + acc_z * half_dt2
                     n1 = ap[1] + (ap[3] + kg[1] * inj[1]) * dtc + acc_psi * half_dt2
                     n2 = ap[2] + acc_z * dtc
@@ -692,7 +777,7 @@ def _kernel(
                 for j in range(8):
                     fed[j] = ci_s[j]
             _desired(t + horizon, mis, amp, omg, phase, poly, dpow, des)  # a_d(t) = s_d(t + tau)
-            nu_z, nu_psi, nu_x, nu_y, violated = _backstepping(des, fed, corr, bg, cg, g_c)  # eq. (15)
+            nu_z, nu_psi, nu_x, nu_y, violated = _backstepping(des, fed, corr, bg, cg, g_c, has_bias, bias)  # eq. (15)
             if violated:
                 a5_count += 1
             # ---- command shaping (GroundController._shape): explicit limits, NOTES item 15
@@ -706,6 +791,16 @@ def _kernel(
             # eq. (4): theta_d = atan(nu_x), phi_d = atan(nu_y / sqrt(1 + nu_x^2))
             roll = math.atan(nu_y / math.sqrt(1.0 + nu_x * nu_x))
             pitch = math.atan(nu_x)
+            if lead_on:  # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
+                if has_law_angles and dtc > 0.0:
+                    lead_roll = ctl[6] * (roll - law_roll) / dtc
+                    lead_pitch = ctl[6] * (pitch - law_pitch) / dtc
+                else:
+                    lead_roll = 0.0
+                    lead_pitch = 0.0
+                has_law_angles = True
+                law_roll, law_pitch = roll, pitch
+                roll, pitch = roll + lead_roll, pitch + lead_pitch
             if abs(roll) > max_tilt or abs(pitch) > max_tilt:
                 roll = roll if roll < max_tilt else max_tilt
                 roll = roll if roll > -max_tilt else -max_tilt
@@ -738,7 +833,14 @@ def _kernel(
             lu0, lu1, lu2, lu3 = nu_z_cmd, nu_psi, u2x, u2y
             last_t = t
             # uplink: the command reaches the vehicle up_delay later
-            ul_t[ul_tail] = t + up_delay
+            release = t + up_delay
+            if jitter > 0:  # up_delay + U(-jitter, jitter), at least 0, FIFO kept
+                jd = up_delay + (-jitter + (jitter - -jitter) * jitter_u[row])
+                jd = 0.0 if 0.0 > jd else jd
+                release = t + jd
+                release = last_release if last_release > release else release
+            last_release = release
+            ul_t[ul_tail] = release
             ul_c[ul_tail, 0], ul_c[ul_tail, 1], ul_c[ul_tail, 2] = roll, pitch, yaw
             ul_c[ul_tail, 3], ul_c[ul_tail, 4], ul_c[ul_tail, 5] = roll_rate, pitch_rate, yaw_rate
             ul_c[ul_tail, 6], ul_c[ul_tail, 7] = nu_z_cmd, yaw_accel
@@ -749,7 +851,7 @@ def _kernel(
             r[5], r[6], r[7], r[8] = now[0, 0], now[0, 1], now[0, 2], now[0, 3]
             r[9], r[10], r[11], r[12] = fed[4], fed[5], fed[0], fed[1]
             r[13], r[14], r[15], r[16] = x[6], x[7], roll, pitch
-            r[17], r[18], r[19] = nu_z_cmd, nu_psi, _tilt(x) * _RAD_TO_DEG
+            r[17], r[18], r[19] = nu_z_cmd, nu_psi, tilt_x * _RAD_TO_DEG
             row += 1
         # the vehicle takes the setpoints that have arrived (AttitudeReference.receive)
         while ul_head < ul_tail and ul_t[ul_head] <= t + 1e-9:
@@ -771,7 +873,20 @@ def _kernel(
             ref_at = t
             ref_has = True
         if ref_has:
-            thrust, tq0, tq1, tq2 = _onboard(x, ref, yaw_paper, bel, onb)  # eqs. (2)-(3)
+            if att_tc > 0.0:
+                # FirstOrderShaping (beyond the paper): roll/pitch targets through a first-order lag T,
+                # whose rate and acceleration become the eq. (3) feed-forward
+                decay = math.exp(-dt / att_tc)
+                for j in range(2):
+                    sh_ang[j] = ref[j] + (sh_ang[j] - ref[j]) * decay
+                    ref_sh[j] = sh_ang[j]
+                    ref_sh[3 + j] = (ref[j] - sh_ang[j]) / att_tc
+                    ref_sh[6 + j] = (ref[3 + j] - ref_sh[3 + j]) / att_tc
+                for j in (2, 5, 8, 9, 10, 11):
+                    ref_sh[j] = ref[j]
+                thrust, tq0, tq1, tq2 = _onboard(x, ref_sh, yaw_paper, bel, onb)  # eqs. (2)-(3)
+            else:
+                thrust, tq0, tq1, tq2 = _onboard(x, ref, yaw_paper, bel, onb)  # eqs. (2)-(3)
         else:
             thrust, tq0, tq1, tq2 = 0.0, 0.0, 0.0, 0.0  # armed, idle, waiting for setpoints
         _rk4_step(x, thrust, tq0, tq1, tq2, veh, dt, work)  # eq. (1)
@@ -793,10 +908,12 @@ def _kernel(
             reason = 1
         elif not finite:
             reason = 2
-        elif _tilt(x) > CRASH_TILT_RAD:
-            reason = 3
-        elif a5_count > 0:
-            reason = 4
+        else:
+            tilt_x = _tilt(x)
+            if tilt_x > CRASH_TILT_RAD:
+                reason = 3
+            elif a5_count > 0:
+                reason = 4
         if reason != 0:
             diverged = i
             break
@@ -831,21 +948,119 @@ def uniform_stream(seed: int, count: int) -> np.ndarray:
     return rs.random_sample(count)
 
 
+#: The settings the kernel models, per configuration class (anything else must keep its default).
+MODELLED_FIELDS = {
+    "SimulationConfig": {
+        "controller",
+        "mission",
+        "duration_s",
+        "dt",
+        "control_rate_hz",
+        "uplink_delay_s",
+        "downlink_delay_s",
+        "mass_error",
+        "noise_pos_m",
+        "noise_vel_m_s",
+        "jitter_s",
+        "measure_delay",
+        "attitude_tc_s",
+        "seed",
+        "vehicle",
+        "onboard",
+    },
+    "ControllerConfig": {
+        "scheme",
+        "tau",
+        "predictor_gains",
+        "gains",
+        "yaw_mode",
+        "limits",
+        "gravity",
+        "estimate_bias",
+        "bias_gains",
+        "attitude_lag_s",
+    },
+    "SafetyLimits": {"max_tilt_rad", "max_up_accel_m_s2"},
+    "BacksteppingGains": {"b", "c"},
+    "LemniscateMission": {
+        "start_s",
+        "end_s",
+        "blend_s",
+        "takeoff_start_s",
+        "takeoff_s",
+        "landing_delay_s",
+        "landing_s",
+        "hover_z_m",
+        "landing_z_m",
+        "origin",
+    },
+    "VehicleParams": {"mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n", "max_torque_nm"},
+    "OnboardGains": {"kp_roll", "kd_roll", "kp_pitch", "kd_pitch", "kp_yaw", "kd_yaw", "derivative_gap_s"},
+}
+
+
+def check_modelled(config: SimulationConfig) -> None:
+    """Refuse a configuration that sets something the kernel does not model.
+
+    A setting added to the reference path later is accepted at its default
+    value (``tests/test_fastsim.py`` checks that the defaults still agree),
+    refused otherwise, so the fast path never silently differs.
+
+    Raises
+    ------
+    NotImplementedError
+    """
+    todo = [config]
+    while todo:
+        obj = todo.pop()
+        known = MODELLED_FIELDS[type(obj).__name__]
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            if is_dataclass(value):
+                todo.append(value)
+            if f.name in known:
+                continue
+            if f.default is not MISSING:
+                default = f.default
+            elif f.default_factory is not MISSING:
+                default = f.default_factory()
+            else:
+                default = object()
+            if value != default:
+                raise NotImplementedError(
+                    f"gcs.fastsim does not model {type(obj).__name__}.{f.name} = {value!r}; "
+                    "use the reference path (gcs.offline.simulate)"
+                )
+
+
 def pack(config: SimulationConfig) -> dict:
-    """The kernel's arguments for one configuration (everything Python computes with ``**`` included)."""
-    ctrl = config.controller
+    """The kernel's arguments for one configuration (everything Python computes with ``**`` included).
+
+    Also draws the random streams (noise, uplink jitter) and returns the
+    controller configuration in force (``measure_delay`` changes its tau).
+    """
+    check_modelled(config)
+    ctrl0 = config.controller
+    ctrl = ctrl0
+    lag = getattr(ctrl0, "attitude_lag_s", 0.0)
+    if config.measure_delay and ctrl0.scheme in ("paper", "fsa"):
+        # GroundController.set_horizon(up + down): the round trip TIMESYNC measures
+        ctrl = replace(ctrl0, tau=config.plant_delay_s + config.downlink_delay_s)
     mission = config.mission
     dt = config.dt
     steps = int(round(config.duration_s / dt))
     every = max(1, int(round(1.0 / (config.control_rate_hz * dt))))
     n_ticks = (steps + every - 1) // every
-    if ctrl.uses_predictor:
+    if ctrl0.uses_predictor:  # the predictor exists or not from construction on
         fed_mode = FED_PREDICTOR
-    elif ctrl.scheme == "fsa":
+    elif ctrl0.scheme == "fsa":
         fed_mode = FED_OPEN_LOOP
     else:
         fed_mode = FED_MEASURED
     noisy = config.noise_pos_m > 0 or config.noise_vel_m_s > 0
+    # the predictor keeps the bias gains it was built with (set_horizon changes only tau and k)
+    bias_gains = ctrl0.resolved_bias_gains
+    has_bias = fed_mode == FED_PREDICTOR and ctrl.estimate_bias and bias_gains is not None
     plant = config.vehicle.with_mass_error(config.mass_error)
     bel = config.vehicle
     onb = config.onboard
@@ -858,15 +1073,36 @@ def pack(config: SimulationConfig) -> dict:
         "fed_mode": fed_mode,
         "yaw_paper": ctrl.yaw_mode == "paper",
         "noisy": bool(noisy),
+        "has_bias": bool(has_bias),
         "sim": np.array(
-            [dt, config.plant_delay_s, config.downlink_delay_s, config.noise_pos_m, config.noise_vel_m_s], float
+            [
+                dt,
+                config.plant_delay_s,
+                config.downlink_delay_s,
+                config.noise_pos_m,
+                config.noise_vel_m_s,
+                0.0 if config.measure_delay else config.downlink_delay_s,
+                config.jitter_s,
+                getattr(config, "attitude_tc_s", 0.0),
+            ],
+            float,
         ),
         "ctl": np.array(
-            [ctrl.tau, ctrl.horizon, ctrl.gravity, ctrl.limits.max_tilt_rad, ctrl.limits.max_up_accel_m_s2], float
+            [
+                ctrl.tau,
+                ctrl.horizon,
+                ctrl.gravity,
+                ctrl.limits.max_tilt_rad,
+                ctrl.limits.max_up_accel_m_s2,
+                lag if fed_mode == FED_PREDICTOR else 0.0,  # the predictor's lag model
+                lag if lag > 0.0 and ctrl.uses_predictor else 0.0,  # the lead in the command shaping
+            ],
+            float,
         ),
         "kg": np.array(ctrl.resolved_predictor_gains, float),
         "bg": np.array(ctrl.gains.b, float),
         "cg": np.array(ctrl.gains.c, float),
+        "lg": np.array(bias_gains if has_bias else (0.0,) * 4, float),
         "mis": np.array(
             [
                 mission.start_s,
@@ -897,21 +1133,28 @@ def pack(config: SimulationConfig) -> dict:
             float,
         ),
         "n_ticks": n_ticks,
+        "controller": ctrl,
+        # at most 6 normals per tick, 2 uniforms per pair of normals (random.Random(seed).gauss)
+        "uniforms": uniform_stream(config.seed, 6 * n_ticks) if noisy else np.zeros(0),
+        # one random.Random(seed + 1).uniform per command
+        "jitter_u": uniform_stream(config.seed + 1, n_ticks) if config.jitter_s > 0 else np.zeros(0),
     }
 
 
-def _call_kernel(args: dict, uniforms: np.ndarray, rows: np.ndarray) -> tuple:
+def _call_kernel(args: dict, rows: np.ndarray) -> tuple:
     return _kernel(
         args["steps"],
         args["every"],
         args["fed_mode"],
         args["yaw_paper"],
         args["noisy"],
+        args["has_bias"],
         args["sim"],
         args["ctl"],
         args["kg"],
         args["bg"],
         args["cg"],
+        args["lg"],
         args["mis"],
         args["amp"],
         args["omg"],
@@ -921,7 +1164,8 @@ def _call_kernel(args: dict, uniforms: np.ndarray, rows: np.ndarray) -> tuple:
         args["veh"],
         args["bel"],
         args["onb"],
-        uniforms,
+        args["uniforms"],
+        args["jitter_u"],
         rows,
     )
 
@@ -937,9 +1181,11 @@ def warm_up() -> float:
     from gcs.controller import ControllerConfig
 
     t0 = time.perf_counter()
-    config = SimulationConfig(controller=ControllerConfig(scheme="fsa"), duration_s=0.002, noise_pos_m=1e-3)
+    config = SimulationConfig(
+        controller=ControllerConfig(scheme="fsa"), duration_s=0.002, noise_pos_m=1e-3, jitter_s=1e-3
+    )
     args = pack(config)
-    _call_kernel(args, uniform_stream(0, 6 * args["n_ticks"]), np.empty((args["n_ticks"], len(COLUMNS))))
+    _call_kernel(args, np.empty((args["n_ticks"], len(COLUMNS))))
     np_sum(np.zeros(3))
     JIT_SECONDS = time.perf_counter() - t0
     return JIT_SECONDS
@@ -961,16 +1207,15 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         ``sim_wall_s`` covers packing, noise generation and the compiled loop,
         not the JIT compilation (see :func:`warm_up`).
     """
+    if tuple(COLUMNS) != KERNEL_COLUMNS:
+        raise RuntimeError("gcs.metrics.COLUMNS changed: update the rows written by gcs.fastsim._kernel")
     warm_up()
     if progress is not None:
         progress(0.0)
     wall0 = time.perf_counter()
     args = pack(config)
-    n_ticks = args["n_ticks"]
-    # at most 6 normals per tick, 2 uniforms per pair of normals
-    uniforms = uniform_stream(config.seed, 6 * n_ticks) if args["noisy"] else np.zeros(0)
-    rows = np.empty((n_ticks, len(COLUMNS)))
-    n_rows, diverged, reason, impact, tilt_count, thrust_count, a5_count = _call_kernel(args, uniforms, rows)
+    rows = np.empty((args["n_ticks"], len(COLUMNS)))
+    n_rows, diverged, reason, impact, tilt_count, thrust_count, a5_count = _call_kernel(args, rows)
     sim_wall = time.perf_counter() - wall0
     if progress is not None:
         progress(1.0)
@@ -984,5 +1229,5 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         "thrust_limited": int(thrust_count),
         "assumption5_violations": int(a5_count),
     }
-    metrics = compute_metrics(series, COLUMNS, config.controller.horizon, diverged_at, failure)
+    metrics = compute_metrics(series, COLUMNS, args["controller"].horizon, diverged_at, failure)
     return SimulationResult(config, series, metrics, sim_wall, counters)

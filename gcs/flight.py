@@ -278,7 +278,7 @@ def run_flight(config: FlightConfig) -> dict:
             lateness.append(late)
             if late > 0.5 * period:
                 late_ticks += 1
-            t = scheduled - t0
+            t = now - t0  # the actual time of this tick: a late tick is computed for when it runs
             measured = tel.reduced_state()
             age = now - tel.position_time
             if age > config.telemetry_timeout_s:

@@ -1,11 +1,22 @@
-"""``gcs sweep``: RMS tracking error against tau for every scheme (offline)."""
+"""``gcs sweep``: RMS tracking error against tau for every scheme, and Monte-Carlo batches (offline).
+
+Both run on the compiled closed loop (:mod:`gcs.fastsim`, identical to the
+reference scalar path :func:`gcs.offline.simulate`) through
+:func:`gcs.batch.simulate_batch`.
+
+* ``gcs sweep --taus ... --schemes ...``: every (scheme, tau) pair with the
+  paper's other settings -> ``sweep.csv``, ``sweep.md``, ``sweep.png``.
+* ``gcs sweep --batch N --seed S``: N randomised scenarios
+  (:func:`gcs.batch.random_scenarios`, cycling through ``--schemes``) ->
+  ``batch.csv``, ``batch.md``, ``batch.png`` (RMS error against tau and its
+  distribution).
+"""
 
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
-from concurrent.futures import ProcessPoolExecutor
+import time
 from pathlib import Path
 
 from gcs.config import ConfigError
@@ -25,26 +36,31 @@ FIELDS = (
 )
 
 
-def run_one(scheme: str, tau: float, duration: float, control_rate: float) -> dict:
-    """Simulate one (scheme, tau) pair with the paper's other settings."""
-    from gcs.offline import SimulationConfig, simulate
+def sweep_config(scheme: str, tau: float, duration: float, control_rate: float):  # noqa: ANN201
+    """The SimulationConfig of one (scheme, tau) pair with the paper's other settings."""
+    from gcs.offline import SimulationConfig
 
-    config = SimulationConfig(
+    return SimulationConfig(
         controller=ControllerConfig(scheme=scheme, tau=tau), duration_s=duration, control_rate_hz=control_rate
     )
-    result = simulate(config)
-    m = result.metrics
-    return {
-        "scheme": scheme,
-        "tau_s": tau,
-        "rms_position_error_m": m.rms_position_error_m,
-        "max_position_error_m": m.max_position_error_m,
-        "rms_yaw_error_rad": m.rms_yaw_error_rad,
-        "max_tilt_deg": m.max_tilt_deg,
-        "bounded": m.bounded,
-        "diverged_at_s": m.diverged_at_s,
-        "sim_wall_s": result.sim_wall_s,
-    }
+
+
+def _sweep_row(row: dict) -> dict:
+    return {k: row[k] for k in FIELDS}
+
+
+def run_one(scheme: str, tau: float, duration: float, control_rate: float, engine: str = "fast") -> dict:
+    """Simulate one (scheme, tau) pair; ``engine`` is ``fast`` (compiled) or ``reference`` (scalar path)."""
+    from gcs.batch import result_row
+
+    config = sweep_config(scheme, tau, duration, control_rate)
+    if engine == "fast":
+        from gcs.fastsim import simulate
+    elif engine == "reference":
+        from gcs.offline import simulate
+    else:
+        raise ValueError(f"unknown engine {engine!r} (fast or reference)")
+    return _sweep_row(result_row(simulate(config)))
 
 
 def _parse_list(text: str, kind: type, name: str) -> list:
@@ -70,7 +86,8 @@ def markdown_table(rows: list[dict]) -> str:
             if r is None:
                 cells.append("")
             elif not r["bounded"]:
-                cells.append(f"diverged at {r['diverged_at_s']:.1f} s")
+                at = r["diverged_at_s"]
+                cells.append("diverged" if at is None else f"diverged at {at:.1f} s")
             else:
                 cells.append(f"{r['rms_position_error_m'] * 1000:.3g}")
         lines.append(f"| {tau:g} | " + " | ".join(cells) + " |")
@@ -82,39 +99,72 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _plot_sweep(rows: list[dict], path: Path) -> None:
+    try:
+        from gcs.figures import plot_sweep
+    except ImportError:  # figures not available: the Monte-Carlo plot draws RMS against tau too
+        from gcs.batch import plot_monte_carlo
+
+        plot_monte_carlo(rows, path)
+    else:
+        plot_sweep(rows, path)
+
+
+def _run_batch(args: argparse.Namespace, schemes: list[str], out: Path) -> int:
+    from gcs.batch import ProgressBar, markdown_summary, plot_monte_carlo, random_scenarios, simulate_batch, write_csv
+
+    n = int(args.batch)
+    if n < 1:
+        raise ConfigError(f"--batch needs a positive number of scenarios, got {n}")
+    configs = random_scenarios(
+        n, seed=args.seed, duration_s=args.duration, schemes=schemes, control_rate_hz=args.control_rate
+    )
+    wall0 = time.perf_counter()
+    rows = simulate_batch(configs, progress=ProgressBar(f"batch {n}"), workers=max(1, args.jobs))
+    wall = time.perf_counter() - wall0
+    write_csv(rows, out / "batch.csv")
+    table = markdown_summary(rows)
+    header = (
+        f"## Monte Carlo: {n} scenarios, seed {args.seed}, {args.duration:g} s missions\n\n"
+        f"{wall:.1f} s wall on {max(1, args.jobs)} worker(s), {wall / n:.3f} s per mission.\n\n"
+    )
+    (out / "batch.md").write_text(header + table)
+    plot_monte_carlo(rows, out / "batch.png")
+    print(header + table)
+    print(f"wrote {out}/batch.csv, batch.md, batch.png")
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """Run the sweep and write sweep.csv, sweep.md, sweep.png."""
-    taus = _parse_list(args.taus, float, "taus")
+    """Run the sweep (or ``--batch N`` random scenarios) and write the CSV, Markdown and PNG files."""
+    from gcs.batch import ProgressBar, simulate_batch
+
     schemes = _parse_list(args.schemes, str, "schemes")
     for s in schemes:
         if s not in SCHEMES:
             raise ConfigError(f"unknown scheme {s!r}; choose from {', '.join(SCHEMES)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if getattr(args, "batch", None):
+        return _run_batch(args, schemes, out)
+    taus = _parse_list(args.taus, float, "taus")
     for tau in taus:
         if not tau > 0:
             raise ConfigError(f"--taus: every delay must be > 0, got {tau}")
-    jobs = [(s, tau) for s in schemes for tau in (taus if s != "ideal" else taus)]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        futures = [pool.submit(run_one, s, tau, args.duration, args.control_rate) for s, tau in jobs]
-        for i, fut in enumerate(futures, start=1):
-            row = fut.result()
-            rows.append(row)
-            sys.stderr.write(
-                f"sweep [{i}/{len(jobs)}] {row['scheme']:5s} tau={row['tau_s']:<5g} "
-                f"rms={row['rms_position_error_m'] * 1000:.3g} mm{'' if row['bounded'] else ' (diverged)'}\n"
-            )
-            sys.stderr.flush()
-    with (out / "sweep.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
+    jobs = [(s, tau) for s in schemes for tau in taus]
+    configs = [sweep_config(s, tau, args.duration, args.control_rate) for s, tau in jobs]
+    wall0 = time.perf_counter()
+    rows = [_sweep_row(r) for r in simulate_batch(configs, progress=ProgressBar("sweep"), workers=max(1, args.jobs))]
+    wall = time.perf_counter() - wall0
+    for row in rows:
+        if not row["bounded"]:
+            sys.stderr.write(f"sweep: {row['scheme']} tau={row['tau_s']:g} diverged at {row['diverged_at_s']} s\n")
+    from gcs.batch import write_csv
+
+    write_csv(rows, out / "sweep.csv", FIELDS)
     table = markdown_table(rows)
     (out / "sweep.md").write_text(table)
-    from gcs import figures
-
-    figures.plot_sweep(rows, out / "sweep.png")
+    _plot_sweep(rows, out / "sweep.png")
     print(table)
-    print(f"wrote {out}/sweep.csv, sweep.md, sweep.png")
+    print(f"{len(rows)} runs in {wall:.1f} s wall; wrote {out}/sweep.csv, sweep.md, sweep.png")
     return 0

@@ -1,0 +1,251 @@
+"""The compiled closed loop (gcs.fastsim) against the reference scalar path (gcs.offline).
+
+Same configuration -> same trajectory: every column of the time series within
+1e-9 (positions in m; in practice the two paths agree bit for bit), same
+metrics, counters and failure.  Short runs (6-8 s: take-off and the start of
+eq. 17) keep the reference side cheap; the kernel is compiled once per
+checkout and then loaded from numba's cache.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+
+import numpy as np
+import pytest
+
+from gcs import fastsim
+from gcs.backstepping import BacksteppingGains
+from gcs.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
+from gcs.cli import main
+from gcs.controller import ControllerConfig
+from gcs.offline import SimulationConfig, SimulationResult, simulate
+from gcs.stability import LEMMA3_LIMIT, paper_predictor_gain
+
+#: Agreement asked of every column of the series (m, rad, m/s^2, deg).
+ATOL = 1e-9
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled():
+    fastsim.warm_up()
+
+
+def assert_same_run(config: SimulationConfig) -> tuple[SimulationResult, SimulationResult]:
+    ref = simulate(config)
+    fast = fastsim.simulate(config)
+    assert fast.series.shape == ref.series.shape
+    assert np.isfinite(fast.series).all() == np.isfinite(ref.series).all()
+    diff = np.nanmax(np.abs(fast.series - ref.series)) if ref.series.size else 0.0
+    assert diff <= ATOL, f"fast path differs from the reference by {diff:g}"
+    assert fast.counters == ref.counters
+    fm, rm = fast.metrics.as_dict(), ref.metrics.as_dict()
+    assert fm.keys() == rm.keys()
+    for key, value in rm.items():
+        if isinstance(value, float):
+            assert fm[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+        else:
+            assert fm[key] == value, key
+    return ref, fast
+
+
+@pytest.mark.parametrize("scheme", ["paper", "fsa", "none", "ideal"])
+def test_every_scheme_matches_the_reference(scheme):
+    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme=scheme), duration_s=8.0))
+    assert fast.metrics.bounded and ref.metrics.bounded
+    assert fast.sim_wall_s > 0
+
+
+def test_desired_yaw_mode_and_other_gains_match():
+    ctrl = ControllerConfig(
+        scheme="paper",
+        tau=0.2,
+        yaw_mode="desired",
+        predictor_gains=tuple(paper_predictor_gain(0.2) * f for f in (0.7, 1.2, 1.0, 1.5, 0.9, 1.1, 1.3, 0.8)),
+        gains=BacksteppingGains(tuple(2.0 + 0.1 * i for i in range(8)), tuple(5.0 - 0.2 * i for i in range(8))),
+    )
+    assert_same_run(SimulationConfig(controller=ctrl, duration_s=7.0))
+
+
+def test_mass_error_and_delay_mismatch_match():
+    ctrl = ControllerConfig(scheme="paper", tau=0.15)
+    assert_same_run(
+        SimulationConfig(controller=ctrl, duration_s=7.0, mass_error=0.18, uplink_delay_s=0.17, downlink_delay_s=0.02)
+    )
+
+
+def test_noise_matches_the_reference_random_stream():
+    ctrl = ControllerConfig(scheme="paper", tau=0.1)
+    assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, noise_pos_m=1e-4, noise_vel_m_s=2e-4, seed=11))
+
+
+def test_fsa_with_downlink_delay_noise_and_slower_ground_loop_matches():
+    ctrl = ControllerConfig(scheme="fsa", tau=0.3, yaw_mode="desired")
+    assert_same_run(
+        SimulationConfig(
+            controller=ctrl,
+            duration_s=6.0,
+            control_rate_hz=250.0,
+            downlink_delay_s=0.03,
+            uplink_delay_s=0.27,
+            noise_pos_m=5e-5,
+            seed=4,
+        )
+    )
+
+
+def test_jitter_measured_delay_and_bias_estimation_match():
+    ctrl = ControllerConfig(scheme="paper", tau=0.1, estimate_bias=True)
+    assert_same_run(
+        SimulationConfig(
+            controller=ctrl,
+            duration_s=6.0,
+            mass_error=-0.12,
+            uplink_delay_s=0.11,
+            downlink_delay_s=0.02,
+            jitter_s=0.005,
+            measure_delay=True,
+            seed=8,
+        )
+    )
+    assert_same_run(
+        SimulationConfig(
+            controller=ControllerConfig(scheme="fsa", tau=0.1),
+            duration_s=4.0,
+            downlink_delay_s=0.02,
+            jitter_s=0.01,
+            measure_delay=True,
+        )
+    )
+
+
+@pytest.mark.skipif(not hasattr(SimulationConfig(), "attitude_tc_s"), reason="reference has no attitude shaping")
+def test_attitude_shaping_and_lag_aware_prediction_match():
+    ctrl = ControllerConfig(scheme="paper", tau=0.1, attitude_lag_s=0.15)
+    assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, attitude_tc_s=0.15))
+
+
+def test_settings_the_kernel_does_not_model_are_refused(monkeypatch):
+    known = dict(fastsim.MODELLED_FIELDS)
+    known["SimulationConfig"] = known["SimulationConfig"] - {"jitter_s"}
+    monkeypatch.setattr(fastsim, "MODELLED_FIELDS", known)
+    fastsim.check_modelled(SimulationConfig())  # at its default an unmodelled setting is accepted
+    with pytest.raises(NotImplementedError, match="jitter_s"):
+        fastsim.simulate(SimulationConfig(duration_s=0.01, jitter_s=0.01))
+
+
+def test_a_crash_stops_both_paths_at_the_same_step_for_the_same_reason():
+    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme="none", tau=0.5), duration_s=8.0))
+    assert not fast.metrics.bounded
+    assert fast.metrics.failure == ref.metrics.failure is not None
+    assert fast.metrics.diverged_at_s == ref.metrics.diverged_at_s
+
+
+def test_uniform_stream_is_python_random():
+    rng = random.Random(1234)
+    assert list(fastsim.uniform_stream(1234, 1000)) == [rng.random() for _ in range(1000)]
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 127, 128, 129, 255, 256, 300, 777, 1025])
+def test_pairwise_sum_is_numpy_sum(n):
+    rng = np.random.default_rng(n)
+    a = rng.standard_normal(n) * 10.0 ** rng.integers(-6, 6, n)
+    assert fastsim.np_sum(a) == np.sum(a)
+
+
+def test_compile_time_is_reported_outside_the_run():
+    assert fastsim.JIT_SECONDS is not None and fastsim.JIT_SECONDS >= 0.0
+    assert fastsim.warm_up() == 0.0  # already compiled
+
+
+# ------------------------------------------------------------------------------------- batch API
+def test_batch_returns_one_row_per_config_in_order():
+    configs = [
+        SimulationConfig(controller=ControllerConfig(scheme=s, tau=tau), duration_s=1.0)
+        for s, tau in (("paper", 0.1), ("none", 0.05), ("fsa", 0.2), ("ideal", 0.1), ("paper", 0.3))
+    ]
+    calls = []
+    rows = simulate_batch(configs, progress=lambda done, total: calls.append((done, total)), workers=2)
+    assert len(rows) == len(configs)
+    assert [r["index"] for r in rows] == list(range(len(configs)))
+    assert [(r["scheme"], r["tau_s"]) for r in rows] == [(c.controller.scheme, c.controller.tau) for c in configs]
+    assert set(BATCH_FIELDS) <= set(rows[0])
+    assert calls[0] == (0, 5) and calls[-1] == (5, 5)
+    serial = simulate_batch(configs, workers=1)
+    for a, b in zip(rows, serial):
+        assert a["max_tilt_deg"] == b["max_tilt_deg"]
+        assert a["bounded"] == b["bounded"]
+    full = simulate_batch(configs[:2], workers=1, keep_series=True)
+    assert all(isinstance(r, SimulationResult) for r in full)
+    assert full[0].series.shape == (1000, 20)
+
+
+def test_random_scenarios_are_reproducible_and_in_range():
+    a = random_scenarios(40, seed=3, duration_s=1.0)
+    b = random_scenarios(40, seed=3, duration_s=1.0)
+    assert a == b
+    assert random_scenarios(5, seed=4, duration_s=1.0) != a[:5]
+    for cfg in a:
+        tau = cfg.controller.tau
+        assert 0.02 <= tau <= 0.5
+        assert all(tau * k < LEMMA3_LIMIT for k in cfg.controller.resolved_predictor_gains)
+        assert abs(cfg.mass_error) <= 0.2
+        assert abs(cfg.plant_delay_s / tau - 1.0) <= 0.2 + 1e-12
+        assert all(v > 0 for v in cfg.controller.gains.b + cfg.controller.gains.c)
+    assert len({cfg.seed for cfg in a}) == len(a)
+    mixed = random_scenarios(4, seed=0, duration_s=1.0, schemes=("paper", "none"))
+    assert [c.controller.scheme for c in mixed] == ["paper", "none", "paper", "none"]
+
+
+def test_progress_bar_writes_to_its_stream():
+    class Sink:
+        def __init__(self) -> None:
+            self.text = ""
+
+        def write(self, s: str) -> None:
+            self.text += s
+
+        def flush(self) -> None:
+            pass
+
+    sink = Sink()
+    bar = ProgressBar("batch", stream=sink)
+    for i in range(11):
+        bar(i, 10)
+    assert "10/10" in sink.text
+
+
+# ------------------------------------------------------------------------------------- command line
+def test_sweep_cli_uses_the_fast_path(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    code = main(
+        ["sweep", "--taus", "0.1,0.2", "--schemes", "paper,none", "--duration", "1", "--jobs", "1", "--out", str(out)]
+    )
+    assert code == 0
+    for name in ("sweep.csv", "sweep.md", "sweep.png"):
+        assert (out / name).stat().st_size > 0
+    assert len((out / "sweep.csv").read_text().splitlines()) == 1 + 4
+
+
+def test_sweep_cli_batch(tmp_path, capsys):
+    out = tmp_path / "batch"
+    code = main(["sweep", "--batch", "4", "--seed", "2", "--schemes", "paper", "--duration", "1", "--out", str(out)])
+    assert code == 0
+    for name in ("batch.csv", "batch.md", "batch.png"):
+        assert (out / name).stat().st_size > 0
+    assert len((out / "batch.csv").read_text().splitlines()) == 1 + 4
+    assert "Monte Carlo: 4 scenarios" in (out / "batch.md").read_text()
+
+
+def test_simulate_cli_engine_fast(tmp_path, capsys):
+    out = tmp_path / "sim"
+    args = ["simulate", "--duration", "1", "--no-figures", "--quiet", "--out", str(out)]
+    assert main([*args, "--engine", "fast"]) == 0
+    fast = json.loads((out / "summary.json").read_text())
+    assert fast["engine"] == "fast"
+    assert main(args) == 0
+    ref = json.loads((out / "summary.json").read_text())
+    assert ref["engine"] == "reference"
+    assert math.isclose(fast["max_tilt_deg"], ref["max_tilt_deg"], rel_tol=1e-12)
