@@ -129,12 +129,27 @@ def test_full_mission_real_time_within_twice_offline(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_no_prediction_fails_and_ends_cleanly(tmp_path: Path) -> None:
+def test_no_prediction_visibly_fails(tmp_path: Path) -> None:
+    """tau = 0.1 s without prediction: the vehicle's lean limit keeps it in the air, but it does not track."""
     out = tmp_path / "none"
-    proc = run_demo(out, "--scheme", "none", "--no-offline", timeout=300)
+    run_demo(out, "--scheme", "none", "--no-offline", timeout=300)
+    summary = json.loads((out / "summary.json").read_text())
+    # either it blew up, or it oscillates with errors an order of magnitude above the paper scheme's
+    assert summary["bounded"] is False or summary["rms_position_error_m"] > 0.03, summary
+    assert summary["max_tilt_deg"] > 30.0
+    assert no_stray_processes(out)
+
+
+@pytest.mark.slow
+def test_a_flight_that_blows_up_ends_cleanly(tmp_path: Path) -> None:
+    """tau = 0.2 s without prediction diverges: the SITL reports the crash, the GCS stops and writes its files."""
+    out = tmp_path / "crash"
+    proc = run_demo(out, "--scheme", "none", "--tau", "0.2", "--duration", "30", "--no-offline", timeout=300)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] is False, summary
-    assert summary["failure"]
+    assert "crash" in summary["failure"].lower() or "tilt" in summary["failure"].lower(), summary["failure"]
     assert proc.returncode != 0
+    assert summary["exit_codes"]["link"] == 0 and summary["exit_codes"]["sitl_vehicle"] == 0
     assert no_stray_processes(out)
-    assert (out / "fig5.png").exists()
+    for name in ("fig5.png", "timeseries.csv", "flight.tlog"):
+        assert (out / name).exists(), name
