@@ -10,9 +10,12 @@ microsecond timestamp + frame, the format ``mavlogdump.py`` reads).
 
 from __future__ import annotations
 
+import errno
+import ipaddress
 import math
 import os
 import select
+import socket
 import struct
 import time
 from collections import deque
@@ -27,10 +30,48 @@ from gcs.attitude import euler_yaw_rate, unwrap_to  # noqa: E402
 mavlink = mavutil.mavlink
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER, as ground stations use
+#: Datagrams read by one :meth:`VehicleClient.poll` at most (a flood must not starve the control loop).
+MAX_DATAGRAMS_PER_POLL = 500
+#: Plausibility bounds of telemetry (beyond them a value is corrupt, not a state).
+MAX_POSITION_M = 1e4
+MAX_SPEED_M_S = 1e3
+MAX_ANGLE_RAD = 3.2  # ATTITUDE angles are in [-pi, pi]
+MAX_RATE_RAD_S = 100.0
 
 
 class ConnectionFailed(RuntimeError):
     """The endpoint is malformed, unreachable or silent."""
+
+
+@dataclass
+class SampleClock:
+    """Maps the vehicle's time_boot_ms stamps to the ground clock.
+
+    The offset is the smallest (arrival - stamp) seen over the last
+    ``window`` samples: the stamp plus the fastest observed transit.  A
+    sample's ground time is then its own stamp plus that offset, so a
+    ground station that was descheduled for a few milliseconds still knows
+    when the vehicle took the sample (the predictor's injection compares
+    the measurement with the prediction for that moment).  A reboot of the
+    vehicle (stamps jumping back) resets it.
+    """
+
+    window: int = 500
+    _offsets: deque = field(default_factory=deque)
+    _last_stamp: float = -math.inf
+
+    def ground_time(self, stamp_s: float, arrival: float) -> float:
+        """Ground-clock time of a sample stamped ``stamp_s`` on the vehicle that arrived at ``arrival``."""
+        if stamp_s <= 0.0 or not math.isfinite(stamp_s):
+            return arrival
+        if stamp_s < self._last_stamp - 1.0:  # vehicle clock restarted
+            self._offsets.clear()
+        self._last_stamp = stamp_s
+        offset = arrival - stamp_s
+        self._offsets.append(offset)
+        if len(self._offsets) > self.window:
+            self._offsets.popleft()
+        return min(stamp_s + min(self._offsets), arrival)
 
 
 @dataclass
@@ -39,6 +80,7 @@ class Telemetry:
 
     position: tuple[float, float, float, float, float, float] | None = None  # x y z vx vy vz
     position_time: float = -math.inf
+    sample_clock: SampleClock = field(default_factory=lambda: SampleClock())
     attitude: tuple[float, float, float, float, float, float] | None = None  # roll pitch yaw p q r
     attitude_time: float = -math.inf
     yaw_unwrapped: float | None = None
@@ -63,6 +105,37 @@ class Telemetry:
         return [z, self.yaw_unwrapped, vz, euler_yaw_rate(roll, pitch, q, r), x, y, vx, vy]
 
 
+def _plausible(values: tuple[float, ...], limits: tuple[float, ...]) -> bool:
+    """All finite and within their bounds."""
+    return all(math.isfinite(v) and abs(v) <= lim for v, lim in zip(values, limits))
+
+
+_POSITION_LIMITS = (MAX_POSITION_M,) * 3 + (MAX_SPEED_M_S,) * 3
+_ATTITUDE_LIMITS = (MAX_ANGLE_RAD,) * 3 + (MAX_RATE_RAD_S,) * 3
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def exposure_warning(url: str) -> str | None:
+    """A warning when the connection leaves the loopback interface (None for 127.0.0.1)."""
+    if not url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")):
+        return None
+    kind, rest = url.split(":", 1)
+    host = rest.rpartition(":")[0]
+    if _is_loopback(host):
+        return None
+    if kind in ("udpin", "udp", "tcpin"):
+        return f"{url} binds a non-loopback address: anyone on that network can send to the ground station"
+    return f"{url} is not a loopback address: commands travel over the network"
+
+
 def parse_connection(url: str) -> str:
     """Validate a pymavlink connection string; return it or raise ConnectionFailed."""
     url = url.strip()
@@ -82,8 +155,29 @@ def parse_connection(url: str) -> str:
     )
 
 
+def _probe_bind(url: str) -> None:
+    """Fail clearly if a udpin address is taken (pymavlink's SO_REUSEADDR would share it silently)."""
+    rest = url.split(":", 1)[1]
+    host, _, port = rest.rpartition(":")
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, int(port)))
+    except OSError as exc:
+        in_use = " (port in use)" if exc.errno == errno.EADDRINUSE else ""
+        raise ConnectionFailed(f"cannot bind {url}: {exc.strerror or exc}{in_use}") from None
+    finally:
+        probe.close()
+
+
 class VehicleClient:
-    """One vehicle behind one pymavlink connection."""
+    """One vehicle behind one pymavlink connection.
+
+    Over UDP it accepts datagrams only from its peer (udpout: the socket is
+    connected; udpin: telemetry goes back only to senders of good frames),
+    rejects corrupt and implausible telemetry (counted in ``telemetry.counts``
+    under ``rejected_*``) and, with ``signing_key``, signs what it sends and
+    refuses unsigned or badly signed frames (see :mod:`gcs.signing`).
+    """
 
     def __init__(
         self,
@@ -91,8 +185,11 @@ class VehicleClient:
         tlog_path: str | None = None,
         target_system: int | None = None,
         source_system: int = GCS_SYSTEM_ID,
+        signing_key: bytes | None = None,
     ) -> None:
         self.url = parse_connection(url)
+        if self.url.startswith(("udpin:", "udp:")):
+            _probe_bind(self.url)
         try:
             self.conn = mavutil.mavlink_connection(
                 self.url,
@@ -106,16 +203,48 @@ class VehicleClient:
         except Exception as exc:  # pymavlink raises plain Exceptions for bad endpoints
             raise ConnectionFailed(f"cannot open {url}: {exc}") from None
         self.conn.mav.robust_parsing = True
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        self._udp_server = self._udp and bool(getattr(self.conn, "udp_server", False))
+        if self._udp and not self._udp_server:
+            self._connect_udpout()
         self.target_system = target_system
         self.target_component = 1
         self.telemetry = Telemetry()
         self.tlog = open(tlog_path, "wb") if tlog_path else None  # noqa: SIM115 - closed in close()
         self._tlog_flushed = 0.0
         self.rtt_samples: deque[float] = deque(maxlen=200)
+        self._timesync_sent: deque[int] = deque(maxlen=64)
         self.acks: deque = deque(maxlen=50)
         self.params: dict[str, float] = {}
         self.bad_messages = 0
+        self.sent_counts: dict[str, int] = {}
         self.start = time.monotonic()
+        self.signing = None
+        if signing_key is not None:
+            from gcs.signing import install
+
+            self.signing = install(self.conn, signing_key)
+
+    def _connect_udpout(self) -> None:
+        """Connect the udpout socket to its peer: the kernel then drops datagrams from anyone else."""
+        host, port = self.conn.destination_addr
+        try:
+            addr = (socket.gethostbyname(host), port)
+            self.conn.port.connect(addr)
+        except OSError as exc:
+            raise ConnectionFailed(f"cannot reach {self.url}: {exc.strerror or exc}") from None
+        self.conn.destination_addr = addr
+        self.conn.resolved_destination_addr = addr[0]
+
+    def rejection_counts(self) -> dict[str, int]:
+        """Every refused datagram or message by reason (signing, corrupt, foreign, ...)."""
+        counts = {k: v for k, v in self.telemetry.counts.items() if k.startswith("rejected_")}
+        counts["rejected_bad_data"] = self.bad_messages
+        if self.signing is not None:
+            for k, v in self.signing.counters.items():
+                if k not in ("signing_ok", "signing_unsigned_allowed"):
+                    counts[f"rejected_{k}"] = v
+        return counts
 
     # ------------------------------------------------------------------ I/O
     def close(self) -> None:
@@ -146,6 +275,8 @@ class VehicleClient:
         except OSError:
             self.telemetry.counts["send_errors"] = self.telemetry.counts.get("send_errors", 0) + 1
             return
+        name = msg.get_type()
+        self.sent_counts[name] = self.sent_counts.get(name, 0) + 1
         self._log(msg)
 
     def time_boot_ms(self) -> int:
@@ -166,7 +297,14 @@ class VehicleClient:
             time.sleep(min(timeout, 0.001))
 
     def poll(self) -> int:
-        """Read every frame waiting; update telemetry; return how many were read."""
+        """Read every frame waiting; update telemetry; return how many were read.
+
+        Over UDP each datagram is parsed on its own (a truncated frame at its
+        end is dropped, it never swallows the next datagram) and at most
+        :data:`MAX_DATAGRAMS_PER_POLL` are read per call.
+        """
+        if self._udp:
+            return self._poll_datagrams()
         n = 0
         while True:
             try:
@@ -181,17 +319,75 @@ class VehicleClient:
             n += 1
             self._handle(msg, time.monotonic())
 
-    def _handle(self, msg: Any, now: float) -> None:
+    def _poll_datagrams(self) -> int:
+        conn = self.conn
+        mav = conn.mav
+        sock = conn.port
+        n = 0
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            addr = None
+            try:
+                if self._udp_server:
+                    data, addr = sock.recvfrom(65535)
+                else:
+                    data = sock.recv(65535)
+            except (BlockingIOError, InterruptedError):
+                return n
+            except OSError as exc:
+                if exc.errno != errno.ECONNREFUSED:  # the peer is not up (yet): nothing to read
+                    self.bad_messages += 1
+                return n
+            if not data:
+                continue
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - a bad datagram must never stop the flight
+                msgs = []
+                self.bad_messages += 1
+            if mav.buf_len() > 0:  # a datagram carries whole frames: drop a truncated tail
+                mav.buf = bytearray()
+                mav.buf_index = 0
+                mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                self.bad_messages += 1
+            now = time.monotonic()
+            good = False
+            for msg in msgs:
+                n += 1
+                good = self._handle(msg, now) or good
+            if good and addr is not None:  # udpin: answer only senders of good frames
+                clients = getattr(conn, "clients", None)
+                if clients is not None:
+                    clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                conn.last_address = addr
+        return n
+
+    def _count(self, key: str) -> None:
+        counts = self.telemetry.counts
+        counts[key] = counts.get(key, 0) + 1
+
+    def _handle(self, msg: Any, now: float) -> bool:
+        """Take one message; True if it came from the vehicle and was accepted."""
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self.bad_messages += 1
-            return
+            if self.signing is None or getattr(msg, "reason", "") != "Invalid signature":
+                self.bad_messages += 1  # (signing refusals are counted by the guard)
+            return False
+        if mtype.startswith("UNKNOWN_"):
+            self._count("rejected_unknown_message")
+            return False
         self._log(msg)
         tel = self.telemetry
         tel.counts[mtype] = tel.counts.get(mtype, 0) + 1
         src = msg.get_srcSystem()
         if self.target_system is not None and src != self.target_system and mtype != "TIMESYNC":
-            return
+            self._count("rejected_other_system")
+            return False
+        if self._udp and (self.target_system is None or src == self.target_system):
+            try:
+                self.conn.post_message(msg)  # keep pymavlink's per-vehicle state (not for strangers)
+            except Exception:  # noqa: BLE001 - bookkeeping only
+                pass
         if mtype == "HEARTBEAT":
             if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return
@@ -205,17 +401,24 @@ class VehicleClient:
             tel.autopilot = msg.autopilot
         elif mtype == "LOCAL_POSITION_NED":
             values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-            if all(math.isfinite(v) for v in values):
-                tel.position = values
-                tel.position_time = now
+            if not _plausible(values, _POSITION_LIMITS):
+                self._count("rejected_implausible_position")
+                return False
+            tel.position = values
+            tel.position_time = tel.sample_clock.ground_time(msg.time_boot_ms / 1000.0, now)
         elif mtype == "ATTITUDE":
             values = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            if all(math.isfinite(v) for v in values):
-                tel.attitude = values
-                tel.attitude_time = now
-                tel.yaw_unwrapped = msg.yaw if tel.yaw_unwrapped is None else unwrap_to(msg.yaw, tel.yaw_unwrapped)
+            if not _plausible(values, _ATTITUDE_LIMITS):
+                self._count("rejected_implausible_attitude")
+                return False
+            tel.attitude = values
+            tel.attitude_time = now
+            tel.yaw_unwrapped = msg.yaw if tel.yaw_unwrapped is None else unwrap_to(msg.yaw, tel.yaw_unwrapped)
         elif mtype == "TIMESYNC":
             if msg.tc1 != 0 and msg.ts1 > 0:
+                if msg.ts1 not in self._timesync_sent:  # an answer to a request we never made
+                    self._count("rejected_timesync")
+                    return False
                 rtt = time.monotonic_ns() - msg.ts1
                 if 0 < rtt < 10e9:
                     self.rtt_samples.append(rtt / 1e9)
@@ -229,6 +432,7 @@ class VehicleClient:
             tel.statustexts.append((now, msg.severity, text))
             if "crash" in text.lower():
                 tel.crash_reported = text
+        return True
 
     def pump(self, seconds: float) -> None:
         """Keep reading telemetry for ``seconds``."""
@@ -323,7 +527,9 @@ class VehicleClient:
 
     def send_timesync(self) -> None:
         """TIMESYNC request; the reply's ts1 gives the round trip."""
-        self.send(self.conn.mav.timesync_encode(0, time.monotonic_ns()))
+        ts1 = time.monotonic_ns()
+        self._timesync_sent.append(ts1)
+        self.send(self.conn.mav.timesync_encode(0, ts1))
 
     def measured_rtt(self) -> float | None:
         """Median TIMESYNC round trip [s], or None without samples."""
@@ -333,15 +539,19 @@ class VehicleClient:
         return values[len(values) // 2]
 
     def send_attitude_target(
-        self, quaternion: tuple[float, float, float, float], body_rates: tuple[float, float, float], thrust: float
+        self,
+        quaternion: tuple[float, float, float, float],
+        body_rates: tuple[float, float, float],
+        thrust: float,
+        type_mask: int = 0,
     ) -> None:
-        """SET_ATTITUDE_TARGET with attitude, body-rate feed-forward and thrust (type_mask 0)."""
+        """SET_ATTITUDE_TARGET with attitude, body-rate feed-forward and thrust (type_mask 0 by default)."""
         self.send(
             self.conn.mav.set_attitude_target_encode(
                 self.time_boot_ms(),
                 self.target_system or 1,
                 self.target_component,
-                0,
+                int(type_mask),
                 [float(v) for v in quaternion],
                 float(body_rates[0]),
                 float(body_rates[1]),
