@@ -1,8 +1,10 @@
 """The real-time ground station: fly the Section 5 mission over MAVLink.
 
-Sequence: wait for the vehicle, pick the autopilot profile, request the
-telemetry streams, make thrust mean eq. (2) (ArduPilot: GUID_OPTIONS bit 3),
-read the hover thrust, switch to the attitude mode, arm, then run
+Sequence: wait for the vehicle, pick the autopilot profile (from the
+HEARTBEAT or ``--autopilot``), request the telemetry streams, make thrust
+mean eq. (2) (ArduPilot: GUID_OPTIONS bit 3), read the hover thrust, switch
+to the attitude mode and arm (PX4: arm, stream idle setpoints for more than
+a second, then OFFBOARD, streaming while waiting for it), then run
 :class:`gcs.controller.GroundController` in a fixed-rate loop locked to the
 monotonic clock (late ticks are counted, missed slots skipped, the schedule
 never drifts), send SET_ATTITUDE_TARGET each tick, land, disarm, and write
@@ -12,14 +14,17 @@ summary.json, timeseries.csv, flight.tlog and the figures.
 from __future__ import annotations
 
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from gcs.attitude import euler_rates_to_body_rates, quaternion_from_euler
+from gcs.attach import attach_mission, is_airborne, metrics_window
+from gcs.attitude import quaternion_from_euler
 from gcs.autopilot import profile_for
 from gcs.controller import ControllerConfig, GroundController
 from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink
@@ -44,7 +49,7 @@ class FlightConfig:
     connect : str
         pymavlink connection string of the vehicle (or of the link in front of it).
     autopilot : str
-        ``auto`` (from HEARTBEAT), ``ardupilot``.
+        ``auto`` (from HEARTBEAT: 3 ArduPilot, 12 PX4), ``ardupilot``, ``px4``.
     controller : ControllerConfig
         Scheme, tau, gains; yaw travels as the heading psi_d(t + tau).
     duration_s : float
@@ -71,6 +76,15 @@ class FlightConfig:
         in any case.
     out : Path
     quiet : bool
+    on_attach : str
+        What to do when the vehicle is already armed in the attitude mode and
+        airborne (a restarted ground station): ``hold`` the current position
+        or ``resume`` the lemniscate from it (:mod:`gcs.attach`); neither arms
+        nor takes off again.
+    laps : int
+        Lemniscate laps of the mission (``mission.end_s = 5 + 40 laps``).
+    signing_key : bytes or None
+        MAVLink 2 signing key; never written anywhere.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -89,6 +103,9 @@ class FlightConfig:
     identify_window_s: tuple[float, float] = (5.0, 12.0)
     out: Path = Path("runs/fly")
     quiet: bool = False
+    on_attach: str = "hold"
+    laps: int = 1
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 def _say(config: FlightConfig, text: str) -> None:
@@ -100,7 +117,15 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
     """Connect, identify, configure and check the vehicle before take-off."""
     client.wait_vehicle(config.connect_timeout_s)
     tel = client.telemetry
-    profile = profile_for(config.autopilot, tel.autopilot)
+    try:
+        profile = profile_for(config.autopilot, tel.autopilot)
+    except ValueError as exc:
+        raise FlightAborted(str(exc)) from None
+    if tel.autopilot != profile.autopilot_id:
+        raise FlightAborted(
+            f"--autopilot {profile.name} but the vehicle's HEARTBEAT says autopilot {tel.autopilot} "
+            f"({profile.name} is {profile.autopilot_id}): its modes and thrust would mean something else"
+        )
     _say(
         config,
         f"vehicle sysid {client.target_system} autopilot {profile.name} mode "
@@ -110,10 +135,10 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         result = client.set_message_interval(msg_id, config.stream_rate_hz)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}) answered {result}")
-    option = client.get_param(profile.thrust_option_param)
-    if option is None:
+    option = client.get_param(profile.thrust_option_param) if profile.thrust_option_param else None
+    if profile.thrust_option_param and option is None:
         raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {profile.thrust_option_param}")
-    if not int(option) & profile.thrust_option_bit:
+    if profile.thrust_option_param and not int(option) & profile.thrust_option_bit:
         if not config.set_thrust_option:
             raise FlightAborted(
                 f"{profile.thrust_option_param}={int(option)}: thrust would mean a climb rate, not eq. (2) thrust; "
@@ -159,11 +184,79 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
     return profile, float(hover)
 
 
-def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> None:  # noqa: ANN001
-    """Switch to the attitude mode and arm; wait until the HEARTBEAT shows both."""
+def _idle_setpoint(client: VehicleClient, profile) -> None:  # noqa: ANN001
+    """Level at the current heading, idle (zero) thrust: what streams before the mission starts."""
+    yaw = client.telemetry.attitude[2] if client.telemetry.attitude is not None else 0.0
+    type_mask, rates = profile.setpoint_fields(0.0, 0.0, (0.0, 0.0, 0.0))
+    client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, 0.0, type_mask)
+
+
+def _stream_idle(client: VehicleClient, profile, config: FlightConfig, seconds: float,  # noqa: ANN001
+                 until=None) -> bool:  # noqa: ANN001
+    """Send idle setpoints at the loop rate for ``seconds`` or until ``until()``; True if it became true."""
+    period = 1.0 / config.rate_hz
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        _idle_setpoint(client, profile)
+        client.pump(period)
+        if until is not None and until():
+            return True
+    return until is not None and until()
+
+
+def _command_streaming(client: VehicleClient, profile, config: FlightConfig, command: int,  # noqa: ANN001
+                       params: tuple[float, ...], timeout: float = 0.6, retries: int = 3) -> int:
+    """COMMAND_LONG with MAVSDK's retries, streaming idle setpoints while the ACK travels (PX4 offboard)."""
+    p = tuple(params) + (0.0,) * (7 - len(params))
+    for attempt in range(retries + 1):
+        sent = time.monotonic()
+        client.send(client.conn.mav.command_long_encode(client.target_system or 1, client.target_component,
+                                                        command, attempt, *p))
+        while time.monotonic() - sent < timeout:
+            _stream_idle(client, profile, config, 1.0 / config.rate_hz)
+            for cmd, result, when in list(client.acks):
+                if cmd == command and when >= sent:
+                    return int(result)
+    raise ConnectionFailed(f"no COMMAND_ACK for command {command} after {retries + 1} tries")
+
+
+def _arm_then_offboard(client: VehicleClient, profile, config: FlightConfig) -> None:  # noqa: ANN001
+    """PX4: arm (in Hold), stream idle setpoints for more than a second, then OFFBOARD."""
     tel = client.telemetry
     mode = profile.attitude_mode_number
-    result = client.command_long(mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
+    result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise FlightAborted(
+            f"vehicle refused to arm in {profile.mode_name(tel.custom_mode or 0)} (MAV_RESULT {result}): not armable"
+            + (f"; last message: {tel.statustexts[-1]}" if tel.statustexts else "")
+        )
+    _stream_idle(client, profile, config, profile.stream_before_mode_s)
+    result = _command_streaming(client, profile, config, mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(mode))
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise FlightAborted(
+            f"vehicle refused {profile.attitude_mode} (MAV_RESULT {result}) although setpoints streamed for "
+            f"{profile.stream_before_mode_s:g} s at {config.rate_hz:g} Hz"
+        )
+    if not _stream_idle(client, profile, config, 3.0, until=lambda: tel.armed and profile.in_attitude_mode(
+            tel.custom_mode or 0)):
+        raise FlightAborted(
+            f"HEARTBEAT does not show armed in {profile.attitude_mode} after the ACKs (mode "
+            f"{profile.mode_name(tel.custom_mode or 0)}, {'armed' if tel.armed else 'disarmed'})"
+        )
+    _say(config, f"armed, then {profile.attitude_mode} after {profile.stream_before_mode_s:g} s of setpoints")
+
+
+def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> None:  # noqa: ANN001
+    """Switch to the attitude mode and arm; wait until the HEARTBEAT shows both.
+
+    ArduPilot: mode, then arm.  PX4: arm, stream, then OFFBOARD (:func:`_arm_then_offboard`).
+    """
+    if profile.stream_before_mode:
+        _arm_then_offboard(client, profile, config)
+        return
+    tel = client.telemetry
+    mode = profile.attitude_mode_number
+    result = client.command_long(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(mode))
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise FlightAborted(f"vehicle refused mode {profile.attitude_mode} (MAV_RESULT {result})")
     result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
@@ -175,6 +268,13 @@ def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> No
     if not (tel.armed and tel.custom_mode == mode):
         raise FlightAborted(f"HEARTBEAT does not show armed in {profile.attitude_mode} after the ACKs")
     _say(config, f"armed in {profile.attitude_mode}")
+
+
+def _loop_cpu_percent(start: tuple[float, float] | None, elapsed: float) -> float | None:
+    """CPU used by this process during the mission loop, in % of one core."""
+    if start is None or elapsed <= 0:
+        return None
+    return 100.0 * (time.process_time() - start[1]) / max(time.monotonic() - start[0], elapsed)
 
 
 def _identify(rows: list[tuple], window: tuple[float, float], delay_s: float) -> dict | None:
@@ -198,7 +298,7 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
     tel = client.telemetry
     client.poll()
     on_ground = tel.position is not None and tel.position[2] > -0.05 and abs(tel.position[5]) < 0.1
-    if on_ground or not tel.armed:
+    if on_ground:  # (idle thrust in the air would drop the vehicle, whatever the HEARTBEAT says)
         for _ in range(5):
             client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
             client.pump(0.02)
@@ -206,27 +306,80 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
         return
     _say(config, "mission over while airborne: switching to LAND")
     try:
-        client.command_long(
-            mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, profile.land_mode_number)
-        )
+        client.command_long(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(profile.land_mode_number))
     except ConnectionFailed as exc:
         _say(config, f"warning: LAND not acknowledged: {exc}")
     end = time.monotonic() + 15.0
     while time.monotonic() < end and tel.armed:
+        if time.monotonic() - tel.position_time > config.telemetry_timeout_s:
+            break  # no telemetry: nothing to wait for
         client.pump(0.1)
         if tel.position is not None and tel.position[2] > -0.02 and abs(tel.position[5]) < 0.05:
             break
     summary["ended"] = "LAND mode"
 
 
+class _StopRequest:
+    """SIGINT/SIGTERM during a flight end the mission loop (then land or hand over), not the process."""
+
+    def __init__(self) -> None:
+        self.requested: str | None = None
+        self._old: dict[int, object] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._old[signum] = signal.signal(signum, self._handler)
+
+    def _handler(self, signum: int, frame: object) -> None:
+        if self.requested is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.requested = signal.Signals(signum).name
+
+    def restore(self) -> None:
+        """Put the previous handlers back."""
+        for signum, handler in self._old.items():
+            signal.signal(signum, handler)
+        self._old = {}
+
+
+def read_series(path: Path) -> np.ndarray:
+    """The time series written row by row during the flight (whole rows only)."""
+    width = len(FLIGHT_COLUMNS)
+    try:
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except (OSError, ValueError):
+        return np.empty((0, width))
+    return data if data.shape[1:] == (width,) else np.empty((0, width))
+
+
+def lap_rms(series: np.ndarray, mission: LemniscateMission, lap_s: float = 40.0) -> list[float]:
+    """RMS position error of each whole lemniscate lap (``lap_s`` of eq. (17)) [m]."""
+    if len(series) == 0 or mission.end_s <= mission.start_s:
+        return []
+    col = {n: i for i, n in enumerate(FLIGHT_COLUMNS)}
+    t = series[:, col["t"]]
+    err = np.linalg.norm(series[:, [col["x_d"], col["y_d"], col["z_d"]]] - series[:, [col["x"], col["y"], col["z"]]],
+                         axis=1)
+    out = []
+    start = mission.start_s
+    while start + lap_s <= mission.end_s + 1e-9 and start + lap_s <= t[-1]:
+        m = (t >= start) & (t < start + lap_s)
+        if m.any():
+            out.append(float(np.sqrt(np.mean(err[m] ** 2))))
+        start += lap_s
+    return out
+
+
 def run_flight(config: FlightConfig) -> dict:
     """Fly the mission; return the summary (also written to out/summary.json)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    client = VehicleClient(config.connect, tlog_path=str(out / "flight.tlog"))
-    rows: list[tuple] = []
-    series_file = (out / "timeseries.csv").open("w")
+    client = VehicleClient(config.connect, tlog_path=str(out / "flight.tlog"), signing_key=config.signing_key)
+    rows: list[tuple] = []  # only the identification window (the whole series is read back from the CSV)
+    # line-buffered: a SIGKILL leaves whole rows up to the moment it struck
+    series_file = (out / "timeseries.csv").open("w", buffering=1)
     series_file.write(",".join(FLIGHT_COLUMNS) + "\n")
+    stop: _StopRequest | None = None
     summary: dict = {
         "connect": config.connect,
         "scheme": config.controller.scheme,
@@ -236,15 +389,29 @@ def run_flight(config: FlightConfig) -> dict:
     }
     failure = None
     diverged_at = None
-    lateness: list[float] = []
     late_ticks = skipped = 0
+    mission = config.mission
+    duration = config.duration_s
     try:
         profile, hover = preflight(client, config)
-        summary.update(autopilot=profile.name, hover_thrust=hover)
-        set_mode_and_arm(client, profile, config)
+        summary.update(autopilot=profile.name, hover_thrust=hover, signing=config.signing_key is not None)
         tel = client.telemetry
+        attached = tel.armed and profile.in_attitude_mode(tel.custom_mode or 0) and is_airborne(tel.position)
+        if not attached:
+            set_mode_and_arm(client, profile, config)
         start_state = tel.reduced_state()
-        mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
+        if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is
+            mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s, config.laps)
+            duration = mission.duration_s if config.on_attach == "resume" else duration
+            _say(
+                config,
+                f"vehicle already armed in {profile.attitude_mode} and airborne (z={start_state[0]:.2f} m): "
+                f"re-attaching without arming, predictor seeded from the current state, on-attach "
+                f"{config.on_attach}",
+            )
+        else:
+            mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
+        summary.update(attached=bool(attached), on_attach=config.on_attach if attached else None, laps=config.laps)
         controller = GroundController(config.controller, mission)
         identified = None
         horizons = []
@@ -255,7 +422,11 @@ def run_flight(config: FlightConfig) -> dict:
         controller.reset(0.0, start_state)
         period = 1.0 / config.rate_hz
         t0 = time.monotonic()
-        n_ticks = int(round(config.duration_s * config.rate_hz))
+        cpu0 = time.process_time()
+        summary["_cpu0"] = (t0, cpu0)
+        n_ticks = int(round(duration * config.rate_hz))
+        t = 0.0
+        stop = _StopRequest()  # from here on SIGINT/SIGTERM end the mission loop (land or hand over)
         next_sync = 0.0
         next_report = 1.0
         tick = 0
@@ -275,7 +446,6 @@ def run_flight(config: FlightConfig) -> dict:
                 tick += missed
                 scheduled = t0 + tick * period
                 late = now - scheduled
-            lateness.append(late)
             if late > 0.5 * period:
                 late_ticks += 1
             t = now - t0  # the actual time of this tick: a late tick is computed for when it runs
@@ -284,10 +454,24 @@ def run_flight(config: FlightConfig) -> dict:
             if age > config.telemetry_timeout_s:
                 failure = f"telemetry lost: nothing for {age:.1f} s"
                 diverged_at = t
+                summary.update(link_lost=True, setpoints_stopped_at_s=t,
+                               setpoints_sent_at_loss=client.sent_counts.get("SET_ATTITUDE_TARGET", 0))
+                if not config.quiet:
+                    sys.stderr.write("\n")
+                _say(config, f"{failure} (timeout {config.telemetry_timeout_s:g} s): no more setpoints; "
+                             "the vehicle's failsafe takes over")
+                break
+            if stop.requested is not None:
+                failure = f"interrupted by {stop.requested}"
+                diverged_at = t
                 break
             if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
                 failure = f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}"
                 diverged_at = t
+                break
+            if not tel.armed and t > 1.0 and t >= mission.end_s and tel.position is not None \
+                    and tel.position[2] > -0.05:
+                summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
                 break
             if not tel.armed and t > 1.0:
                 failure = "vehicle disarmed during the mission"
@@ -297,9 +481,11 @@ def run_flight(config: FlightConfig) -> dict:
             step = controller.update(t, measured, measured_time=t_meas)
             cmd = step.command
             q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
-            rates = euler_rates_to_body_rates(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
+            # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
+            type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch,
+                                                       (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
             thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, hover)
-            client.send_attitude_target(q, rates, thrust)
+            client.send_attitude_target(q, rates, thrust, type_mask)
             roll, pitch = tel.attitude[0], tel.attitude[1]
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
             fed = step.fed_state
@@ -328,7 +514,8 @@ def run_flight(config: FlightConfig) -> dict:
                 thrust,
                 t_meas,
             )
-            rows.append(row)
+            if t <= config.identify_window_s[1] + 1.0:
+                rows.append(row)
             series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
             if tilt > CRASH_TILT_DEG:
                 failure = "tilt past 80 deg"
@@ -355,7 +542,7 @@ def run_flight(config: FlightConfig) -> dict:
                 err = math.dist((measured[4], measured[5], measured[0]), desired_meas[:3])
                 rtt = client.measured_rtt()
                 sys.stderr.write(
-                    f"\rgcs: t={t:5.1f}/{config.duration_s:g} s  error {err * 100:6.2f} cm  "
+                    f"\rgcs: t={t:5.1f}/{duration:g} s  error {err * 100:6.2f} cm  "
                     f"tilt {tilt:4.1f} deg  late {late_ticks}  rtt "
                     f"{'-' if rtt is None else f'{rtt * 1000:.1f} ms'}   "
                 )
@@ -371,23 +558,30 @@ def run_flight(config: FlightConfig) -> dict:
         except ConnectionFailed as exc:
             summary["disarm_result"] = str(exc)
         summary["counts"] = dict(client.telemetry.counts)
+        summary["rejected"] = client.rejection_counts()
+        summary["setpoints_sent"] = client.sent_counts.get("SET_ATTITUDE_TARGET", 0)
         summary["horizon_changes"] = horizons
         summary["horizon_s"] = controller.config.tau
         summary["tilt_limited"] = controller.tilt_limit_count
         summary["thrust_limited"] = controller.thrust_limit_count
         summary["assumption5_violations"] = controller.assumption5_count
     finally:
+        if stop is not None:
+            stop.restore()
         series_file.close()
         rtt = client.measured_rtt()
         client.close()
-    series = np.array(rows, dtype=float) if rows else np.empty((0, len(FLIGHT_COLUMNS)))
+    series = read_series(out / "timeseries.csv")
     horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
-    metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, diverged_at, failure)
-    lat = np.array(lateness) * 1000 if lateness else np.zeros(1)
+    window = metrics_window(mission)
+    metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, diverged_at, failure, window=window)
+    lat = series[:, FLIGHT_COLUMNS.index("lateness_ms")] if len(series) else np.zeros(1)
+    summary["lap_rms_position_error_m"] = lap_rms(series, mission)
     elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0
     summary.update(metrics.as_dict())
     summary.update(
         achieved_rate_hz=(len(series) - 1) / elapsed if elapsed > 0 else 0.0,
+        loop_cpu_percent=_loop_cpu_percent(summary.pop("_cpu0", None), elapsed),
         late_ticks=late_ticks,
         skipped_ticks=skipped,
         lateness_ms={
@@ -403,7 +597,7 @@ def run_flight(config: FlightConfig) -> dict:
         b=list(config.controller.gains.b),
         c=list(config.controller.gains.c),
     )
-    summary["identified_attitude_lag"] = _identify(rows, (5.0, 45.0), rtt or config.controller.tau)
+    summary["identified_attitude_lag"] = _identify(list(series), (5.0, 45.0), rtt or config.controller.tau)
     summary["attitude_lag_s"] = config.controller.attitude_lag_s
     write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
     figures = write_figures(out, series, FLIGHT_COLUMNS, horizon) if len(series) > 10 else []
