@@ -88,25 +88,51 @@ class Child:
 
 
 def _why(child: Child) -> str:
+    """Which process died and why (exit code or signal, and its last line)."""
     tail = [ln for ln in child.lines[-5:] if ln.strip()]
-    return f"{child.name} exited with code {child.proc.returncode}" + (f": {tail[-1]}" if tail else "")
+    code = child.proc.returncode
+    if code is not None and code < 0:
+        try:
+            how = f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"was killed by signal {-code}"
+    else:
+        how = f"exited with code {code}"
+    return f"{child.name} {how}" + (f"; its last line: {tail[-1]}" if tail else "")
+
+
+def write_key_file(out: Path, key: bytes) -> Path:
+    """The signing key as hex in ``out/signing.key``, mode 0600 (the children read it; never on argv)."""
+    path = out / "signing.key"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(key.hex() + "\n")
+    os.chmod(path, 0o600)
+    return path
 
 
 def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     """Launch the three processes, fly, shut down, compare with the offline simulation."""
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
+    key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     py = sys.executable
     tau = config.controller.tau
     uplink = tau if args.uplink_delay is None else args.uplink_delay
     vehicle_argv = [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}", "--seed", str(args.seed)]
+    autopilot = getattr(args, "autopilot", "ardupilot")
+    vehicle_argv += ["--autopilot", autopilot]
+    if key_file is not None:
+        vehicle_argv += ["--signing-key-file", str(key_file)]
     if args.mass_error:
         vehicle_argv += ["--mass-error", str(args.mass_error)]
     if args.noise_pos:
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     if args.attitude_response != "paper":
         vehicle_argv += ["--attitude-response", args.attitude_response]
+    for param in args.sitl_param:
+        vehicle_argv += ["--param", param]
     vehicle = Child(
         "sitl_vehicle",
         vehicle_argv,
@@ -148,6 +174,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         "fly",
         "--connect",
         f"udpout:127.0.0.1:{ground_port}",
+        "--autopilot",
+        autopilot,
         "--scheme",
         config.controller.scheme,
         "--tau",
@@ -166,7 +194,11 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         ("--max-tilt-deg", args.max_tilt_deg),
         ("--config", args.config),
         ("--hover-thrust", args.hover_thrust),
+        ("--laps", args.laps),
+        ("--telemetry-timeout", args.telemetry_timeout),
+        ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
+        ("--measurement-filter", getattr(args, "measurement_filter", None)),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]
@@ -219,7 +251,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         return 4
     summary_path = out / "summary.json"
     if not summary_path.exists():
-        print(f"demo: the ground station wrote no summary (exit codes {codes})", file=sys.stderr)
+        print(f"demo: the ground station wrote no summary: {_why(ground)} (exit codes {codes})", file=sys.stderr)
         return 4
     summary = json.loads(summary_path.read_text())
     summary["exit_codes"] = codes

@@ -18,7 +18,7 @@ def probability(text: str) -> float:
     return value
 
 
-AUTOPILOTS = ("auto", "ardupilot")
+AUTOPILOTS = ("auto", "ardupilot", "px4")
 
 
 def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callable) -> None:
@@ -31,7 +31,11 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         "default udpout:127.0.0.1:14550, the link's ground port)",
     )
     fly.add_argument(
-        "--autopilot", choices=AUTOPILOTS, default="auto", help="autopilot profile (default: from HEARTBEAT)"
+        "--autopilot",
+        choices=AUTOPILOTS,
+        default="auto",
+        help="autopilot profile: ardupilot (GUIDED_NOGPS, GUID_OPTIONS bit 3) or px4 (OFFBOARD, thrust divided by "
+        "the tilt on the ground) (default auto: from the HEARTBEAT's autopilot, 3 or 12)",
     )
     _add_flight_options(fly, add_controller_options)
 
@@ -59,7 +63,20 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         default="paper",
         help="the SITL's attitude response ahead of eq. (3) (default paper)",
     )
+    demo.add_argument(
+        "--autopilot",
+        choices=("ardupilot", "px4"),
+        default="ardupilot",
+        help="flavour of the SITL and profile of the ground station (default ardupilot)",
+    )
     demo.add_argument("--no-offline", action="store_true", help="skip the offline side-by-side")
+    demo.add_argument(
+        "--sitl-param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a sitl_vehicle parameter at start (repeatable), e.g. ANGLE_MAX=8000",
+    )
 
 
 def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Callable) -> None:
@@ -70,7 +87,7 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         "--hover-thrust",
         type=positive_float,
         default=None,
-        help="normalised hover thrust (default: the autopilot's MOT_THST_HOVER)",
+        help="normalised hover thrust (default: the autopilot's MOT_THST_HOVER, PX4: MPC_THR_HOVER)",
     )
     p.add_argument(
         "--no-set-thrust-option",
@@ -89,6 +106,46 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         help="beyond the paper: horizon = measured TIMESYNC round trip (uplink + downlink)",
     )
     p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument(
+        "--laps",
+        type=positive_int,
+        default=None,
+        help="lemniscate laps of 40 s (mission 5 .. 5 + 40 N s, then landing; default 1 = the paper's 50 s "
+        "mission; sets --duration to 10 + 40 N unless given)",
+    )
+    p.add_argument(
+        "--on-attach",
+        choices=("hold", "resume"),
+        default="hold",
+        help="when the vehicle is already armed in the attitude mode and airborne (a restarted ground "
+        "station): hold its position for --duration, or resume the lemniscate (--laps) from where it is; "
+        "neither re-arms nor takes off (default hold)",
+    )
+    p.add_argument(
+        "--telemetry-timeout",
+        type=positive_float,
+        default=1.5,
+        help="no position telemetry for this long ends the mission: setpoints stop, LAND is requested "
+        "(default 1.5 s)",
+    )
+    p.add_argument(
+        "--signing-key-file",
+        metavar="FILE",
+        default=None,
+        help="MAVLink 2 signing: FILE holds the key as 64 hex digits or a passphrase (SHA-256, as MAVProxy); "
+        "the MAVLINK_SIGNING_KEY environment variable is the alternative",
+    )
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
 
 
 def flight_config(args: argparse.Namespace):  # noqa: ANN201
@@ -97,13 +154,30 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
 
     from gcs.cli import controller_config
     from gcs.flight import FlightConfig
+    from gcs.signing import key_file_warning, load_key
+    from gcs.trajectory import LemniscateMission
 
     toml = load_toml(args.config)
     controller = controller_config(args, toml)
     if controller.yaw_mode == "paper":
         controller = replace(controller, yaw_mode="desired")  # nu_psi cannot travel on the wire
     duration = args.duration if args.duration is not None else toml.get("simulation", {}).get("duration", 50.0)
+    laps = args.laps or 1
+    mission = LemniscateMission()
+    if args.laps is not None:
+        mission = replace(mission, end_s=mission.start_s + 40.0 * laps)
+        if args.duration is None:
+            duration = mission.duration_s
+    signing_key, _ = load_key(args.signing_key_file)
+    warning = key_file_warning(args.signing_key_file)
+    if warning:
+        print(f"gcs: warning: {warning}", file=sys.stderr)
     return FlightConfig(
+        mission=mission,
+        laps=laps,
+        on_attach=args.on_attach,
+        telemetry_timeout_s=args.telemetry_timeout,
+        signing_key=signing_key,
         connect=getattr(args, "connect", "udpout:127.0.0.1:14550"),
         autopilot=getattr(args, "autopilot", "auto"),
         controller=controller,
@@ -130,6 +204,11 @@ def run(args: argparse.Namespace) -> int:
 
         return run_demo(args, flight_config(args))
     config = flight_config(args)
+    from gcs.mavlink_client import exposure_warning
+
+    warning = exposure_warning(config.connect)
+    if warning:
+        print(f"gcs: warning: {warning}", file=sys.stderr)
     try:
         summary = run_flight(config)
     except (FlightAborted, ConnectionFailed) as exc:

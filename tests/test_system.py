@@ -142,9 +142,11 @@ def test_no_prediction_visibly_fails(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_flight_that_blows_up_ends_cleanly(tmp_path: Path) -> None:
-    """tau = 0.2 s without prediction diverges: the SITL reports the crash, the GCS stops and writes its files."""
+    """Without prediction and without the autopilot's lean limit (the paper's model has none) the flight
+    diverges: the SITL reports the crash, the GCS stops and writes its files, nothing is left running."""
     out = tmp_path / "crash"
-    proc = run_demo(out, "--scheme", "none", "--tau", "0.2", "--duration", "30", "--no-offline", timeout=300)
+    proc = run_demo(out, "--scheme", "none", "--sitl-param", "ANGLE_MAX=8000", "--max-tilt-deg", "80",
+                    "--duration", "30", "--no-offline", timeout=300)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] is False, summary
     assert "crash" in summary["failure"].lower() or "tilt" in summary["failure"].lower(), summary["failure"]
