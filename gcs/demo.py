@@ -44,6 +44,8 @@ class Child:
     proc: subprocess.Popen | None = None
     ready: threading.Event = field(default_factory=threading.Event)
     lines: list[str] = field(default_factory=list)
+    #: Peak resident set size seen while it ran (VmHWM) [MiB].
+    peak_rss_mib: float | None = None
 
     def start(self, echo: bool) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -57,6 +59,20 @@ class Child:
             bufsize=1,
         )
         threading.Thread(target=self._pump, args=(echo,), daemon=True).start()
+        threading.Thread(target=self._watch_memory, daemon=True).start()
+
+    def _watch_memory(self) -> None:
+        """Sample the child's peak RSS (Linux /proc) until it exits."""
+        assert self.proc is not None
+        path = Path(f"/proc/{self.proc.pid}/status")
+        while self.proc.poll() is None:
+            try:
+                for line in path.read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        self.peak_rss_mib = int(line.split()[1]) / 1024.0
+            except (OSError, ValueError, IndexError):
+                pass
+            time.sleep(0.5)
 
     def _pump(self, echo: bool) -> None:
         assert self.proc is not None and self.proc.stdout is not None
@@ -244,7 +260,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         died = str(exc)
         print(f"demo: {died}; stopping the others", file=sys.stderr)
     finally:
-        codes = {c.name: c.stop() for c in reversed(children)}
+        # the ground station first, with time to hand over to LAND and write its records
+        codes = {c.name: c.stop(15.0 if c is ground else 5.0) for c in reversed(children)}
     if interrupted:
         return 130
     if died:
@@ -255,6 +272,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         return 4
     summary = json.loads(summary_path.read_text())
     summary["exit_codes"] = codes
+    summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in children}
     link_stats = out / "link_stats.json"
     if link_stats.exists():
         summary["link_stats"] = json.loads(link_stats.read_text())

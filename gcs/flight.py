@@ -164,6 +164,11 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         client.pump(0.05)
     if tel.reduced_state() is None:
         raise FlightAborted("no ATTITUDE and LOCAL_POSITION_NED telemetry within 5 s: no position estimate")
+    if tel.armed and not profile.in_attitude_mode(tel.custom_mode or 0) and is_airborne(tel.position):
+        raise FlightAborted(
+            f"wrong mode: the vehicle is flying in {profile.mode_name(tel.custom_mode or 0)}; the ground station "
+            f"takes over only in {profile.attitude_mode} (switch it there or land it first)"
+        )
     for _ in range(10):  # round trip through the link before flying
         client.send_timesync()
         client.pump(0.1)
@@ -182,6 +187,12 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         else:
             _say(config, f"round trip {rtt * 1000:.1f} ms (tau {tau * 1000:.1f} ms)")
     return profile, float(hover)
+
+
+def _last_text(client: VehicleClient) -> str:
+    """"; vehicle says: ..." with the vehicle's last STATUSTEXT, or ""."""
+    texts = client.telemetry.statustexts
+    return f"; vehicle says: {texts[-1][2]!r}" if texts else ""
 
 
 def _idle_setpoint(client: VehicleClient, profile) -> None:  # noqa: ANN001
@@ -228,14 +239,14 @@ def _arm_then_offboard(client: VehicleClient, profile, config: FlightConfig) -> 
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise FlightAborted(
             f"vehicle refused to arm in {profile.mode_name(tel.custom_mode or 0)} (MAV_RESULT {result}): not armable"
-            + (f"; last message: {tel.statustexts[-1]}" if tel.statustexts else "")
+            + _last_text(client)
         )
     _stream_idle(client, profile, config, profile.stream_before_mode_s)
     result = _command_streaming(client, profile, config, mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(mode))
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise FlightAborted(
             f"vehicle refused {profile.attitude_mode} (MAV_RESULT {result}) although setpoints streamed for "
-            f"{profile.stream_before_mode_s:g} s at {config.rate_hz:g} Hz"
+            f"{profile.stream_before_mode_s:g} s at {config.rate_hz:g} Hz" + _last_text(client)
         )
     if not _stream_idle(client, profile, config, 3.0, until=lambda: tel.armed and profile.in_attitude_mode(
             tel.custom_mode or 0)):
@@ -258,10 +269,10 @@ def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> No
     mode = profile.attitude_mode_number
     result = client.command_long(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(mode))
     if result != mavlink.MAV_RESULT_ACCEPTED:
-        raise FlightAborted(f"vehicle refused mode {profile.attitude_mode} (MAV_RESULT {result})")
+        raise FlightAborted(f"vehicle refused mode {profile.attitude_mode} (MAV_RESULT {result})" + _last_text(client))
     result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
     if result != mavlink.MAV_RESULT_ACCEPTED:
-        raise FlightAborted(f"vehicle refused to arm (MAV_RESULT {result}): not armable")
+        raise FlightAborted(f"vehicle refused to arm (MAV_RESULT {result}): not armable" + _last_text(client))
     end = time.monotonic() + 3.0
     while time.monotonic() < end and not (tel.armed and tel.custom_mode == mode):
         client.pump(0.05)
@@ -303,6 +314,16 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
             client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
             client.pump(0.02)
         summary["ended"] = "landed"
+        return
+    stale = time.monotonic() - tel.position_time > config.telemetry_timeout_s
+    if stale or summary.get("interrupted"):
+        # no telemetry (link lost, vehicle gone) or told to stop: ask for LAND a few times, wait for nothing
+        why = "no telemetry" if stale else f"interrupted by {summary['interrupted']}"
+        _say(config, f"{why}: requesting LAND without waiting for an answer")
+        for _ in range(3):
+            client.send_command(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(profile.land_mode_number))
+            client.pump(0.2)
+        summary["ended"] = f"LAND requested ({why})"
         return
     _say(config, "mission over while airborne: switching to LAND")
     try:
@@ -402,7 +423,7 @@ def run_flight(config: FlightConfig) -> dict:
         start_state = tel.reduced_state()
         if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is
             mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s, config.laps)
-            duration = mission.duration_s if config.on_attach == "resume" else duration
+            duration = min(duration, mission.duration_s)  # resume: the laps, unless --duration cuts them
             _say(
                 config,
                 f"vehicle already armed in {profile.attitude_mode} and airborne (z={start_state[0]:.2f} m): "
@@ -419,7 +440,9 @@ def run_flight(config: FlightConfig) -> dict:
         if config.measure_delay and rtt0 is not None:
             controller.set_horizon(rtt0)
             horizons.append((0.0, rtt0))
-        controller.reset(0.0, start_state)
+        # re-attached to a moving vehicle: seed the prediction tau in the past with the measured state, so that
+        # the first tick predicts it tau ahead along its velocity (hover input) with no injected error: no jump
+        controller.reset(-controller.config.horizon if attached else 0.0, start_state)
         period = 1.0 / config.rate_hz
         t0 = time.monotonic()
         cpu0 = time.process_time()
@@ -463,6 +486,7 @@ def run_flight(config: FlightConfig) -> dict:
                 break
             if stop.requested is not None:
                 failure = f"interrupted by {stop.requested}"
+                summary["interrupted"] = stop.requested
                 diverged_at = t
                 break
             if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
@@ -553,6 +577,8 @@ def run_flight(config: FlightConfig) -> dict:
             sys.stderr.write("\n")
         finish(client, profile, config, summary)
         try:
+            if summary["ended"].startswith("LAND requested"):
+                raise ConnectionFailed("not sent (airborne, no time to wait)")
             result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,))
             summary["disarm_result"] = int(result)
         except ConnectionFailed as exc:

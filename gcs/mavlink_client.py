@@ -483,6 +483,11 @@ class VehicleClient:
                 self.wait_readable(0.01)
         raise ConnectionFailed(f"no COMMAND_ACK for command {command} from {self.url} after {retries + 1} tries")
 
+    def send_command(self, command: int, params: tuple[float, ...]) -> None:
+        """Send one COMMAND_LONG without waiting for its COMMAND_ACK (best effort)."""
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        self.send(self.conn.mav.command_long_encode(self.target_system or 1, self.target_component, command, 0, *p))
+
     def set_message_interval(self, message_id: int, rate_hz: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL for one message."""
         return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, 1e6 / rate_hz))

@@ -6,9 +6,10 @@ never reads a clock and never touches a socket.  The real-time loop
 simulation step, hands it decoded messages, and sends what it leaves in
 :attr:`Autopilot.outbox` (STATUSTEXTs).
 
-Behaviour (ArduCopter conventions, see ``mode_guided.cpp``):
+Behaviour (ArduCopter conventions, see ``mode_guided.cpp``; what differs
+between autopilots is asked of the :class:`~sitl_vehicle.flavour.Flavour`):
 
-* Boots landed, disarmed, in the flavour's start mode (STABILIZE).
+* Boots landed, disarmed, in the flavour's start mode (STABILIZE; PX4: Hold).
 * Guided modes (GUIDED, GUIDED_NOGPS) take SET_ATTITUDE_TARGET.  Entering
   one, after a setpoint timeout (GUID_TIMEOUT) and after an invalid setpoint
   the demand becomes "level at the attitude target's yaw, zero rates, climb
@@ -24,6 +25,12 @@ Behaviour (ArduCopter conventions, see ``mode_guided.cpp``):
 * LAND: level, descend at LAND_SPEED, disarm 1 s after touching down.
 * STABILIZE has no pilot: throttle at minimum (the attitude is held level,
   the motors give no lift).
+* PX4 flavour: every valid SET_ATTITUDE_TARGET, in any mode, counts as the
+  offboard "proof of life" stream; OFFBOARD (and arming in it) needs that
+  stream (> 2 Hz for at least 1 s); entering OFFBOARD flies the last
+  streamed setpoint; no setpoint for COM_OF_LOSS_T in OFFBOARD runs the
+  COM_OBL_RC_ACT failsafe (Hold: a position loop holds x, y, z; Land;
+  motors off).  Hold on the ground idles.
 * Crash (armed only): ground impact faster than CRASH_IMPACT_SPEED_M_S or
   tilt beyond CRASH_TILT_RAD -> STATUSTEXT CRITICAL "Crash: ...", disarm,
   motors off, ``crashed`` (system_status CRITICAL) until the next arming.
@@ -49,6 +56,7 @@ from sitl_vehicle.onboard import (
     AttitudeReference,
     AttitudeTarget,
     FirstOrderShaping,
+    attitude_from_reduced_inputs,
     onboard_control,
     wrap_angle,
 )
@@ -72,8 +80,18 @@ FORCE_DISARM_MAGIC = 21196.0
 FORCE_ARM_MAGIC = 2989.0
 #: Position-error leash of the vertical loop [m].
 VERTICAL_LEASH_M = 1.0
-#: Time landed in LAND before the automatic disarm [s].
+#: Time landed in LAND before the automatic disarm [s] (ArduPilot; PX4: COM_DISARM_LAND).
 LAND_DISARM_DELAY_S = 1.0
+#: A setpoint stream is continuous while its gaps are at most this long [s] (PX4: > 2 Hz).
+STREAM_MAX_GAP_S = 0.5
+#: A setpoint stream must have lasted this long before OFFBOARD is allowed [s] (PX4: "more than a second").
+STREAM_MIN_DURATION_S = 1.0
+#: Tilt limit of the position-hold loop [rad].
+HOLD_TILT_MAX_RAD = math.radians(35.0)
+# MAV_LANDED_STATE
+LANDED_STATE_ON_GROUND = 1
+LANDED_STATE_IN_AIR = 2
+LANDED_STATE_LANDING = 4
 _COS_CRASH_TILT = math.cos(CRASH_TILT_RAD)
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -103,6 +121,8 @@ class Demand:
     the attitude was ignored on the wire and the targets integrate the rates.
     Vertical: normalised ``thrust`` if ``use_thrust`` else ``climb_rate``
     [m/s, up].  ``external`` tells a wire setpoint from an internal hold.
+    ``yaw_rate`` is a yaw-rate-only feed-forward (PX4); ``hold_xy`` a
+    horizontal position (x, y) held by the position loop (PX4 Hold).
     """
 
     roll: float
@@ -114,6 +134,8 @@ class Demand:
     thrust: float
     climb_rate: float
     external: bool
+    yaw_rate: float | None = None
+    hold_xy: tuple[float, float] | None = None
 
     @property
     def positive(self) -> bool:
@@ -203,6 +225,10 @@ class Autopilot:
         self.thrust_n = 0.0
         self.throttle_in = 0.0
         self.landed_since: float | None = 0.0
+        self.has_flown = False
+        self.stream_start = -math.inf
+        self.stream_last = -math.inf
+        self.last_setpoint: GuidedSetpoint | None = None
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
@@ -214,17 +240,18 @@ class Autopilot:
         self.believed = p.vehicle_params()
         self.plant = p.plant_params()
         self.gains = p.onboard_gains()
-        self.guid_options = int(p.get("GUID_OPTIONS"))
-        self.guid_timeout = p.get("GUID_TIMEOUT")
-        self.angle_max = math.radians(p.get("ANGLE_MAX") / 100.0)
-        self.speed_up = p.get("WPNAV_SPEED_UP")
-        self.speed_dn = p.get("WPNAV_SPEED_DN")
-        self.land_speed = p.get("LAND_SPEED") / 100.0
-        self.disarm_delay = p.get("DISARM_DELAY")
-        self.kpos = p.get("PSC_POSZ_P")
-        self.kvel = p.get("PSC_VELZ_P")
-        self.shape_accel = p.get("WPNAV_ACCEL_Z") / 100.0
-        tc = p.get("ATC_INPUT_TC")
+        cfg = self.flavour.settings(p)  # the flavour's parameter names, in SI units
+        self.cfg = cfg
+        self.guid_timeout = cfg.setpoint_timeout_s
+        self.angle_max = cfg.lean_max_rad
+        self.speed_up = cfg.speed_up_m_s * 100.0  # cm/s, ArduPilot's unit
+        self.speed_dn = cfg.speed_dn_m_s * 100.0
+        self.land_speed = cfg.land_speed_m_s
+        self.disarm_delay = cfg.disarm_preflight_s
+        self.kpos = cfg.pos_z_kp
+        self.kvel = cfg.vel_z_kp
+        self.shape_accel = cfg.accel_z_m_s2
+        tc = cfg.attitude_tc_s
         if not hasattr(self, "shaping") or self.shaping.time_constant_s != tc:
             self.shaping = FirstOrderShaping(tc)
         self.accel_limit = 0.5 * self.believed.gravity_m_s2
@@ -259,6 +286,25 @@ class Autopilot:
         """Whether the current mode accepts SET_ATTITUDE_TARGET."""
         return self.mode in self.flavour.guided_modes
 
+    @property
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE for EXTENDED_SYS_STATE: ON_GROUND, LANDING (land modes) or IN_AIR."""
+        if self.landed:
+            return LANDED_STATE_ON_GROUND
+        if self.mode in self.flavour.land_modes:
+            return LANDED_STATE_LANDING
+        return LANDED_STATE_IN_AIR
+
+    def stream_ok(self, now: float) -> bool:
+        """Whether a setpoint stream is present: fresh, continuous (> 2 Hz), for at least 1 s (PX4)."""
+        fresh = now - self.stream_last <= min(STREAM_MAX_GAP_S, self.cfg.setpoint_timeout_s)
+        return fresh and now - self.stream_start >= STREAM_MIN_DURATION_S
+
+    def _note_stream(self, now: float) -> None:
+        if now - self.stream_last > STREAM_MAX_GAP_S:
+            self.stream_start = now
+        self.stream_last = now
+
     # ------------------------------------------------------------------ demands
     def _target_yaw(self) -> float:
         if self.reference.target is not None:
@@ -271,8 +317,11 @@ class Autopilot:
             self.vertical.reset()  # thrust -> climb rate: re-initialise (D_init_controller)
         self.demand = demand
         self.demand_time = now
+        rates: tuple[float | None, float | None, float | None] | None
         if demand.body_rates is not None:
             rates = body_rates_to_euler_rates(demand.roll, demand.pitch, demand.body_rates)
+        elif demand.yaw_rate is not None:
+            rates = (None, None, demand.yaw_rate)
         else:
             rates = _ZERO3 if not demand.external else None
         if demand.rate_only:
@@ -284,12 +333,24 @@ class Autopilot:
         """Level at the attitude target's yaw, zero rates, the given climb rate."""
         return Demand(0.0, 0.0, self._target_yaw(), None, False, False, 0.0, climb_rate, False)
 
-    def _mode_demand(self) -> Demand:
+    def _hold_position_demand(self) -> Demand:
+        """Level, hold the current height and horizontal position (PX4 Hold)."""
+        demand = self._hold_demand(0.0)
+        demand.hold_xy = (self.state[0], self.state[1])
+        return demand
+
+    def _mode_demand(self, now: float | None = None) -> Demand:
         """The demand a mode starts with."""
-        if self.mode == self.flavour.land_mode:
+        if self.mode in self.flavour.land_modes:
             return self._hold_demand(-self.land_speed)
         if self.in_guided:
+            if self.flavour.stream_outside_guided and self.last_setpoint is not None and now is not None \
+                    and now - self.stream_last <= self.cfg.setpoint_timeout_s:
+                # PX4: OFFBOARD flies the setpoint that was being streamed
+                return self._setpoint_demand(self.last_setpoint)
             return self._hold_demand(0.0)
+        if self.flavour.stream_outside_guided:  # PX4 Hold (AUTO_LOITER)
+            return self._hold_position_demand()
         # STABILIZE without a pilot: throttle at minimum, attitude level
         return Demand(0.0, 0.0, self._target_yaw(), None, False, True, 0.0, 0.0, False)
 
@@ -299,19 +360,34 @@ class Autopilot:
         Returns True if it became the active demand.  Ignored (and counted)
         unless armed in a guided mode; an invalid one in that state stops the
         vehicle like ArduPilot's ``mode_guided.init(true)`` (level, hold).
+        PX4 flavour: a valid one counts toward the offboard stream in any mode
+        and is ignored silently outside OFFBOARD (that is how PX4 is used).
         """
+        quiet = self.flavour.stream_outside_guided
+        if not isinstance(setpoint, SetpointRejected):
+            self._note_stream(now)
+            self.last_setpoint = setpoint
         if not self.in_guided:
             self.count("setpoint_not_guided", now,
-                       f"SET_ATTITUDE_TARGET ignored: mode {self.mode_name}")
+                       None if quiet else f"SET_ATTITUDE_TARGET ignored: mode {self.mode_name}")
+            if quiet and isinstance(setpoint, SetpointRejected):
+                self.count(f"setpoint_{setpoint.kind}", now, f"SET_ATTITUDE_TARGET rejected: {setpoint}")
             return False
         if not self.armed:
-            self.count("setpoint_not_armed", now, "SET_ATTITUDE_TARGET ignored: disarmed")
+            self.count("setpoint_not_armed", now, None if quiet else "SET_ATTITUDE_TARGET ignored: disarmed")
             return False
         if isinstance(setpoint, SetpointRejected):
             self.count(f"setpoint_{setpoint.kind}", now, f"SET_ATTITUDE_TARGET rejected: {setpoint}")
-            if self.demand is None or self.demand.external:
-                self._install(now, self._hold_demand(0.0))
+            if not quiet and (self.demand is None or self.demand.external):
+                self._install(now, self._hold_demand(0.0))  # ArduPilot: mode_guided.init(true)
             return False
+        self._install(now, self._setpoint_demand(setpoint))
+        self.timed_out = False
+        self.counters["setpoint_accepted"] += 1
+        return True
+
+    def _setpoint_demand(self, setpoint: GuidedSetpoint) -> Demand:
+        """The demand of one valid setpoint (lean-limited)."""
         if setpoint.attitude is None:
             if self.reference.target is not None:
                 roll, pitch, yaw = self.reference.angles
@@ -321,32 +397,32 @@ class Autopilot:
         else:
             roll, pitch, yaw = setpoint.attitude
             rate_only = False
-            roll, pitch, limited = limit_lean(roll, pitch, self.angle_max)
-            if limited:
-                self.counters["lean_limited"] += 1
-        demand = Demand(roll, pitch, yaw, setpoint.body_rates, rate_only, setpoint.use_thrust,
-                        setpoint.thrust, setpoint.climb_rate, True)
-        self._install(now, demand)
-        self.timed_out = False
-        self.counters["setpoint_accepted"] += 1
-        return True
+            if self.angle_max is not None:
+                roll, pitch, limited = limit_lean(roll, pitch, self.angle_max)
+                if limited:
+                    self.counters["lean_limited"] += 1
+        return Demand(roll, pitch, yaw, setpoint.body_rates, rate_only, setpoint.use_thrust,
+                      setpoint.thrust, setpoint.climb_rate, True, yaw_rate=setpoint.yaw_rate)
 
     # ------------------------------------------------------------------ commands
     def arm(self, now: float, force: bool = False) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1; returns a MAV_RESULT."""
         if self.armed:
             return MAV_RESULT_ACCEPTED
-        if self.mode == self.flavour.land_mode and not force:
-            self.say(SEV_WARNING, f"Arm: Mode not armable ({self.mode_name})")
-            return MAV_RESULT_FAILED
+        refusal = self.flavour.arm_refusal(self.mode, self.stream_ok(now))
+        if refusal is not None and not force:
+            self.counters["arm_refused"] += 1
+            self.say(SEV_WARNING, refusal)
+            return self.flavour.refusal_result
         self.armed = True
+        self.has_flown = False
         self.crashed = False
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
         self.vertical.reset()
         self.demand = None
         self.timed_out = False
-        self._install(now, self._mode_demand())
+        self._install(now, self._mode_demand(now))
         self.landed_since = now if self.landed else None
         self.counters["arm"] += 1
         self.say(SEV_INFO, "Arming motors")
@@ -358,7 +434,7 @@ class Autopilot:
             return MAV_RESULT_ACCEPTED
         if not self.landed and not force:
             self.say(SEV_WARNING, "Disarm refused: in flight (use force)")
-            return MAV_RESULT_FAILED
+            return self.flavour.refusal_result
         self._motors_off()
         self.counters["disarm"] += 1
         self.say(SEV_INFO, reason)
@@ -374,19 +450,51 @@ class Autopilot:
         self.throttle_in = 0.0
 
     def set_mode(self, now: float, mode: int) -> int:
-        """Switch flight mode; a repeat of the current mode changes nothing."""
+        """Switch flight mode; a repeat of the current mode changes nothing.
+
+        The flavour decides what is refused and with which MAV_RESULT.  PX4
+        acknowledges an unknown main mode without changing anything (its
+        commander matches no branch), so the HEARTBEAT is what tells.
+        """
         if mode == self.mode:
             return MAV_RESULT_ACCEPTED
-        if not self.flavour.supports_mode(mode):
-            self.count("mode_unsupported", now, f"Mode change to {mode} failed: unsupported")
-            return MAV_RESULT_FAILED
+        if not self.flavour.supports_mode(mode) and self.flavour.stream_outside_guided:
+            self.counters["mode_unknown_ignored"] += 1
+            return MAV_RESULT_ACCEPTED
+        refusal = self.flavour.mode_change_refusal(mode, self.stream_ok(now), self.armed)
+        if refusal is not None:
+            kind = "mode_unsupported" if not self.flavour.supports_mode(mode) else "mode_refused"
+            self.count(kind, now, refusal)
+            return self.flavour.refusal_result
+        self._enter_mode(now, mode)
+        return MAV_RESULT_ACCEPTED
+
+    def _enter_mode(self, now: float, mode: int, demand: Demand | None = None) -> None:
         self.mode = mode
         self.counters["mode_change"] += 1
         self.timed_out = False
         if self.armed:
-            self._install(now, self._mode_demand())
+            self._install(now, demand if demand is not None else self._mode_demand(now))
         self.say(SEV_INFO, f"Mode {self.mode_name}")
-        return MAV_RESULT_ACCEPTED
+
+    def _offboard_loss(self, now: float) -> None:
+        """PX4: no setpoint for COM_OF_LOSS_T in OFFBOARD -> the COM_OBL_RC_ACT failsafe."""
+        action = self.flavour.loss_action(self.cfg)
+        self.counters["setpoint_timeout"] += 1
+        self.timed_out = True
+        if action is None:
+            return
+        self.say(SEV_WARNING, action.text)
+        if action.behaviour == "motors_off":
+            if self.armed:
+                self._motors_off()
+                self.counters["disarm"] += 1
+            if action.mode is not None:
+                self.mode = action.mode
+            return
+        mode = action.mode if action.mode is not None else self.mode
+        demand = self._hold_position_demand() if action.behaviour == "hold_position" else None
+        self._enter_mode(now, mode, demand)
 
     # ------------------------------------------------------------------ the 1 kHz step
     def _control(self, now: float) -> tuple[float, tuple[float, float, float]]:
@@ -395,7 +503,8 @@ class Autopilot:
         if not self.armed or demand is None:
             self.throttle_in = 0.0
             return 0.0, _ZERO3
-        if self.in_guided and not self.timed_out and now - self.demand_time > self.guid_timeout:
+        if self.in_guided and not self.timed_out and not self.flavour.timeout_changes_mode \
+                and now - self.demand_time > self.guid_timeout:
             was_external = demand.external
             self._install(now, self._hold_demand(0.0))
             demand = self.demand
@@ -429,19 +538,41 @@ class Autopilot:
         else:
             climb = demand.climb_rate
             if demand.external:
-                climb = min(max(climb, -self.speed_dn / 100.0), self.speed_up / 100.0)
+                climb = min(max(climb, -self.cfg.speed_dn_m_s), self.cfg.speed_up_m_s)
             nu_z = self.vertical.update(self.dt, s[2], s[5], climb, self.kpos, self.kvel,
                                         self.accel_limit, self.shape_accel)
             t = b.mass_kg * (b.gravity_m_s2 - nu_z) / b.max_thrust_n
             self.throttle_in = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+        if demand.hold_xy is not None:
+            self._hold_attitude(demand.hold_xy, nu_z)
         a, pt, yw = ref.angles
         ref.target = AttitudeTarget(a, pt, yw, None, nu_z)
         # the autopilot's own attitude response ahead of eq. (3) (ATC_INPUT_TC; 0 = the paper's loop)
         shaped = self.shaping.apply(self.dt, ref)
         return onboard_control(s, shaped, b, self.gains)
 
+    def _hold_attitude(self, hold_xy: tuple[float, float], nu_z: float) -> None:
+        """Position hold: PD on (x, y) -> accelerations -> eq. (4) angles at the current yaw target."""
+        s, cfg, ref = self.state, self.cfg, self.reference
+        ax = cfg.vel_xy_kp * (cfg.pos_xy_kp * (hold_xy[0] - s[0]) - s[3])
+        ay = cfg.vel_xy_kp * (cfg.pos_xy_kp * (hold_xy[1] - s[1]) - s[4])
+        norm = math.hypot(ax, ay)
+        if norm > cfg.accel_xy_m_s2:
+            ax, ay = ax * cfg.accel_xy_m_s2 / norm, ay * cfg.accel_xy_m_s2 / norm
+        yaw = ref.angles[2]
+        c, sn = math.cos(yaw), math.sin(yaw)
+        k = nu_z - self.believed.gravity_m_s2  # [x'', y''] = (nu_z - g) G(psi) u2 and G = G^-1
+        roll, pitch = attitude_from_reduced_inputs((c * ax + sn * ay) / k, (sn * ax - c * ay) / k)
+        roll, pitch, _ = limit_lean(roll, pitch, HOLD_TILT_MAX_RAD)
+        ref.angles = (roll, pitch, yaw)
+        ref.rates = _ZERO3
+        ref.accels = _ZERO3
+
     def step(self, now: float) -> None:
         """Advance the airframe by one step ``dt`` starting at vehicle time ``now``."""
+        if self.flavour.timeout_changes_mode and self.in_guided \
+                and now - self.stream_last > self.cfg.setpoint_timeout_s:
+            self._offboard_loss(now)
         thrust, torque = self._control(now)
         self.thrust_n = thrust
         prev = self.state
@@ -462,6 +593,8 @@ class Autopilot:
             self.landed_since = t_end
         elif not on_ground:
             self.landed_since = None
+            if self.armed:
+                self.has_flown = True
         self.landed = on_ground
         if not self.armed:
             return
@@ -471,9 +604,10 @@ class Autopilot:
             self._crash(t_end, f"tilt past {math.degrees(CRASH_TILT_RAD):.0f} deg")
         elif self.landed and self.landed_since is not None:
             landed_for = t_end - self.landed_since
-            if self.mode == self.flavour.land_mode and landed_for >= LAND_DISARM_DELAY_S:
+            delay = self.cfg.disarm_landed_s if self.has_flown else self.cfg.disarm_preflight_s
+            if self.mode in self.flavour.land_modes and landed_for >= self.cfg.land_disarm_s:
                 self.disarm(t_end, reason="Land complete, disarming")
-            elif self.disarm_delay > 0 and landed_for >= self.disarm_delay:
+            elif delay > 0 and landed_for >= delay:
                 self.disarm(t_end, reason="Auto disarm: landed")
 
     def _crash(self, now: float, reason: str) -> None:

@@ -63,7 +63,10 @@ CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", 
 
 
 def _param_list() -> str:
-    return ", ".join(SPEC_BY_NAME)
+    from sitl_vehicle.paramtable import PX4_SPECS
+
+    own = [s.name for s in PX4_SPECS if s.name not in SPEC_BY_NAME]
+    return ", ".join(SPEC_BY_NAME) + "; with --autopilot px4 instead of the ArduPilot names: " + ", ".join(own)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,16 +74,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Simulated quadrotor speaking MAVLink 2 like ArduCopter (GUIDED_NOGPS, "
-        "SET_ATTITUDE_TARGET), full model eq. (1) at 1 kHz in real time.",
+        "SET_ATTITUDE_TARGET) or like PX4 (--autopilot px4: OFFBOARD), full model eq. (1) at 1 kHz "
+        "in real time.",
         epilog=f"Parameters (--param / PARAM_SET): {_param_list()}. "
         "Config file (TOML): top-level keys " + ", ".join(CONFIG_KEYS)
         + "; tables [vehicle] (VehicleParams fields), [onboard] (OnboardGains fields), "
         "[params] (NAME = value).",
     )
     p.add_argument("--mavlink", default=None, metavar="URL",
-                   help=f"endpoint, udpin:HOST:PORT or udpout:HOST:PORT (default {DEFAULT_URL})")
-    p.add_argument("--autopilot", default=None, choices=["ardupilot"],
-                   help="autopilot flavour on the wire (default ardupilot)")
+                   help=f"endpoint, udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT (listen for one "
+                   f"TCP client, like ArduPilot's SITL on 5760) (default {DEFAULT_URL})")
+    p.add_argument("--autopilot", default=None, choices=["ardupilot", "px4"],
+                   help="autopilot flavour on the wire: HEARTBEAT, modes, arming, thrust meaning, "
+                   "failsafes, parameter names (default ardupilot)")
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id 1..255 (default 1)")
     p.add_argument("--stream-rate-hz", type=float, default=None, metavar="HZ",
                    help="rate of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED "
@@ -104,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no periodic or exit summaries (the startup line is still printed)")
     p.add_argument("--status-interval", type=float, default=None, metavar="S",
                    help="seconds between status lines on stderr (default 10, 0 = off)")
+    p.add_argument("--signing-key-file", default=None, metavar="FILE",
+                   help="MAVLink 2 signing: FILE holds the key as 64 hex digits or a passphrase "
+                   "(SHA-256, as MAVProxy); the MAVLINK_SIGNING_KEY environment variable is the "
+                   "alternative.  Unsigned and badly signed commands and setpoints are then refused "
+                   "(HEARTBEAT and RADIO_STATUS may be unsigned), and so are replays")
     v = p.add_argument_group("airframe (nominal; also SIM_* parameters)")
     v.add_argument("--mass", type=float, default=None, metavar="KG", help="mass (SIM_MASS, 1.0)")
     for axis, default in (("ixx", 0.0082), ("iyy", 0.0082), ("izz", 0.0164)):
@@ -134,6 +145,7 @@ class Settings:
     quiet: bool = False
     status_interval: float = 10.0
     params: tuple[tuple[str, float], ...] = ()
+    signing_key_file: str | None = None
 
 
 def _parse_assignment(text: str) -> tuple[str, float]:
@@ -155,6 +167,8 @@ def _load_config(path: str) -> dict[str, Any]:
         raise UsageError(f"cannot read --config {path}: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"--config {path}: {exc}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"--config {path}: not a UTF-8 text file") from None
     unknown = set(data) - set(CONFIG_KEYS) - {"vehicle", "onboard", "params"}
     if unknown:
         raise UsageError(f"--config {path}: unknown keys {sorted(unknown)}")
@@ -219,7 +233,10 @@ def settings_from_args(argv: list[str] | None) -> Settings:
     if response is not None:
         if response not in ATTITUDE_RESPONSES:
             raise UsageError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSES)})")
-        params.insert(0, ("ATC_INPUT_TC", ATTITUDE_RESPONSES[response]))
+        from sitl_vehicle.flavour import FLAVOURS
+
+        flavour = FLAVOURS.get(str(pick("autopilot", "ardupilot")), FLAVOURS["ardupilot"])
+        params.insert(0, (flavour.attitude_tc_param, ATTITUDE_RESPONSES[response]))
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))
@@ -242,6 +259,7 @@ def settings_from_args(argv: list[str] | None) -> Settings:
         quiet=bool(pick("quiet", False)),
         status_interval=pick("status_interval", 10.0),
         params=tuple(params),
+        signing_key_file=args.signing_key_file,
     )
     _validate(settings)
     return settings
@@ -250,7 +268,7 @@ def settings_from_args(argv: list[str] | None) -> Settings:
 def _validate(s: Settings) -> None:
     from sitl_vehicle.endpoint import split_url
     from sitl_vehicle.flavour import FLAVOURS
-    from sitl_vehicle.paramtable import ParamError, ParamTable
+    from sitl_vehicle.paramtable import ParamError
 
     if s.autopilot not in FLAVOURS:
         raise UsageError(f"--autopilot {s.autopilot!r} not supported (choose from {sorted(FLAVOURS)})")
@@ -268,7 +286,7 @@ def _validate(s: Settings) -> None:
         split_url(s.mavlink)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    table = ParamTable()
+    table = FLAVOURS[s.autopilot].new_param_table()
     try:
         table.set_many(s.params)
     except ParamError as exc:
@@ -284,9 +302,12 @@ def main(argv: list[str] | None = None) -> int:
         0 after a clean stop, 2 on invalid input or when the endpoint cannot
         be opened (port in use).
     """
+    from sitl_vehicle.signing import SigningKeyError, key_file_warning, load_key
+
     try:
         settings = settings_from_args(argv)
-    except UsageError as exc:
+        signing_key, key_source = load_key(settings.signing_key_file)
+    except (UsageError, SigningKeyError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE
 
@@ -304,7 +325,6 @@ def main(argv: list[str] | None = None) -> int:
     from sitl_vehicle.autopilot import Autopilot
     from sitl_vehicle.endpoint import is_loopback, split_url
     from sitl_vehicle.flavour import FLAVOURS
-    from sitl_vehicle.paramtable import ParamTable
     from sitl_vehicle.server import ServerConfig, SitlServer, StartupError, open_connection
 
     _, host, _ = split_url(settings.mavlink)
@@ -317,12 +337,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE
 
-    table = ParamTable()
+    flavour = FLAVOURS[settings.autopilot]
+    table = flavour.new_param_table()
     table.set_many(settings.params)
-    autopilot = Autopilot(FLAVOURS[settings.autopilot], table)
+    autopilot = Autopilot(flavour, table)
     config = ServerConfig(url=settings.mavlink, sysid=settings.sysid,
                           stream_rate_hz=float(settings.stream_rate_hz), seed=settings.seed,
-                          status_interval_s=float(settings.status_interval), quiet=settings.quiet)
+                          status_interval_s=float(settings.status_interval), quiet=settings.quiet,
+                          signing_key=signing_key)
+    warning = key_file_warning(settings.signing_key_file)
+    if warning:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
+    if signing_key is not None:
+        print(f"{PROG}: MAVLink 2 signing on (key from {key_source}); unsigned commands and setpoints "
+              "are refused", file=sys.stderr, flush=True)
     server = SitlServer(config, autopilot, conn)
     holder["server"] = server
     server.stop_requested = holder["stop"]

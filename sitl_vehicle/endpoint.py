@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import ipaddress
 
-SCHEMES = ("udpin", "udpout", "udp")
+SCHEMES = ("udpin", "udpout", "udp", "tcpin")
 
 
 def split_url(url: str) -> tuple[str, str, int]:
-    """Split ``scheme:host:port`` into (``udpin``|``udpout``, host, port).
+    """Split ``scheme:host:port`` into (``udpin``|``udpout``|``tcpin``, host, port).
 
-    ``udp:`` is pymavlink's alias of ``udpin:``.
+    ``udp:`` is pymavlink's alias of ``udpin:``; ``tcpin:`` listens for one
+    TCP client (like ArduPilot's SITL on tcp:127.0.0.1:5760).
 
     Raises
     ------
@@ -19,7 +20,7 @@ def split_url(url: str) -> tuple[str, str, int]:
     """
     parts = url.split(":")
     if len(parts) != 3 or parts[0] not in SCHEMES:
-        raise ValueError(f"--mavlink must be udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
+        raise ValueError(f"--mavlink must be udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT, got {url!r}")
     scheme, host, port_s = parts
     try:
         port = int(port_s)

@@ -1,23 +1,61 @@
 """Autopilot flavours: what the vehicle looks like on the wire.
 
-A flavour holds the parts that differ between autopilot families: the
-HEARTBEAT identity and flags, the flight-mode numbers, which modes take
-external attitude setpoints, and how the SET_ATTITUDE_TARGET thrust is read.
-Only ArduPilot (ArduCopter) exists for now; a PX4 flavour would add its own
-modes (OFFBOARD), base/custom mode encoding and a thrust without tilt
-compensation (NOTES.md, "How yaw and thrust travel on a real link").
+A flavour holds the parts that differ between autopilot families, so that
+:class:`~sitl_vehicle.autopilot.Autopilot` and the MAVLink side ask it
+instead of branching on the autopilot's name:
+
+* HEARTBEAT identity and flags (``mav_autopilot``, :meth:`Flavour.base_mode`);
+* flight-mode numbers and their encoding (``custom_mode``), how
+  MAV_CMD_DO_SET_MODE names a mode (:meth:`Flavour.mode_from_command`) and
+  which message number acknowledges SET_MODE;
+* mode-change and arming rules (:meth:`Flavour.mode_change_refusal`,
+  :meth:`Flavour.arm_refusal`) with the MAV_RESULT each refusal gets;
+* which modes take SET_ATTITUDE_TARGET, how it is decoded
+  (:meth:`Flavour.decode_setpoint`) and what the ``thrust`` field means;
+* what happens when setpoints stop (:attr:`Flavour.timeout_changes_mode`,
+  :meth:`Flavour.loss_action`);
+* parameter names (:attr:`Flavour.param_specs`, :meth:`Flavour.settings`)
+  and the fake home position of the global-position messages.
+
+Sources (checked in the autopilots' code):
+
+ArduPilot Copter -- ``GCS_MAVLINK_Copter::handle_message_set_attitude_target``
+and ``mode_guided.cpp``: SET_ATTITUDE_TARGET only in GUIDED/GUIDED_NOGPS;
+``thrust`` is a climb rate unless GUID_OPTIONS bit 3; angle boost; after
+GUID_TIMEOUT level at the current yaw and hold altitude, mode unchanged.
+
+PX4 -- ``mavlink_receiver.cpp`` (``handle_message_set_attitude_target``),
+``commander`` (DO_SET_MODE: param2 main mode, param3 sub mode; offboard
+needs a setpoint stream, PX4's documented "proof of life": > 2 Hz for more
+than 1 s; COM_OF_LOSS_T / COM_OBL_RC_ACT failsafe, ``failsafe.cpp``
+``fromOffboardLossActParam``), and the HEARTBEAT stream
+(``get_mavlink_navigation_mode``): custom_mode = main << 16 | sub << 24.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from sitl_vehicle.wire import GUID_OPTION_THRUST_AS_THRUST
+from sitl_vehicle.paramtable import PX4_SPECS, SPECS, ParamSpec, ParamTable
+from sitl_vehicle.wire import (
+    GUID_OPTION_THRUST_AS_THRUST,
+    GuidedSetpoint,
+    SetpointRejected,
+    decode_set_attitude_target,
+    decode_set_attitude_target_px4,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from collections.abc import Sequence
 
 # MAVLink enum values used here (common.xml)
 MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_AUTO_ENABLED = 4
 MAV_MODE_FLAG_GUIDED_ENABLED = 8
 MAV_MODE_FLAG_STABILIZE_ENABLED = 16
 MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
@@ -25,11 +63,106 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
 MAV_STATE_CRITICAL = 5
+MAV_CMD_DO_SET_MODE = 176
+MSG_ID_SET_MODE = 11
+# MAV_RESULT
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_FAILED = 4
+
+# PX4 px4_custom_mode.h
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_ALTCTL = 2
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_STABILIZED = 7
+PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_RTL = 5
+PX4_SUB_AUTO_LAND = 6
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT custom_mode of a PX4 main/sub mode (main in bits 16-23, sub in 24-31)."""
+    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
+
+
+def px4_split_mode(custom_mode: int) -> tuple[int, int]:
+    """(main_mode, sub_mode) of a PX4 custom_mode."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
 @dataclass(frozen=True)
+class FlavourSettings:
+    """The parameter values the 1 kHz loop uses, in SI units, whatever their names.
+
+    Attributes
+    ----------
+    thrust_as_thrust : bool
+        SET_ATTITUDE_TARGET ``thrust`` is normalised thrust (else a climb rate).
+    setpoint_timeout_s : float
+        Setpoints older than this count as lost (GUID_TIMEOUT, COM_OF_LOSS_T).
+    lean_max_rad : float or None
+        Lean limit applied to attitude setpoints (ANGLE_MAX), None for none.
+    speed_up_m_s, speed_dn_m_s : float
+        Climb-rate limits (and ArduPilot's climb-rate reading of ``thrust``).
+    land_speed_m_s : float
+        Descent speed in the land modes.
+    disarm_preflight_s : float
+        Auto-disarm when armed on the ground without having flown (<= 0: never).
+    disarm_landed_s : float
+        Auto-disarm after a landing in a mode other than a land mode (<= 0: never).
+    land_disarm_s : float
+        Disarm this long after touching down in a land mode.
+    pos_z_kp, vel_z_kp : float
+        Gains of the vertical loop [1/s].
+    accel_z_m_s2 : float
+        Acceleration of the climb-rate target shaping.
+    pos_xy_kp, vel_xy_kp, accel_xy_m_s2 : float
+        Horizontal position-hold loop (PX4 Hold failsafe).
+    loss_action : int
+        PX4 COM_OBL_RC_ACT (unused by ArduPilot).
+    attitude_tc_s : float
+        First-order attitude response ahead of eq. (3) (ATC_INPUT_TC, PX4
+        flavour SIM_ATT_TC); 0 = the paper's loop.
+    """
+
+    thrust_as_thrust: bool
+    setpoint_timeout_s: float
+    lean_max_rad: float | None
+    speed_up_m_s: float
+    speed_dn_m_s: float
+    land_speed_m_s: float
+    disarm_preflight_s: float
+    disarm_landed_s: float
+    land_disarm_s: float
+    pos_z_kp: float
+    vel_z_kp: float
+    accel_z_m_s2: float
+    pos_xy_kp: float = 0.95
+    vel_xy_kp: float = 1.8
+    accel_xy_m_s2: float = 3.0
+    loss_action: int = 0
+    attitude_tc_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class LossAction:
+    """What the vehicle does when its setpoints stop (PX4 offboard loss).
+
+    ``behaviour`` is ``hold_position`` (hold x, y, z), ``land`` (descend and
+    disarm) or ``motors_off`` (terminate / disarm).  ``mode`` is the custom
+    mode the HEARTBEAT then shows (None: unchanged).
+    """
+
+    behaviour: str
+    mode: int | None
+    text: str
+
+
 class Flavour:
-    """Wire identity and mode semantics of one autopilot family.
+    """Wire identity and mode semantics of one autopilot family (base: ArduCopter).
 
     Attributes
     ----------
@@ -47,28 +180,50 @@ class Flavour:
         The mode that descends and disarms.
     angle_boost : bool
         True if normalised thrust setpoints get the onboard tilt compensation
-        (ArduPilot's angle boost); PX4 does not.
+        (ArduPilot's angle boost, = eq. 2); PX4 applies none.
     """
 
-    name: str
-    mav_type: int
-    mav_autopilot: int
-    modes: dict[str, int]
-    start_mode: int
-    guided_modes: frozenset[int]
-    land_mode: int
-    angle_boost: bool = True
-    _names: dict[int, str] = field(init=False, repr=False, compare=False)
+    name = "ardupilot"
+    mav_type = MAV_TYPE_QUADROTOR
+    mav_autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    modes: dict[str, int] = {"STABILIZE": 0, "GUIDED": 4, "LAND": 9, "GUIDED_NOGPS": 20}
+    start_mode = 0
+    guided_modes: frozenset[int] = frozenset({4, 20})
+    land_mode = 9
+    land_modes: frozenset[int] = frozenset({9})
+    angle_boost = True
+    #: The mode a setpoint timeout or loss switches to is not a mode change (ArduPilot).
+    timeout_changes_mode = False
+    #: Any SET_ATTITUDE_TARGET counts as a setpoint stream, whatever the mode (PX4's proof of life).
+    stream_outside_guided = False
+    #: COMMAND_ACK.command for a SET_MODE message (ArduPilot: the message id 11).
+    set_mode_ack_command = MSG_ID_SET_MODE
+    #: MAV_RESULT of a refused arm or mode change.
+    refusal_result = MAV_RESULT_FAILED
+    param_specs: tuple[ParamSpec, ...] = SPECS
+    hover_param = "MOT_THST_HOVER"
+    #: Fake home (lat deg, lon deg, alt m AMSL) for GLOBAL_POSITION_INT/HOME_POSITION (ArduPilot SITL's CMAC).
+    home = (-35.363261, 149.165230, 584.0)
+    #: Parameter that holds the attitude-response time constant (``--attitude-response``).
+    attitude_tc_param = "ATC_INPUT_TC"
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "_names", {v: k for k, v in self.modes.items()})
+    def __init__(self) -> None:
+        self._names = {v: k for k, v in self.modes.items()}
+
+    def __repr__(self) -> str:
+        return f"<Flavour {self.name}>"
+
+    # ------------------------------------------------------------------ identity
+    def new_param_table(self) -> ParamTable:
+        """A parameter table with this flavour's names and defaults."""
+        return ParamTable(self.param_specs, self.hover_param)
 
     def mode_name(self, mode: int) -> str:
         """Name of a mode number (``MODE<n>`` if unknown)."""
         return self._names.get(mode, f"MODE{mode}")
 
     def supports_mode(self, mode: int) -> bool:
-        """Whether the vehicle can switch to this custom mode."""
+        """Whether the vehicle knows this custom mode."""
         return mode in self._names
 
     def base_mode(self, mode: int, armed: bool) -> int:
@@ -95,6 +250,7 @@ class Flavour:
             return MAV_STATE_CRITICAL
         return MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY
 
+    # ------------------------------------------------------------------ parameters
     def thrust_is_thrust(self, guid_options: int) -> bool:
         """Whether SET_ATTITUDE_TARGET thrust means thrust (else climb rate).
 
@@ -102,15 +258,257 @@ class Flavour:
         """
         return bool(guid_options & GUID_OPTION_THRUST_AS_THRUST)
 
+    def settings(self, p: ParamTable) -> FlavourSettings:
+        """The loop's settings from this flavour's parameter names."""
+        disarm = p.get("DISARM_DELAY")
+        return FlavourSettings(
+            thrust_as_thrust=self.thrust_is_thrust(int(p.get("GUID_OPTIONS"))),
+            setpoint_timeout_s=p.get("GUID_TIMEOUT"),
+            lean_max_rad=math.radians(p.get("ANGLE_MAX") / 100.0),
+            speed_up_m_s=p.get("WPNAV_SPEED_UP") / 100.0,
+            speed_dn_m_s=p.get("WPNAV_SPEED_DN") / 100.0,
+            land_speed_m_s=p.get("LAND_SPEED") / 100.0,
+            disarm_preflight_s=disarm,
+            disarm_landed_s=disarm,
+            land_disarm_s=1.0,
+            pos_z_kp=p.get("PSC_POSZ_P"),
+            vel_z_kp=p.get("PSC_VELZ_P"),
+            accel_z_m_s2=p.get("WPNAV_ACCEL_Z") / 100.0,
+            attitude_tc_s=p.get("ATC_INPUT_TC") if "ATC_INPUT_TC" in p else 0.0,
+        )
 
-ARDUPILOT = Flavour(
-    name="ardupilot",
-    mav_type=MAV_TYPE_QUADROTOR,
-    mav_autopilot=MAV_AUTOPILOT_ARDUPILOTMEGA,
-    modes={"STABILIZE": 0, "GUIDED": 4, "LAND": 9, "GUIDED_NOGPS": 20},
-    start_mode=0,
-    guided_modes=frozenset({4, 20}),
-    land_mode=9,
-)
+    # ------------------------------------------------------------------ commands
+    def mode_from_command(self, params: Sequence[float]) -> int | None:
+        """Custom mode named by MAV_CMD_DO_SET_MODE params, or None (DENIED).
 
-FLAVOURS: dict[str, Flavour] = {ARDUPILOT.name: ARDUPILOT}
+        ArduPilot: param1 must have CUSTOM_MODE_ENABLED, param2 is the mode number.
+        """
+        if not math.isfinite(params[0]) or not int(params[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        if not math.isfinite(params[1]):
+            return None
+        return int(params[1])
+
+    def mode_from_set_mode(self, base_mode: int, custom_mode: int) -> int | None:
+        """Custom mode named by a SET_MODE message, or None (DENIED): needs CUSTOM_MODE_ENABLED."""
+        if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        return int(custom_mode)
+
+    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool) -> str | None:
+        """Why a switch to ``mode`` is refused now (None: allowed).
+
+        ``stream_ok`` tells whether a setpoint stream is present (PX4 offboard).
+        ArduPilot refuses only modes it does not know.
+        """
+        if not self.supports_mode(mode):
+            return f"Mode change to {mode} failed: unsupported"
+        return None
+
+    def arm_refusal(self, mode: int, stream_ok: bool) -> str | None:
+        """Why arming in ``mode`` is refused (None: allowed); ArduPilot: not in LAND."""
+        if mode in self.land_modes:
+            return f"Arm: Mode not armable ({self.mode_name(mode)})"
+        return None
+
+    def disarm_refusal_result(self) -> int:
+        """MAV_RESULT of a refused in-flight disarm."""
+        return self.refusal_result
+
+    # ------------------------------------------------------------------ setpoints
+    def decode_setpoint(
+        self, type_mask: int, q: Sequence[float], rates: Sequence[float], thrust: float,
+        thrust_body: Sequence[float] | None, settings: FlavourSettings,
+    ) -> GuidedSetpoint:
+        """Validate and convert one SET_ATTITUDE_TARGET (raises SetpointRejected)."""
+        return decode_set_attitude_target(
+            type_mask, q, rates, thrust, settings.thrust_as_thrust,
+            settings.speed_up_m_s * 100.0, settings.speed_dn_m_s * 100.0,
+        )
+
+    def loss_action(self, settings: FlavourSettings) -> LossAction | None:
+        """What a setpoint loss does beyond ArduPilot's level-and-hold (None: nothing else)."""
+        return None
+
+
+class ArduPilotFlavour(Flavour):
+    """ArduCopter: GUIDED / GUIDED_NOGPS take SET_ATTITUDE_TARGET (see :class:`Flavour`)."""
+
+
+class Px4Flavour(Flavour):
+    """PX4 multicopter: OFFBOARD takes SET_ATTITUDE_TARGET.
+
+    * Modes: custom_mode = main << 16 | sub << 24; boots in AUTO_LOITER (Hold,
+      what PX4 shows without a pilot).  MANUAL, STABILIZED, ALTCTL and POSCTL
+      need manual control, which the simulated vehicle never has: switching
+      to them is refused (TEMPORARILY_REJECTED), as PX4 does without RC.
+    * OFFBOARD only with a setpoint stream present (PX4: any offboard setpoint
+      message, > 2 Hz, for more than 1 s), else TEMPORARILY_REJECTED and
+      "Switching to Offboard is currently not possible".
+    * Arming: refused in OFFBOARD without the stream and in the land modes.
+    * ``thrust``: normalised collective thrust along body z, no tilt
+      compensation.  With attitude: roll/pitch body rates are ignored, the
+      body yaw rate (if not ignored) is the yaw-rate feed-forward.
+    * Loss: no setpoint for COM_OF_LOSS_T in OFFBOARD -> COM_OBL_RC_ACT
+      (:meth:`loss_action`).
+    """
+
+    name = "px4"
+    mav_autopilot = MAV_AUTOPILOT_PX4
+    modes = {
+        "MANUAL": px4_custom_mode(PX4_MAIN_MANUAL),
+        "ALTCTL": px4_custom_mode(PX4_MAIN_ALTCTL),
+        "POSCTL": px4_custom_mode(PX4_MAIN_POSCTL),
+        "LOITER": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+        "RTL": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
+        "LAND": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
+        "OFFBOARD": px4_custom_mode(PX4_MAIN_OFFBOARD),
+        "STABILIZED": px4_custom_mode(PX4_MAIN_STABILIZED),
+    }
+    start_mode = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+    guided_modes = frozenset({px4_custom_mode(PX4_MAIN_OFFBOARD)})
+    land_mode = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+    land_modes = frozenset({px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
+                            px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL)})
+    angle_boost = False
+    timeout_changes_mode = True
+    stream_outside_guided = True
+    set_mode_ack_command = MAV_CMD_DO_SET_MODE  # PX4 turns SET_MODE into a DO_SET_MODE command
+    refusal_result = MAV_RESULT_TEMPORARILY_REJECTED
+    param_specs = PX4_SPECS
+    hover_param = "MPC_THR_HOVER"
+    attitude_tc_param = "SIM_ATT_TC"
+    home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
+    #: Modes that need a pilot (manual control), which this vehicle never has.
+    manual_modes = frozenset({px4_custom_mode(m) for m in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL,
+                                                           PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED)})
+    _LONG_NAMES = {"LOITER": "Hold", "RTL": "Return", "LAND": "Land", "OFFBOARD": "Offboard",
+                   "POSCTL": "Position", "ALTCTL": "Altitude", "MANUAL": "Manual",
+                   "STABILIZED": "Stabilized"}
+
+    def base_mode(self, mode: int, armed: bool) -> int:
+        """HEARTBEAT base_mode as PX4's ``get_mavlink_navigation_mode`` builds it."""
+        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if armed:
+            flags |= MAV_MODE_FLAG_SAFETY_ARMED
+        main, _ = px4_split_mode(mode)
+        if main in (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD):
+            flags |= MAV_MODE_FLAG_AUTO_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+        elif main == PX4_MAIN_POSCTL:
+            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+        else:
+            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        return flags
+
+    def thrust_is_thrust(self, guid_options: int) -> bool:
+        """PX4's thrust field is always normalised thrust."""
+        return True
+
+    def settings(self, p: ParamTable) -> FlavourSettings:
+        """The loop's settings from PX4's parameter names."""
+        return FlavourSettings(
+            thrust_as_thrust=True,
+            setpoint_timeout_s=max(p.get("COM_OF_LOSS_T"), 1e-3),
+            lean_max_rad=None,  # offboard attitude setpoints are not tilt-limited
+            speed_up_m_s=3.0,
+            speed_dn_m_s=1.5,
+            land_speed_m_s=p.get("MPC_LAND_SPEED"),
+            disarm_preflight_s=p.get("COM_DISARM_PRFLT"),
+            disarm_landed_s=p.get("COM_DISARM_LAND"),
+            land_disarm_s=p.get("COM_DISARM_LAND") if p.get("COM_DISARM_LAND") > 0 else math.inf,
+            pos_z_kp=p.get("MPC_Z_P"),
+            vel_z_kp=p.get("MPC_Z_VEL_P_ACC"),
+            accel_z_m_s2=p.get("MPC_ACC_UP_MAX"),
+            pos_xy_kp=p.get("MPC_XY_P"),
+            vel_xy_kp=p.get("MPC_XY_VEL_P_ACC"),
+            accel_xy_m_s2=p.get("MPC_ACC_HOR"),
+            loss_action=int(p.get("COM_OBL_RC_ACT")),
+            attitude_tc_s=p.get("SIM_ATT_TC"),
+        )
+
+    def long_name(self, mode: int) -> str:
+        """PX4's user-facing mode name (Hold, Offboard, ...)."""
+        short = self.mode_name(mode)
+        return self._LONG_NAMES.get(short, short)
+
+    def mode_from_command(self, params: Sequence[float]) -> int | None:
+        """PX4 commander: param1 base mode (CUSTOM_MODE_ENABLED), param2 main mode, param3 sub mode."""
+        if not all(math.isfinite(v) for v in params[:3]):
+            return None
+        if not int(params[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main, sub = int(params[1]) & 0xFF, int(params[2]) & 0xFF
+        if main != PX4_MAIN_AUTO:
+            sub = 0
+        return px4_custom_mode(main, sub)
+
+    def mode_from_set_mode(self, base_mode: int, custom_mode: int) -> int | None:
+        """PX4's SET_MODE: the packed custom_mode (sub mode kept for AUTO only)."""
+        if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main, sub = px4_split_mode(int(custom_mode))
+        return px4_custom_mode(main, sub if main == PX4_MAIN_AUTO else 0)
+
+    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool) -> str | None:
+        """PX4 refuses modes whose requirements are not met (``printRejectMode``)."""
+        if not self.supports_mode(mode):
+            return f"Mode change to {mode:#x} failed: unsupported"
+        if mode in self.manual_modes:
+            return f"Switching to {self.long_name(mode)} is currently not possible: no manual control"
+        if mode in self.guided_modes and not stream_ok:
+            return "Switching to Offboard is currently not possible"
+        return None
+
+    def arm_refusal(self, mode: int, stream_ok: bool) -> str | None:
+        """PX4: not in a land mode, not in a manual mode (no pilot), not in OFFBOARD without the stream."""
+        if mode in self.land_modes:
+            return f"Arming denied: not in {self.long_name(mode)} mode"
+        if mode in self.manual_modes:
+            return "Arming denied: manual control lost"
+        if mode in self.guided_modes and not stream_ok:
+            return "Arming denied: offboard control signal lost"
+        return None
+
+    def decode_setpoint(
+        self, type_mask: int, q: Sequence[float], rates: Sequence[float], thrust: float,
+        thrust_body: Sequence[float] | None, settings: FlavourSettings,
+    ) -> GuidedSetpoint:
+        """PX4's reading of SET_ATTITUDE_TARGET (see :func:`~sitl_vehicle.wire.decode_set_attitude_target_px4`)."""
+        return decode_set_attitude_target_px4(type_mask, q, rates, thrust, thrust_body)
+
+    def loss_action(self, settings: FlavourSettings) -> LossAction:
+        """COM_OBL_RC_ACT (``fromOffboardLossActParam``), without manual control.
+
+        0 Position, 1 Altitude, 2 Manual and 5 Hold: PX4 cannot fly the manual
+        modes without a pilot and ends in Hold (AUTO_LOITER): hold position and
+        altitude.  3 Return: shown as RTL, descends where it is (no return
+        flight here).  4 Land: AUTO_LAND.  6 Terminate, 7 Disarm: motors off.
+        """
+        action = settings.loss_action
+        if action == 4:
+            return LossAction("land", self.modes["LAND"], "Failsafe: offboard lost, landing")
+        if action == 3:
+            return LossAction("land", self.modes["RTL"], "Failsafe: offboard lost, return")
+        if action in (6, 7):
+            return LossAction("motors_off", None, "Failsafe: offboard lost, disarming")
+        return LossAction("hold_position", self.modes["LOITER"], "Failsafe: offboard lost, hold")
+
+
+ARDUPILOT = ArduPilotFlavour()
+PX4 = Px4Flavour()
+
+FLAVOURS: dict[str, Flavour] = {ARDUPILOT.name: ARDUPILOT, PX4.name: PX4}
+
+__all__ = [
+    "ARDUPILOT",
+    "FLAVOURS",
+    "PX4",
+    "ArduPilotFlavour",
+    "Flavour",
+    "FlavourSettings",
+    "LossAction",
+    "Px4Flavour",
+    "SetpointRejected",
+    "px4_custom_mode",
+    "px4_split_mode",
+]

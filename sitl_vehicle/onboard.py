@@ -36,7 +36,9 @@ class AttitudeTarget:
     roll, pitch, yaw : float
         Target attitude phi_d, theta_d, psi_d [rad].
     euler_rates : tuple of float or None
-        Feed-forward d/dt (phi_d, theta_d, psi_d) [rad/s], or None.
+        Feed-forward d/dt (phi_d, theta_d, psi_d) [rad/s], or None.  A single
+        entry may be None: that rate comes from differencing (e.g. PX4's
+        yaw-rate-only feed-forward).
     thrust_accel : float
         nu_z of eq. (2) [m/s^2, NED]; the thrust is m (g - nu_z)/(cos theta cos phi).
     yaw_accel : float or None
@@ -47,7 +49,7 @@ class AttitudeTarget:
     roll: float
     pitch: float
     yaw: float
-    euler_rates: tuple[float, float, float] | None
+    euler_rates: tuple[float | None, float | None, float | None] | None
     thrust_accel: float
     yaw_accel: float | None = None
 
@@ -72,12 +74,16 @@ class AttitudeReference:
         angles = (target.roll, target.pitch, target.yaw)
         dt = t - self.received_at
         fresh = self.target is not None and 1e-5 < dt <= self.gap_s
-        if target.euler_rates is not None:
-            rates = tuple(target.euler_rates)
-        elif fresh:
-            rates = tuple(wrap_angle(a - b) / dt for a, b in zip(angles, self.angles))
+        given = target.euler_rates
+        if given is not None and None not in given:
+            rates = tuple(given)
         else:
-            rates = (0.0, 0.0, 0.0)
+            if fresh:
+                rates = tuple(wrap_angle(a - b) / dt for a, b in zip(angles, self.angles))
+            else:
+                rates = (0.0, 0.0, 0.0)
+            if given is not None:
+                rates = tuple(d if g is None else g for g, d in zip(given, rates))
         if fresh:
             accels = tuple((a - b) / dt for a, b in zip(rates, self.rates))
         else:

@@ -1,8 +1,12 @@
 """The vehicle's parameter table (what PARAM_* messages and ``--param`` see).
 
-ArduPilot names where the meaning matches ArduCopter (GUID_OPTIONS,
-GUID_TIMEOUT, MOT_THST_HOVER, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED,
-DISARM_DELAY, PSC_POSZ_P, PSC_VELZ_P, WPNAV_ACCEL_Z); ``SIM_*`` names for the simulated
+Each autopilot flavour has its own names for what it shares with the real
+autopilot.  ArduPilot (:data:`SPECS`): GUID_OPTIONS, GUID_TIMEOUT,
+MOT_THST_HOVER, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED, DISARM_DELAY,
+PSC_POSZ_P, PSC_VELZ_P, WPNAV_ACCEL_Z.  PX4 (:data:`PX4_SPECS`): COM_OF_LOSS_T,
+COM_OBL_RC_ACT, MPC_THR_HOVER, COM_DISARM_LAND, COM_DISARM_PRFLT,
+MPC_LAND_SPEED, MPC_Z_P, MPC_Z_VEL_P_ACC, MPC_XY_P, MPC_XY_VEL_P_ACC,
+MPC_ACC_HOR, MPC_ACC_UP_MAX.  Both carry the ``SIM_*`` names for the simulated
 airframe (:class:`~sitl_vehicle.params.VehicleParams`), its onboard attitude
 loop (:class:`~sitl_vehicle.params.OnboardGains`) and the telemetry noise.
 
@@ -121,6 +125,37 @@ SPECS: tuple[ParamSpec, ...] = (
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
 assert all(len(s.name) <= 16 for s in SPECS)
 
+#: The airframe, onboard-loop and noise parameters every flavour carries.
+SIM_SPECS: tuple[ParamSpec, ...] = tuple(s for s in SPECS if s.name.startswith("SIM_"))
+
+#: PX4's own parameters the PX4 flavour honours (names and units as in PX4's
+#: commander and mc_pos_control), plus :data:`SIM_SPECS`, in name order.
+PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
+    ParamSpec("COM_DISARM_LAND", 2.0, REAL32, -1.0, 20.0,
+              "auto-disarm this long after landing [s], <= 0 = never"),
+    ParamSpec("COM_DISARM_PRFLT", 10.0, REAL32, -1.0, 20.0,
+              "auto-disarm this long after arming without take-off [s], <= 0 = never"),
+    ParamSpec("COM_OBL_RC_ACT", 0, INT32, 0, 7,
+              "offboard loss action: 0 position, 1 altitude, 2 manual, 3 return, 4 land, "
+              "5 hold, 6 terminate, 7 disarm (0-2 and 5 hold here: no manual control)"),
+    ParamSpec("COM_OF_LOSS_T", 1.0, REAL32, 0.0, 60.0,
+              "offboard setpoint loss timeout [s]; then the COM_OBL_RC_ACT failsafe"),
+    ParamSpec("MPC_ACC_HOR", 3.0, REAL32, 0.5, 15.0, "horizontal acceleration limit of hold [m/s^2]"),
+    ParamSpec("MPC_ACC_UP_MAX", 4.0, REAL32, 1.0, 15.0, "vertical acceleration limit of hold [m/s^2]"),
+    ParamSpec("MPC_LAND_SPEED", 0.7, REAL32, 0.2, 10.0, "descent speed in LAND [m/s]"),
+    ParamSpec("MPC_THR_HOVER", _V.hover_thrust, REAL32, 0.1, 0.8,
+              "hover thrust the vehicle believes (m g / f_max of the nominal airframe); "
+              "informational, follows SIM_MASS/SIM_THRUST_MAX unless set"),
+    ParamSpec("MPC_XY_P", 0.95, REAL32, 0.0, 2.0, "horizontal position gain of hold [1/s]"),
+    ParamSpec("MPC_XY_VEL_P_ACC", 1.8, REAL32, 1.2, 5.0, "horizontal velocity gain of hold [1/s]"),
+    ParamSpec("MPC_Z_P", 1.0, REAL32, 0.1, 1.5, "vertical position gain of hold and land [1/s]"),
+    ParamSpec("MPC_Z_VEL_P_ACC", 4.0, REAL32, 2.0, 15.0, "vertical velocity gain of hold and land [1/s]"),
+    ParamSpec("SIM_ATT_TC", 0.0, REAL32, 0.0, 1.0,
+              "attitude response time constant [s] ahead of eq. (3) (PX4: 1/MC_ROLL_P = 0.154 s with "
+              "--attitude-response px4); 0 = the paper's loop"),
+) + SIM_SPECS, key=lambda s: s.name))
+assert all(len(s.name) <= 16 for s in PX4_SPECS)
+
 
 class ParamError(ValueError):
     """A parameter value or name was refused (the message says why)."""
@@ -141,21 +176,26 @@ class ParamTable:
     them invalid is refused and nothing changes.
     """
 
-    def __init__(self) -> None:
-        self._values: dict[str, float] = {s.name: self._coerce(s, s.default) for s in SPECS}
+    def __init__(self, specs: tuple[ParamSpec, ...] = SPECS, hover_param: str = "MOT_THST_HOVER") -> None:
+        self._specs = specs
+        self._by_name: dict[str, ParamSpec] = {s.name: s for s in specs}
+        self._names = tuple(s.name for s in specs)
+        self._index = {n: i for i, n in enumerate(self._names)}
+        self.hover_param = hover_param
+        self._values: dict[str, float] = {s.name: self._coerce(s, s.default) for s in specs}
         self._hover_explicit = False
         self.version = 0  # bumped on every accepted change
 
     # -- reading ---------------------------------------------------------
     def names(self) -> tuple[str, ...]:
         """All parameter names in index order."""
-        return tuple(s.name for s in SPECS)
+        return self._names
 
     def __len__(self) -> int:
-        return len(SPECS)
+        return len(self._specs)
 
     def __contains__(self, name: object) -> bool:
-        return name in SPEC_BY_NAME
+        return name in self._by_name
 
     def get(self, name: str) -> float:
         """Current value (KeyError if unknown)."""
@@ -163,11 +203,11 @@ class ParamTable:
 
     def index(self, name: str) -> int:
         """Position of ``name`` in the table."""
-        return self.names().index(name)
+        return self._index[name]
 
     def spec(self, name: str) -> ParamSpec:
         """The specification of a parameter (KeyError if unknown)."""
-        return SPEC_BY_NAME[name]
+        return self._by_name[name]
 
     def vehicle_params(self, values: dict[str, float] | None = None) -> VehicleParams:
         """The nominal airframe the vehicle believes (SIM_* values)."""
@@ -201,7 +241,7 @@ class ParamTable:
             Unknown name, non-finite value, out of range, or a value that
             makes the airframe or gains invalid.  Nothing changes then.
         """
-        spec = SPEC_BY_NAME.get(name)
+        spec = self._by_name.get(name)
         if spec is None:
             raise ParamError(f"unknown parameter {name}")
         try:
@@ -219,14 +259,15 @@ class ParamTable:
             if name in VEHICLE_FIELDS or name in TORQUE_PARAMS:
                 params = self.vehicle_params(trial)
                 if not self._hover_explicit:
-                    trial["MOT_THST_HOVER"] = float32(min(params.hover_thrust, 1.0))
+                    spec_h = self._by_name[self.hover_param]
+                    trial[self.hover_param] = float32(min(max(params.hover_thrust, spec_h.lo), spec_h.hi))
             elif name in GAIN_FIELDS:
                 self.onboard_gains(trial)
             elif name == "SIM_MASS_ERR":
                 self.vehicle_params(trial).with_mass_error(stored)
         except ValueError as exc:
             raise ParamError(f"{name}: {exc}") from None
-        if name == "MOT_THST_HOVER":
+        if name == self.hover_param:
             self._hover_explicit = True
         self._values = trial
         self.version += 1

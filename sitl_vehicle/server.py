@@ -25,13 +25,14 @@ import socket
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set first)
 
+from sitl_vehicle import ftp, globalpos  # noqa: E402
 from sitl_vehicle.autopilot import (  # noqa: E402
     FORCE_ARM_MAGIC,
     FORCE_DISARM_MAGIC,
@@ -46,6 +47,7 @@ from sitl_vehicle.endpoint import split_url  # noqa: E402
 from sitl_vehicle.onboard import wrap_angle  # noqa: E402
 from sitl_vehicle.paramtable import ParamError  # noqa: E402
 from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock  # noqa: E402
+from sitl_vehicle.signing import SigningGuard, install  # noqa: E402
 from sitl_vehicle.telemetry import (  # noqa: E402
     DATA_STREAM_GROUPS,
     NAMES_BY_ID,
@@ -54,7 +56,6 @@ from sitl_vehicle.telemetry import (  # noqa: E402
 )
 from sitl_vehicle.wire import (  # noqa: E402
     SetpointRejected,
-    decode_set_attitude_target,
     euler_to_quaternion,
 )
 
@@ -66,6 +67,18 @@ MSG_ID_AUTOPILOT_VERSION = 148
 MSG_ID_SET_MODE = 11
 #: Sentinel result of :meth:`SitlServer.handle_command`: the COMMAND_ACK was already sent.
 _ALREADY_ACKED = -1
+#: Largest datagram read (the UDP maximum).
+RECV_BUFSIZE = 65535
+#: Counters that are not rejections (the rest appear in the rate-limited "rejected" log line).
+NOT_REJECTIONS = frozenset({
+    "arm", "disarm", "mode_change", "param_set", "setpoint_accepted", "setpoint_timeout", "lean_limited",
+    "gcs_heartbeat", "crash", "nonfinite_state", "signing_ok", "signing_unsigned_allowed", "mavlink1_frame",
+})
+#: The roll and pitch of Assumption 1 must stay inside (-pi/2, pi/2); the float32 quaternion on the wire
+#: resolves a pitch near 90 deg only to about 5e-4 rad, so the last milliradian counts as beyond.
+ASSUMPTION1_LIMIT_RAD = 0.5 * math.pi - 1e-3
+#: Largest body-rate feed-forward taken [rad/s] (far beyond any airframe; a finite 1e38 must not spin it).
+MAX_BODY_RATE_RAD_S = 100.0
 
 _m = mavutil.mavlink
 _SENSORS = (
@@ -86,6 +99,29 @@ _CAPABILITIES = (
     | _m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
     | _m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
+
+
+def _hostile_setpoint(setpoint: Any, thrust_field: float) -> SetpointRejected | None:
+    """Checks beyond ArduCopter's on a decoded SET_ATTITUDE_TARGET (None: acceptable).
+
+    ArduCopter clamps an out-of-range thrust and accepts any attitude; this
+    vehicle refuses both, so that a corrupt or hostile frame is never acted
+    on: thrust outside [0, 1] (``thrust_range``), body rates beyond
+    :data:`MAX_BODY_RATE_RAD_S` (``rate_range``) and roll or pitch outside
+    Assumption 1's (-pi/2, pi/2) (``tilt_assumption1``).
+    """
+    if not 0.0 <= thrust_field <= 1.0:
+        return SetpointRejected("thrust_range", f"thrust {thrust_field:.3g} outside [0, 1]")
+    rates = setpoint.body_rates
+    if rates is not None and not all(abs(r) <= MAX_BODY_RATE_RAD_S for r in rates):
+        return SetpointRejected("rate_range", f"body rate beyond {MAX_BODY_RATE_RAD_S:g} rad/s")
+    if setpoint.attitude is not None:
+        roll, pitch, _ = setpoint.attitude
+        if abs(roll) >= ASSUMPTION1_LIMIT_RAD or abs(pitch) >= ASSUMPTION1_LIMIT_RAD:
+            return SetpointRejected(
+                "tilt_assumption1",
+                f"tilt beyond 90 deg (roll {math.degrees(roll):.0f}, pitch {math.degrees(pitch):.0f})")
+    return None
 
 
 class StartupError(RuntimeError):
@@ -113,6 +149,11 @@ class ServerConfig:
         No periodic or exit summaries (the startup line is still printed).
     resync_after_s : float
         Lateness after which the schedule jumps instead of catching up.
+    reject_log_interval_s : float
+        Shortest time between two "rejected" lines on stderr (counts of every
+        refused datagram, message and setpoint since the previous line).
+    signing_key : bytes or None
+        MAVLink 2 signing key (32 bytes); None: no signing.  Never printed.
     """
 
     url: str = "udpin:127.0.0.1:14560"
@@ -122,6 +163,8 @@ class ServerConfig:
     status_interval_s: float = 10.0
     quiet: bool = False
     resync_after_s: float = 0.5
+    reject_log_interval_s: float = 5.0
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 def open_connection(url: str, sysid: int) -> Any:
@@ -140,6 +183,17 @@ def open_connection(url: str, sysid: int) -> Any:
         scheme, host, port = split_url(url)
     except ValueError as exc:
         raise StartupError(str(exc)) from None
+    if scheme == "tcpin":
+        from sitl_vehicle.tcp import TcpServerConnection
+
+        mavutil.set_dialect(DIALECT)
+        try:
+            conn = TcpServerConnection(f"{host}:{port}", source_system=sysid, source_component=COMPONENT_ID)
+        except OSError as exc:
+            in_use = " (port in use)" if exc.errno == errno.EADDRINUSE else ""
+            raise StartupError(f"cannot listen on {host}:{port}: {exc.strerror or exc}{in_use}") from None
+        conn.mav.robust_parsing = True
+        return conn
     if scheme == "udpin":
         probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -211,8 +265,16 @@ class SitlServer:
             "PARAM_SET": self._on_param_set,
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
         }
+        self._stream = bool(getattr(conn, "is_stream", False))  # TCP: frames may span reads
         self._next_status = self.boot_wall + config.status_interval_s
+        self._udp_server = bool(getattr(conn, "udp_server", False)) and self._sock is not None
+        self._rejects_reported: dict[str, int] = {}
+        self._next_reject_log = self.boot_wall
+        self.signing: SigningGuard | None = None
+        if config.signing_key is not None:
+            self.signing = install(conn, config.signing_key, self.ap.counters)
 
     # ------------------------------------------------------------------ time
     def vehicle_time(self) -> float:
@@ -228,8 +290,14 @@ class SitlServer:
         n = 0
         conn, mav, counters = self.conn, self.mav, self.ap.counters
         while n < MAX_DATAGRAMS_PER_POLL:
+            addr = None
             try:
-                data = conn.recv()
+                if self._udp_server:
+                    data, addr = self._sock.recvfrom(RECV_BUFSIZE)
+                else:
+                    data = conn.recv()
+            except (BlockingIOError, InterruptedError):
+                break
             except OSError:
                 counters["socket_error"] += 1
                 break
@@ -242,38 +310,73 @@ class SitlServer:
             except Exception:  # noqa: BLE001 - a bad packet must never kill the vehicle
                 msgs = None
                 self._bad("bad_packet", "undecodable datagram")
-            if mav.buf_len() > 0:  # a datagram carries whole frames: drop a truncated tail
+            if mav.buf_len() > 0 and not self._stream:  # a datagram carries whole frames: drop a truncated tail
                 mav.buf = bytearray()
                 mav.buf_index = 0
                 mav.expected_length = _m.HEADER_LEN_V1 + 2
                 self._bad("bad_packet", "truncated MAVLink frame")
             if not msgs:
                 continue
+            good = False
             for msg in msgs:
-                self._dispatch(msg, recv_ns)
+                good = self._dispatch(msg, recv_ns) or good
+            if good and addr is not None:
+                self._learn_peer(addr)
         self.rx_datagrams += n
         return n
+
+    def _learn_peer(self, addr: tuple[str, int]) -> None:
+        """Send telemetry to ``addr`` too: it sent a valid (with signing: authenticated) frame.
+
+        pymavlink's udpin learns every source address, so any stranger's junk
+        would make it a telemetry destination; here only a sender of good
+        frames becomes one (pymavlink forgets clients silent for 10 s).
+        """
+        conn = self.conn
+        clients = getattr(conn, "clients", None)
+        if clients is not None:
+            clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        conn.last_address = addr  # older pymavlink: the single peer
 
     def _bad(self, kind: str, what: str) -> None:
         self.ap.count(kind, self.vehicle_time(), f"Bad packet: {what}", SEV_WARNING)
 
-    def _dispatch(self, msg: Any, recv_ns: int) -> None:
+    def _dispatch(self, msg: Any, recv_ns: int) -> bool:
+        """Handle one parsed message; True if it was a valid frame from a legitimate peer.
+
+        Valid means: a known message with a good CRC, not an echo of our own
+        frames and, with signing on, carrying a good signature (unsigned
+        HEARTBEAT and RADIO_STATUS are handled but teach no peer).
+        """
+        good = False
         try:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
-                self._bad("bad_packet", "bad CRC or framing")
-                return
+                if self.signing is not None and getattr(msg, "reason", "") == "Invalid signature":
+                    reason = self.signing.last_reason or "unsigned"
+                    self.ap.count("signing_rejected", self.vehicle_time(), f"Signing: rejected, {reason}")
+                else:
+                    self._bad("bad_packet", "bad CRC or framing")
+                return False
+            if msg.get_srcSystem() == self.config.sysid and msg.get_srcComponent() == COMPONENT_ID:
+                self.ap.counters["own_echo"] += 1  # our own frame sent back (a loop or a replay)
+                return False
+            if msg.get_msgbuf()[:1] == b"\xfe":
+                self.ap.counters["mavlink1_frame"] += 1
             self.rx_messages += 1
             handler = self._handlers.get(mtype)
             if handler is None:
                 self.ap.counters["unhandled_message"] += 1
-                return
+                return False
+            good = self.signing is None or msg.get_signed()
             handler(msg, recv_ns)
         except Exception as exc:  # noqa: BLE001 - never die of one message
             self.ap.count("handler_error", self.vehicle_time(), "Internal error handling message")
             if self.ap.limiter.allow("handler_error_log", self.vehicle_time()):
                 print(f"sitl_vehicle: error handling {msg!r:.120}: {exc!r}", file=self.log, flush=True)
         self.flush_outbox()
+        return good
 
     def _for_us(self, msg: Any, component: bool = True) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -324,13 +427,20 @@ class SitlServer:
                 return ap.arm(now, force=p[1] == FORCE_ARM_MAGIC)
             if p[0] == 0.0:
                 return ap.disarm(now, force=p[1] == FORCE_DISARM_MAGIC)
+            ap.count("command_bad_param", now, "ARM_DISARM refused: param1 not 0 or 1")
             return MAV_RESULT_UNSUPPORTED
         if command == _m.MAV_CMD_DO_SET_MODE:
-            if not math.isfinite(p[0]) or not int(p[0]) & _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            mode = ap.flavour.mode_from_command(p)  # ArduPilot: param2; PX4: param2 main, param3 sub
+            if mode is None:
+                ap.count("command_bad_param", now, "DO_SET_MODE refused: bad parameters")
                 return MAV_RESULT_DENIED
-            if not math.isfinite(p[1]):
-                return MAV_RESULT_DENIED
-            return ap.set_mode(now, int(p[1]))
+            return ap.set_mode(now, mode)
+        if command == _m.MAV_CMD_NAV_LAND:  # both autopilots: switch to their land mode (MAVSDK Action.land)
+            return ap.set_mode(now, ap.flavour.land_mode)
+        if command == _m.MAV_CMD_GET_HOME_POSITION:
+            self._ack(msg, command, MAV_RESULT_ACCEPTED)
+            self._send_stream("HOME_POSITION", now)
+            return _ALREADY_ACKED
         if command == _m.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_message_interval(p[0], p[1], now)
         if command == _m.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -378,12 +488,19 @@ class SitlServer:
     def _on_set_mode(self, msg: Any, recv_ns: int) -> None:
         if not self._for_us(msg, component=False):
             return
-        if msg.base_mode & _m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            result = self.ap.set_mode(self.vehicle_time(), int(msg.custom_mode))
-        else:
-            result = MAV_RESULT_DENIED
-        # ArduPilot acks SET_MODE with a COMMAND_ACK whose command is the message id (11)
-        self._ack(msg, MSG_ID_SET_MODE, result)
+        flavour = self.ap.flavour
+        mode = flavour.mode_from_set_mode(msg.base_mode, msg.custom_mode)
+        result = MAV_RESULT_DENIED if mode is None else self.ap.set_mode(self.vehicle_time(), mode)
+        # ArduPilot acks SET_MODE with command = the message id (11); PX4 with DO_SET_MODE (176)
+        self._ack(msg, flavour.set_mode_ack_command, result)
+
+    def _on_file_transfer_protocol(self, msg: Any, recv_ns: int) -> None:
+        if not self._for_us(msg):
+            return
+        answer = ftp.reply(msg.payload)  # no file system: NAK at once (clients fall back to PARAM_*)
+        if answer is not None:
+            self.mav.file_transfer_protocol_send(0, msg.get_srcSystem(), msg.get_srcComponent(), answer)
+            self.tx_messages += 1
 
     def _on_request_data_stream(self, msg: Any, recv_ns: int) -> None:
         if not self._for_us(msg):
@@ -447,12 +564,14 @@ class SitlServer:
             return
         ap = self.ap
         try:
-            result: Any = decode_set_attitude_target(
+            result: Any = ap.flavour.decode_setpoint(
                 msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
-                msg.thrust, ap.flavour.thrust_is_thrust(ap.guid_options), ap.speed_up, ap.speed_dn,
+                msg.thrust, getattr(msg, "thrust_body", None), ap.cfg,
             )
         except SetpointRejected as exc:
             result = exc
+        if not isinstance(result, SetpointRejected):
+            result = _hostile_setpoint(result, msg.thrust) or result
         ap.handle_setpoint(self.vehicle_time(), result)
 
     # ------------------------------------------------------------------ send
@@ -516,12 +635,15 @@ class SitlServer:
             rejected = sum(v for k, v in c.items() if k.startswith("setpoint_") and k not in
                            ("setpoint_accepted", "setpoint_timeout"))
             enabled = _SENSORS | (_m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if ap.armed else 0)
-            health = 0 if ap.crashed else _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            # ArduPilot reports GEOFENCE healthy while no fence has failed (MAVProxy reads it)
+            health = 0 if ap.crashed else _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _m.MAV_SYS_STATUS_GEOFENCE
             mav.sys_status_send(
                 _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, enabled, health,
                 min(int(self.cpu_frac * 1000), 1000), 12600, -1, -1, 0,
                 min(c["bad_packet"], 65535), min(rejected, 65535),
                 min(self.lateness.late, 65535), min(self.step_clock.resyncs, 65535), 0)
+        elif not globalpos.send(mav, name, ap, ms):
+            return
         self.tx_messages += 1
 
     def _send_autopilot_version(self) -> None:
@@ -532,14 +654,32 @@ class SitlServer:
         self.tx_messages += 1
 
     # ------------------------------------------------------------------ loop
+    def report_rejections(self, wall: float, force: bool = False) -> str | None:
+        """The "rejected" line (counts since the last one), at most every ``reject_log_interval_s``."""
+        if not force and wall < self._next_reject_log:
+            return None
+        self._next_reject_log = wall + self.config.reject_log_interval_s
+        grown = []
+        for kind, value in sorted(self.ap.counters.items()):
+            if kind in NOT_REJECTIONS:
+                continue
+            before = self._rejects_reported.get(kind, 0)
+            if value > before:
+                grown.append(f"{kind}=+{value - before}")
+                self._rejects_reported[kind] = value
+        if not grown:
+            return None
+        return "sitl_vehicle: rejected: " + " ".join(grown)
+
     def _wait(self, timeout: float) -> None:
         if timeout <= 0.0:
             return
-        if self._sock is None:
+        sock = self._sock if self._sock is not None else getattr(self.conn, "fd", None)  # TCP: client or listener
+        if sock is None:
             time.sleep(timeout)
             return
         try:
-            readable, _, _ = select.select([self._sock], [], [], timeout)
+            readable, _, _ = select.select([sock], [], [], timeout)
         except (OSError, ValueError):
             time.sleep(timeout)
             return
@@ -577,6 +717,10 @@ class SitlServer:
             if wall >= next_load:  # SYS_STATUS.load: CPU over the last second
                 next_load = wall + 1.0
                 self.cpu_frac = self.load_meter.sample(wall, time.process_time())
+            if wall >= self._next_reject_log and self.config.reject_log_interval_s > 0:
+                line = self.report_rejections(wall)
+                if line is not None and not self.config.quiet:
+                    print(line, file=self.log, flush=True)
             if self.config.status_interval_s > 0 and wall >= self._next_status:
                 self._next_status = wall + self.config.status_interval_s
                 cpu = self.cpu.sample(wall, time.process_time())

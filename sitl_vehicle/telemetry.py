@@ -17,15 +17,19 @@ MSG_IDS: dict[str, int] = {
     "ATTITUDE": 30,
     "ATTITUDE_QUATERNION": 31,
     "LOCAL_POSITION_NED": 32,
+    "GLOBAL_POSITION_INT": 33,
     "ATTITUDE_TARGET": 83,
+    "HOME_POSITION": 242,
+    "EXTENDED_SYS_STATE": 245,
 }
 NAMES_BY_ID: dict[int, str] = {v: k for k, v in MSG_IDS.items()}
 
 #: REQUEST_DATA_STREAM groups (MAV_DATA_STREAM ids) -> streams, like ArduPilot's SRx_ groups.
 DATA_STREAM_GROUPS: dict[int, tuple[str, ...]] = {
-    0: ("SYS_STATUS", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ATTITUDE_TARGET"),
-    2: ("SYS_STATUS",),  # EXTENDED_STATUS
-    6: ("LOCAL_POSITION_NED",),  # POSITION
+    0: ("SYS_STATUS", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ATTITUDE_TARGET",
+        "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE"),
+    2: ("SYS_STATUS", "EXTENDED_SYS_STATE"),  # EXTENDED_STATUS
+    6: ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"),  # POSITION
     10: ("ATTITUDE", "ATTITUDE_QUATERNION", "ATTITUDE_TARGET"),  # EXTRA1
 }
 
@@ -36,8 +40,10 @@ MIN_INTERVAL_S = 1e-3
 def default_intervals(stream_rate_hz: float) -> dict[str, float | None]:
     """Default interval of each stream [s]; None means off.
 
-    HEARTBEAT 1 Hz, SYS_STATUS 2 Hz, ATTITUDE_TARGET min(50 Hz, rate), the
-    others ``stream_rate_hz`` (0 turns those off).
+    HEARTBEAT 1 Hz, SYS_STATUS 2 Hz, ATTITUDE_TARGET min(50 Hz, rate),
+    GLOBAL_POSITION_INT min(10 Hz, rate), EXTENDED_SYS_STATE 1 Hz, HOME_POSITION
+    0.5 Hz (PX4 streams it; ArduPilot sends it on request), the others
+    ``stream_rate_hz`` (0 turns those off, and GLOBAL_POSITION_INT).
     """
     fast = None if stream_rate_hz <= 0 else max(1.0 / stream_rate_hz, MIN_INTERVAL_S)
     target = None if fast is None else max(fast, 1.0 / 50.0)
@@ -48,6 +54,9 @@ def default_intervals(stream_rate_hz: float) -> dict[str, float | None]:
         "ATTITUDE_QUATERNION": fast,
         "LOCAL_POSITION_NED": fast,
         "ATTITUDE_TARGET": target,
+        "GLOBAL_POSITION_INT": None if fast is None else max(fast, 0.1),
+        "EXTENDED_SYS_STATE": 1.0,
+        "HOME_POSITION": 2.0,
     }
 
 

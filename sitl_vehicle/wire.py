@@ -54,6 +54,9 @@ class GuidedSetpoint:
         Normalised thrust (used when ``use_thrust``).
     climb_rate : float
         Climb rate [m/s, positive up] (used when not ``use_thrust``).
+    yaw_rate : float or None
+        Yaw-rate feed-forward d(psi)/dt [rad/s] that comes with an attitude
+        whose roll/pitch rates are not used (PX4's ``yaw_sp_move_rate``), or None.
     """
 
     attitude: tuple[float, float, float] | None
@@ -61,6 +64,7 @@ class GuidedSetpoint:
     use_thrust: bool
     thrust: float = 0.0
     climb_rate: float = 0.0
+    yaw_rate: float | None = None
 
 
 class SetpointRejected(ValueError):
@@ -166,6 +170,67 @@ def decode_set_attitude_target(
         return GuidedSetpoint(attitude, rates, True, thrust=min(max(float(thrust), 0.0), 1.0))
     climb = climb_rate_from_thrust(float(thrust), speed_up_cm_s, speed_dn_cm_s)
     return GuidedSetpoint(attitude, rates, False, climb_rate=climb)
+
+
+def decode_set_attitude_target_px4(
+    type_mask: int,
+    q: Sequence[float],
+    body_rates: Sequence[float],
+    thrust: float,
+    thrust_body: Sequence[float] | None = None,
+) -> GuidedSetpoint:
+    """PX4's reading of one SET_ATTITUDE_TARGET (``MavlinkReceiver::handle_message_set_attitude_target``).
+
+    * Attitude used (ATTITUDE_IGNORE clear): the quaternion is the target (PX4
+      normalises it; a zero one is refused here); the roll and pitch body
+      rates are ignored whatever the mask; the body yaw rate, unless
+      ignored, is the yaw-rate feed-forward (``yaw_sp_move_rate``).
+    * Attitude ignored, roll and pitch rates used: body-rate control (an
+      ignored yaw rate is 0).
+    * Neither: nothing is commanded (``kind`` ``no_setpoint``).
+    * ``thrust`` is normalised collective thrust along body z, clamped to
+      [0, 1], with no tilt compensation.  THRUST_BODY_SET takes
+      ``-thrust_body[2]`` instead; THROTTLE_IGNORE leaves PX4's thrust
+      setpoint at zero (the motors idle): thrust 0 here too.
+    * Non-finite values in any used field are refused (PX4's ``values_finite``).
+
+    Raises
+    ------
+    SetpointRejected
+        ``kind`` ``non_finite``, ``bad_quaternion`` or ``no_setpoint``.
+    """
+    attitude = None
+    yaw_rate = None
+    rates = None
+    use_attitude = not type_mask & ATTITUDE_IGNORE
+    if use_attitude:
+        if not _finite(q):
+            raise SetpointRejected("non_finite", "quaternion not finite")
+        w, x, y, z = (float(v) for v in q)
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not norm > 1e-6:
+            raise SetpointRejected("bad_quaternion", "zero quaternion")
+        attitude = quaternion_to_euler(w / norm, x / norm, y / norm, z / norm)
+        if not type_mask & BODY_YAW_RATE_IGNORE:
+            if not math.isfinite(body_rates[2]):
+                raise SetpointRejected("non_finite", "body yaw rate not finite")
+            yaw_rate = float(body_rates[2])
+    elif not type_mask & (BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE):
+        r = float(body_rates[2]) if not type_mask & BODY_YAW_RATE_IGNORE else 0.0
+        rates = (float(body_rates[0]), float(body_rates[1]), r)
+        if not _finite(rates):
+            raise SetpointRejected("non_finite", "body rates not finite")
+    else:
+        raise SetpointRejected("no_setpoint", "neither attitude nor roll/pitch rates used")
+    if type_mask & THRUST_BODY_SET:
+        value = -float(thrust_body[2]) if thrust_body is not None and len(thrust_body) == 3 else 0.0
+    elif type_mask & THROTTLE_IGNORE:
+        value = 0.0
+    else:
+        value = float(thrust)
+    if not math.isfinite(value):
+        raise SetpointRejected("non_finite", "thrust not finite")
+    return GuidedSetpoint(attitude, rates, True, thrust=min(max(value, 0.0), 1.0), yaw_rate=yaw_rate)
 
 
 def limit_lean(roll: float, pitch: float, angle_max_rad: float) -> tuple[float, float, bool]:

@@ -476,7 +476,7 @@ def test_crash_detection_tilt_and_impact() -> None:
         v.guided_armed()
         v.fly(1.2, thrust=0.75)
         assert v.position().z < -0.5
-        v.fly(0.5, q=quat_from_euler(math.radians(120), 0.0, 0.0), thrust=0.75)
+        v.fly(0.5, q=quat_from_euler(math.radians(88), 0.0, 0.0), thrust=0.75)  # inside Assumption 1
         crash = v.text_matching("Crash:", timeout=2.0)
         assert crash is not None and crash.severity == M.MAV_SEVERITY_CRITICAL
         assert "tilt" in crash.text
@@ -518,7 +518,7 @@ def _run(*args: str, timeout: float = 20) -> subprocess.CompletedProcess[str]:
 
 @pytest.mark.parametrize("args", [
     ["--sysid", "300"],
-    ["--autopilot", "px4"],
+    ["--autopilot", "inav"],  # ardupilot and px4 exist
     ["--param", "NOPE=1"],
     ["--param", "GUID_TIMEOUT=abc"],
     ["--mavlink", "tcp:127.0.0.1:5760"],

@@ -1,0 +1,168 @@
+"""The SITL in PX4 flavour on the wire (pymavlink), and the GCS flying the mission against it through the link.
+
+PX4 semantics checked (``mavlink_receiver.cpp``, ``commander``, ``failsafe.cpp``):
+HEARTBEAT autopilot 12 with custom_mode = main << 16 | sub << 24; DO_SET_MODE
+as param2 main / param3 sub (a packed word in param2 is acknowledged and does
+nothing, as PX4's uint8 cast makes it); OFFBOARD refused
+(TEMPORARILY_REJECTED) until setpoints have streamed for more than a second;
+normalised thrust with no tilt compensation; COMMAND_LONG copies (MAVSDK's
+retries) each acknowledged; SET_MODE acknowledged as DO_SET_MODE; setpoint
+loss for COM_OF_LOSS_T -> Hold (AUTO_LOITER) holding position; AUTO_LAND and
+the auto-disarm after COM_DISARM_LAND; PX4 parameter names; Zurich home.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+from interop_support import (
+    PX4_LAND,
+    PX4_LOITER,
+    PX4_OFFBOARD,
+    Client,
+    M,
+    deadline,
+    quat_from_euler,
+    run_gcs,
+    running,
+    start_sitl,
+)
+from pymavlink import mavutil
+
+ZURICH = (47.397742, 8.545594, 488.0)
+TEMPORARILY_REJECTED = 1
+
+
+def settle(client: Client, seconds: float, z_ref: float) -> None:
+    """Stream level setpoints with a small vertical PD on the reported position (stop drifting up or down)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pos = client.latest.get("LOCAL_POSITION_NED")
+        thrust = 0.5
+        if pos is not None:
+            thrust = min(max(0.5 + 0.08 * pos.vz + 0.04 * (pos.z - z_ref), 0.3), 0.7)
+        client.setpoint(thrust=thrust)
+        client.pump(0.02)
+
+
+def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
+    sitl, url = start_sitl("px4", None, "--param", "COM_DISARM_LAND=0.5")
+    client = Client(url)
+    with running(sitl):
+        with deadline(15):
+            hb = client.master.wait_heartbeat(timeout=5)
+        assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.type == M.MAV_TYPE_QUADROTOR
+        assert hb.custom_mode == PX4_LOITER and client.master.flightmode == "LOITER"  # pymavlink's PX4 decoding
+        assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and hb.base_mode & M.MAV_MODE_FLAG_AUTO_ENABLED
+        assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        # PX4 parameter names, and the vehicle's own SIM_* ones
+        assert client.param("COM_OF_LOSS_T") == pytest.approx(1.0)
+        assert client.param("COM_OBL_RC_ACT") == 0
+        assert client.param("MPC_THR_HOVER") == pytest.approx(0.5)
+        assert client.param("SIM_MASS") == pytest.approx(1.0)
+        assert client.param("GUID_OPTIONS", timeout=1.0) is None
+        # OFFBOARD without a setpoint stream: refused, with PX4's message
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        assert ack.result == TEMPORARILY_REJECTED
+        assert client.recv("STATUSTEXT", cond=lambda m: "Offboard is currently not possible" in m.text)
+        # the packed custom_mode in param2 is not PX4's encoding: acknowledged, nothing changes
+        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, PX4_OFFBOARD).result == M.MAV_RESULT_ACCEPTED
+        assert client.heartbeat().custom_mode == PX4_LOITER
+        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 3, 0).result == TEMPORARILY_REJECTED  # POSCTL: no pilot
+        # arm in Hold; three copies of the command (MAVSDK's retries): an ACK for each, one arming
+        for attempt in range(3):
+            assert client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=attempt).result == 0
+        assert client.heartbeat(lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED) is not None
+        # stream level idle setpoints (MAVSDK's type_mask 7) for more than a second, then OFFBOARD
+        # with pymavlink's PX4 set_mode (param2 main, param3 sub)
+        client.stream(1.3, thrust=0.0)
+        client.master.set_mode("OFFBOARD")
+        ack = client.recv("COMMAND_ACK", cond=lambda m: m.command == M.MAV_CMD_DO_SET_MODE)
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+        client.stream(0.3, thrust=0.0)
+        assert client.heartbeat(lambda m: m.custom_mode == PX4_OFFBOARD) is not None
+        # thrust above hover climbs
+        client.stream(1.0, thrust=0.65)
+        z_climb = client.position().z
+        assert z_climb < -0.4
+        settle(client, 1.5, z_climb - 0.5)
+        # no tilt compensation: hover thrust at 25 deg roll sinks, hover / cos(25 deg) holds
+        tilt = math.radians(25.0)
+        q = quat_from_euler(tilt, 0.0, 0.0)
+        client.stream(0.2, q=q, thrust=0.5 / math.cos(tilt))
+        vz0 = client.position().vz
+        client.stream(0.4, q=q, thrust=0.5 / math.cos(tilt))
+        vz_comp = client.position().vz
+        client.stream(0.4, q=q, thrust=0.5)
+        vz_plain = client.position().vz
+        assert abs(vz_comp - vz0) < 0.15
+        assert vz_plain - vz_comp > 0.2  # ~ g (1 - cos 25 deg) = 0.9 m/s^2 for 0.4 s, sinking
+        client.stream(1.0, q=quat_from_euler(-tilt, 0.0, 0.0), thrust=0.5 / math.cos(tilt))  # undo the drift
+        settle(client, 2.0, client.position().z)
+        # setpoints stop: after COM_OF_LOSS_T the failsafe leaves OFFBOARD for Hold and holds position
+        before = client.position()
+        hb = client.heartbeat(lambda m: m.custom_mode == PX4_LOITER, timeout=4.0)
+        assert hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        assert "Failsafe: offboard lost, hold" in client.texts
+        client.pump(3.0)
+        held = client.position()
+        client.pump(1.0)
+        later = client.position()
+        assert abs(held.z - before.z) < 0.5, (before, held)
+        assert math.hypot(later.x - held.x, later.y - held.y) < 0.2 and abs(later.z - held.z) < 0.05
+        assert math.hypot(later.vx, later.vy) < 0.2 and abs(later.vz) < 0.1
+        ext = client.recv("EXTENDED_SYS_STATE", 3.0)
+        assert ext.landed_state == M.MAV_LANDED_STATE_IN_AIR
+        gpi = client.recv("GLOBAL_POSITION_INT", 2.0)
+        assert gpi.lat == pytest.approx(ZURICH[0] * 1e7, abs=2e3)
+        assert gpi.relative_alt == pytest.approx(-held.z * 1000, abs=150)
+        # a ground station started now refuses to take over a vehicle flying in another mode
+        connect = url.replace("udpin:", "udpout:")
+        refused = run_gcs("fly", "--connect", connect, "--duration", "3", "--out", str(tmp_path / "fly"), "--quiet")
+        assert refused.returncode == 1
+        assert "wrong mode: the vehicle is flying in LOITER" in refused.stderr
+        client.pump(1.0)  # what arrived meanwhile
+        # SET_MODE message: PX4 acknowledges it as DO_SET_MODE; AUTO_LAND descends and disarms
+        client.master.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_LAND)
+        ack = client.recv("COMMAND_ACK", cond=lambda m: m.command == M.MAV_CMD_DO_SET_MODE)
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+        hb = client.heartbeat(lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout=15.0)
+        assert hb is not None and hb.custom_mode == PX4_LAND
+        assert client.position().z == 0.0
+        client.close()
+    assert sitl.proc.returncode == 0, sitl.text
+
+
+def test_gcs_flies_the_mission_against_px4_through_the_link(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
+    out = tmp_path / "demo"
+    proc = run_gcs(
+        "demo", "--autopilot", "px4", "--duration", "14", "--no-offline", "--out", str(out), "--quiet", timeout=150.0
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["autopilot"] == "px4" and summary["bounded"] is True
+    assert summary["exit_codes"] == {"gcs": 0, "link": 0, "sitl_vehicle": 0}
+    # millimetres, like the ArduPilot-flavoured native run (tests/test_system.py: < 2 cm)
+    assert summary["rms_position_error_m"] < 0.01
+    assert summary["rms_yaw_error_rad"] < 0.05
+    assert summary["measured_rtt_s"] == pytest.approx(0.1, abs=0.01)
+    # on the wire: OFFBOARD asked for as PX4 wants it, setpoints with roll/pitch rates ignored
+    log = mavutil.mavlink_connection(str(out / "flight.tlog"))
+    masks, thrusts, set_modes = set(), [], []
+    while True:
+        msg = log.recv_match(type=["SET_ATTITUDE_TARGET", "COMMAND_LONG"])
+        if msg is None:
+            break
+        if msg.get_type() == "SET_ATTITUDE_TARGET":
+            masks.add(msg.type_mask)
+            thrusts.append(msg.thrust)
+        elif msg.command == M.MAV_CMD_DO_SET_MODE:
+            set_modes.append((msg.param2, msg.param3))
+    assert masks == {3}
+    assert set_modes[0] == (6.0, 0.0)  # OFFBOARD: main mode 6
+    assert (4.0, 6.0) in set_modes  # AUTO_LAND when the shortened mission ends airborne
+    assert 0.45 < float(np.median(thrusts[-600:])) < 0.6  # hover thrust (MPC_THR_HOVER 0.5), tilt-divided
