@@ -1,4 +1,4 @@
-"""Command line of the ground station: ``python -m gcs {simulate,sweep,fly,demo}``.
+"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,fly,demo}``.
 
 Every configuration problem ends in one line on stderr and exit code 2,
 never a traceback.
@@ -95,6 +95,10 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    "(ArduCopter ATC_INPUT_TC: 0.15; default 0 = the paper's theta = theta_d)")
     p.add_argument("--estimate-bias", action="store_true", default=None,
                    help="beyond the paper: estimate and cancel a constant acceleration bias (mass/hover-thrust error)")
+    p.add_argument("--measurement-filter", type=nonnegative_float, default=None, metavar="HZ",
+                   help="beyond the paper: low-pass the predictor's measurement correction (critically damped, "
+                   "cut-off HZ, e.g. 5) so that position noise is not differentiated into the commands; "
+                   "stability checked like Lemma 3 (default 0 = off, the paper's predictor)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
 
 
@@ -124,8 +128,9 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     max_tilt = float(pick(args.max_tilt_deg, table, "max_tilt_deg", 35.0))
     estimate_bias = bool(pick(args.estimate_bias, table, "estimate_bias", False))
     attitude_lag = float(pick(args.attitude_lag, table, "attitude_lag", 0.0))
+    measurement_filter = float(pick(getattr(args, "measurement_filter", None), table, "measurement_filter", 0.0))
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
-                            "attitude_lag"}
+                            "attitude_lag", "measurement_filter"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -137,6 +142,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         limits=SafetyLimits(max_tilt_rad=math.radians(max_tilt)),
         estimate_bias=estimate_bias,
         attitude_lag_s=attitude_lag,
+        measurement_filter_hz=measurement_filter,
     )
 
 
@@ -272,6 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument("--seed", type=int, default=0, help="seed of the --batch scenarios (default 0)")
 
+    from gcs import compare  # the robustness comparison (beyond the paper)
+
+    compare.add_parser(sub)
+
     from gcs import flight_cli  # the MAVLink commands (fly, demo)
 
     flight_cli.add_parsers(sub, add_controller_options)
@@ -342,6 +352,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from gcs.sweep import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "compare":
+            from gcs.compare import cmd_compare
+
+            return cmd_compare(args)
         from gcs import flight_cli
 
         return flight_cli.run(args)

@@ -40,6 +40,10 @@ def load_toml(path: str | None) -> dict[str, Any]:
         raise ConfigError(f"config file not found: {path}") from None
     except PermissionError:
         raise ConfigError(f"config file not readable: {path}") from None
+    except OSError as exc:  # a directory, an I/O error, ...
+        raise ConfigError(f"config file not readable: {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {path} is not valid TOML: not UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
     known = {"controller", "simulation", "vehicle", "onboard", "flight"}

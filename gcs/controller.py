@@ -27,7 +27,13 @@ from gcs.backstepping import (
 )
 from gcs.predictor import OpenLoopPredictor, StatePredictor
 from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
-from gcs.stability import check_bias_gains, check_predictor_gains, default_bias_gain, paper_predictor_gain
+from gcs.stability import (
+    check_bias_gains,
+    check_innovation_filter,
+    check_predictor_gains,
+    default_bias_gain,
+    paper_predictor_gain,
+)
 from gcs.trajectory import LemniscateMission
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
@@ -80,6 +86,11 @@ class ControllerConfig:
         (ArduCopter: ATC_INPUT_TC = 0.15).  The predictor integrates the lag
         and the commanded angles lead the law's by T d/dt (the lag's inverse),
         so the lagged attitude is the law's (``paper`` scheme only).
+    measurement_filter_hz : float
+        Beyond the paper: cut-off [Hz] of a critically damped low-pass on the
+        predictor's injected measurement error (noise robustness; ``paper``
+        scheme only; checked by :func:`gcs.stability.check_innovation_filter`).
+        0 (default) is the paper's predictor.
     """
 
     scheme: str = "paper"
@@ -92,6 +103,7 @@ class ControllerConfig:
     estimate_bias: bool = False
     bias_gains: tuple[float, ...] | None = None
     attitude_lag_s: float = 0.0
+    measurement_filter_hz: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -102,11 +114,17 @@ class ControllerConfig:
             raise ValueError(f"tau must be a finite delay >= 0 s, got {self.tau}")
         if not (0.0 <= self.attitude_lag_s < 2.0):
             raise ValueError(f"attitude lag must be in [0, 2) s, got {self.attitude_lag_s}")
+        if not (self.measurement_filter_hz >= 0.0 and math.isfinite(self.measurement_filter_hz)):
+            raise ValueError(f"measurement filter cut-off must be >= 0 Hz, got {self.measurement_filter_hz}")
         if self.uses_predictor:
             check_predictor_gains(self.tau, self.resolved_predictor_gains)
             if self.estimate_bias:
                 k = self.resolved_predictor_gains
                 check_bias_gains(self.tau, (k[2], k[3], k[6], k[7]), self.resolved_bias_gains)
+            if self.measurement_filter_hz > 0.0:
+                check_innovation_filter(
+                    self.tau, self.resolved_predictor_gains, self.measurement_filter_hz, self.resolved_bias_gains
+                )
 
     @property
     def resolved_bias_gains(self) -> tuple[float, ...] | None:
@@ -205,6 +223,7 @@ class GroundController:
                 cfg.gravity,
                 bias_gains=cfg.resolved_bias_gains,
                 attitude_lag_s=cfg.attitude_lag_s,
+                innovation_filter_hz=cfg.measurement_filter_hz,
             )
         if cfg.scheme == "fsa":
             self.open_loop = OpenLoopPredictor(cfg.tau, cfg.gravity)
@@ -218,12 +237,15 @@ class GroundController:
         """Change the delay the ground compensates (e.g. to the measured round trip).
 
         Predictor gains follow the paper's k = e^-1/tau unless they were set
-        explicitly; either way Lemma 3 is checked again.
+        explicitly; either way Lemma 3 is checked again.  So do default bias
+        gains (l = 0.4 k^2): the gains checked are the gains used.
         """
-        cfg = replace(self.config, tau=tau)  # re-validates Lemma 3
+        cfg = replace(self.config, tau=tau)  # re-validates Lemma 3 (and the bias and filter conditions)
         self.config = cfg
         if self.predictor is not None:
             self.predictor.set_horizon(tau, cfg.resolved_predictor_gains)
+            if cfg.resolved_bias_gains is not None:
+                self.predictor.bias_gains = cfg.resolved_bias_gains
         if self.open_loop is not None:
             self.open_loop.tau = tau
 

@@ -1058,8 +1058,8 @@ def pack(config: SimulationConfig) -> dict:
     else:
         fed_mode = FED_MEASURED
     noisy = config.noise_pos_m > 0 or config.noise_vel_m_s > 0
-    # the predictor keeps the bias gains it was built with (set_horizon changes only tau and k)
-    bias_gains = ctrl0.resolved_bias_gains
+    # set_horizon re-derives default bias gains for the new horizon (as GroundController does)
+    bias_gains = ctrl.resolved_bias_gains
     has_bias = fed_mode == FED_PREDICTOR and ctrl.estimate_bias and bias_gains is not None
     plant = config.vehicle.with_mass_error(config.mass_error)
     bel = config.vehicle

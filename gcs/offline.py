@@ -69,6 +69,12 @@ class SimulationConfig:
     attitude_tc_s : float
         The vehicle's attitude response ahead of eq. (3): first-order shaping
         time constant (0 = the paper's loop; 0.15 = ArduCopter's ATC_INPUT_TC) [s].
+    measurement_stamps : str
+        How the ground time-stamps measurements when ``measure_delay`` is off:
+        ``taken`` (default: the exact time the sample was taken, an offline
+        oracle) or ``arrival`` (its arrival at the ground, what ``gcs fly``
+        does: it cannot know the downlink delay alone).  Only matters with a
+        downlink delay.
     seed : int
     vehicle : VehicleParams
         Nominal vehicle parameters.
@@ -88,6 +94,7 @@ class SimulationConfig:
     jitter_s: float = 0.0
     measure_delay: bool = False
     attitude_tc_s: float = 0.0
+    measurement_stamps: str = "taken"
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     onboard: OnboardGains = field(default_factory=OnboardGains)
@@ -101,6 +108,8 @@ class SimulationConfig:
             raise ValueError(f"control rate must be in (0, {1.0 / self.dt:g}] Hz, got {self.control_rate_hz}")
         if self.mass_error <= -1.0:
             raise ValueError(f"mass error must be > -1, got {self.mass_error}")
+        if self.measurement_stamps not in ("taken", "arrival"):
+            raise ValueError(f"measurement stamps must be 'taken' or 'arrival', got {self.measurement_stamps!r}")
 
     @property
     def plant_delay_s(self) -> float:
@@ -161,7 +170,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
     down_delay = config.downlink_delay_s
     if config.measure_delay and config.controller.scheme in ("paper", "fsa"):
         ctrl.set_horizon(up_delay + down_delay)  # the round trip TIMESYNC measures
-    stamp_offset = 0.0 if config.measure_delay else down_delay
+    stamp_offset = 0.0 if (config.measure_delay or config.measurement_stamps == "arrival") else down_delay
     rng = random.Random(config.seed)
     jitter_rng = random.Random(config.seed + 1)
     last_release = -math.inf
@@ -282,7 +291,10 @@ def config_summary(config: SimulationConfig) -> dict:
         "jitter_s": config.jitter_s,
         "measure_delay": config.measure_delay,
         "attitude_tc_s": config.attitude_tc_s,
+        "measurement_stamps": "arrival" if config.measure_delay else config.measurement_stamps,
         "estimate_bias": ctrl.estimate_bias,
+        "attitude_lag_s": ctrl.attitude_lag_s,
+        "measurement_filter_hz": ctrl.measurement_filter_hz,
         "horizon_s": ctrl.tau if not config.measure_delay else config.plant_delay_s + config.downlink_delay_s,
         "seed": config.seed,
         "vehicle": asdict(config.vehicle),

@@ -63,6 +63,13 @@ class StatePredictor:
         lag with this time constant [s]; the predictor integrates that lag
         and uses the lagged angles in the a_p4 row of eq. (7).  0 (default)
         is the paper's assumption theta = theta_d.
+    innovation_filter_hz : float
+        Beyond the paper (``--measurement-filter``): the injected error
+        e_p(t_m - tau) is low-passed by w^2 / (s + w)^2, w = 2 pi f, before it
+        enters eq. (7) and the law's rate corrections, so that measurement
+        noise is not differentiated into the commands; the stability
+        condition is :func:`gcs.stability.check_innovation_filter`.  0
+        (default) is the paper's predictor.
 
     Notes
     -----
@@ -75,6 +82,7 @@ class StatePredictor:
     gravity: float = GRAVITY_M_S2
     bias_gains: Sequence[float] | None = None
     attitude_lag_s: float = 0.0
+    innovation_filter_hz: float = 0.0
     #: Predicted (roll, pitch) of a vehicle whose attitude lags its target (first order) [rad].
     attitude: list[float] = field(default_factory=lambda: [0.0, 0.0])
     #: Estimated acceleration bias (z, psi, x, y) [m/s^2, rad/s^2, m/s^2, m/s^2].
@@ -86,6 +94,9 @@ class StatePredictor:
     _times: deque = field(default_factory=deque, repr=False)
     _history: deque = field(default_factory=deque, repr=False)
     _last_measurement: tuple[float, list[float]] | None = field(default=None, repr=False)
+    #: With the innovation filter: the unfiltered e_p(t_m - tau) and the filter's rate state.
+    _raw_injection: list[float] = field(default_factory=lambda: [0.0] * 8, repr=False)
+    _injection_rate: list[float] = field(default_factory=lambda: [0.0] * 8, repr=False)
 
     def __post_init__(self) -> None:
         self.gains = tuple(float(k) for k in self.gains)
@@ -97,6 +108,10 @@ class StatePredictor:
 
             self.bias_gains = tuple(float(v) for v in self.bias_gains)
             check_bias_gains(self.tau, (self.gains[2], self.gains[3], self.gains[6], self.gains[7]), self.bias_gains)
+        if self.innovation_filter_hz > 0.0:
+            from gcs.stability import check_innovation_filter
+
+            check_innovation_filter(self.tau, self.gains, self.innovation_filter_hz, self.bias_gains)
 
     def set_horizon(self, tau: float, gains: Sequence[float]) -> None:
         """Change the horizon (e.g. to a measured delay) keeping the prediction history."""
@@ -111,6 +126,8 @@ class StatePredictor:
         self.time = t
         self.predicted_state = list(measured_state)
         self.injection = [0.0] * 8
+        self._raw_injection = [0.0] * 8
+        self._injection_rate = [0.0] * 8
         self.bias = [0.0] * 4
         self.attitude = [0.0, 0.0]
         self._times = deque([t])
@@ -137,6 +154,9 @@ class StatePredictor:
         t_m, s = self._last_measurement
         old = self.prediction_at(t_m - self.tau)
         # e_p(t_m - tau) = a(t_m - tau) - a_p(t_m - tau) = s(t_m) - a_p(t_m - tau)
+        if self.innovation_filter_hz > 0.0:
+            self._raw_injection = [a - b for a, b in zip(s, old)]  # filtered in step()
+            return
         self.injection = [a - b for a, b in zip(s, old)]
 
     def rate_corrections(self) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -179,6 +199,8 @@ class StatePredictor:
             a[6] + acc_x * dt,
             a[7] + acc_y * dt,
         ]
+        if self.innovation_filter_hz > 0.0:
+            self._filter_injection(dt)
         self.time += dt
         self.predicted_state = new
         self._times.append(self.time)
@@ -188,6 +210,17 @@ class StatePredictor:
             self._times.popleft()
             self._history.popleft()
         return new
+
+    def _filter_injection(self, dt: float) -> None:
+        """Advance the critically damped low-pass of the injection by dt (raw error held; exact)."""
+        w = 2.0 * math.pi * self.innovation_filter_hz
+        decay = math.exp(-w * dt)
+        y, v = [], []
+        for yi, vi, ui in zip(self.injection, self._injection_rate, self._raw_injection):
+            d = yi - ui
+            y.append(ui + decay * ((1.0 + w * dt) * d + dt * vi))
+            v.append(decay * (-w * w * dt * d + (1.0 - w * dt) * vi))
+        self.injection, self._injection_rate = y, v
 
 
 @dataclass

@@ -148,6 +148,87 @@ def check_bias_gains(tau: float, velocity_gains: Sequence[float], bias_gains: Se
             )
 
 
+def filtered_channel_roots(tau: float, k: float, cutoff_hz: float, l: float = 0.0) -> list[complex]:
+    """Roots near the right half-plane of one predictor-error channel whose injection is low-passed.
+
+    Beyond the paper (``--measurement-filter``): the injected error e_p(t - tau)
+    passes through F(s) = w^2 / (s + w)^2, w = 2 pi cutoff_hz, before it enters
+    eq. (7).  One channel then has the characteristic function
+
+    * l = 0 (position, or velocity without bias): lambda (lambda + w)^2 + k w^2 e^(-tau lambda);
+    * l > 0 (velocity with a bias state, :func:`bias_channel_roots` filtered):
+      lambda^2 (lambda + w)^2 + (k lambda + l) w^2 e^(-tau lambda).
+
+    Newton's method from a grid of seeds over Re in [-max(6/tau, 3w), 2/tau + w/2],
+    Im in [0, max(40/tau, 6w)] (a retarded quasi-polynomial: the root chains recede
+    to Re -> -inf).  Sorted rightmost first.
+    """
+    tau = max(tau, 1e-9)
+    w = 2.0 * math.pi * cutoff_hz
+    p = 2 if l > 0 else 1
+    w2 = w * w
+
+    def f_df(lam: complex) -> tuple[complex, complex]:
+        ex = cmath.exp(-tau * lam)
+        c, dc = (k * lam + l, k) if l > 0 else (k, 0.0)
+        f = lam**p * (lam + w) ** 2 + c * w2 * ex
+        df = p * lam ** (p - 1) * (lam + w) ** 2 + 2 * lam**p * (lam + w) + (dc - tau * c) * w2 * ex
+        return f, df
+
+    re_lo, re_hi = max(-max(6.0 / tau, 3.0 * w), -300.0 / tau), 2.0 / tau + 0.5 * w  # e^(300) still a float
+    im_hi = max(40.0 / tau, 6.0 * w)
+    n_im, n_re = 40, 10
+    roots: list[complex] = []
+    for i in range(n_im):
+        for j in range(n_re):
+            lam = complex(re_lo + j * (re_hi - re_lo) / (n_re - 1), i * im_hi / n_im)
+            try:
+                for _ in range(80):
+                    f, df = f_df(lam)
+                    if df == 0:
+                        break
+                    step = f / df
+                    lam -= step
+                    if abs(step) < 1e-12 * (1 + abs(lam)):
+                        break
+                residual = abs(f_df(lam)[0])
+            except OverflowError:  # Newton wandered far into the left half-plane: no root of interest
+                continue
+            if residual < 1e-8 * (1 + abs(lam) ** (p + 2)) and all(abs(lam - r) > 1e-6 for r in roots):
+                roots.append(lam)
+    return sorted(roots, key=lambda r: -r.real)
+
+
+def check_innovation_filter(
+    tau: float, gains: Sequence[float], cutoff_hz: float, bias_gains: Sequence[float] | None = None
+) -> None:
+    """Refuse a measurement-filter cut-off that destabilises the predictor (Lemma 3 with the filter).
+
+    Every channel k_1..k_8 must have all roots of lambda (lambda + w)^2 + k w^2 e^(-tau lambda)
+    in the open left half-plane; with bias estimation the velocity channels (k_3, k_4, k_7, k_8)
+    must satisfy it for lambda^2 (lambda + w)^2 + (k lambda + l) w^2 e^(-tau lambda)
+    (:func:`filtered_channel_roots`).  A low cut-off adds phase lag 2 atan(k / w) at the
+    loop's crossover: the filter has to be fast against 1/tau.
+    """
+    if not (cutoff_hz > 0 and math.isfinite(cutoff_hz)):
+        raise UnstablePredictorGains(f"measurement filter cut-off must be a positive frequency, got {cutoff_hz}")
+    channels = [(f"k_{i}", k, 0.0) for i, k in enumerate(gains, start=1)]
+    if bias_gains is not None:
+        velocity = (gains[2], gains[3], gains[6], gains[7])
+        channels += [(f"bias {n}", k, l) for n, k, l in zip(("z", "psi", "x", "y"), velocity, bias_gains)]
+    checked: dict[tuple[float, float], list[complex]] = {}
+    for name, k, l in channels:
+        key = (k, l)
+        if key not in checked:
+            checked[key] = filtered_channel_roots(tau, k, cutoff_hz, l)
+        roots = checked[key]
+        if roots and roots[0].real >= 0.0:
+            raise UnstablePredictorGains(
+                f"measurement filter {cutoff_hz:g} Hz destabilises the predictor on {name}: a root at "
+                f"{roots[0]:.3g} (tau={tau:g} s, k={k:g}" + (f", l={l:g}" if l else "") + "); raise the cut-off"
+            )
+
+
 def simulate_error_channel(
     tau: float, k: float, duration: float, dt: float = 1e-3, e0: float = 1.0
 ) -> tuple[list[float], list[float]]:
