@@ -22,8 +22,10 @@ import os
 import random
 import select
 import socket
+import struct
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -63,6 +65,8 @@ DIALECT = "ardupilotmega"
 COMPONENT_ID = 1
 #: At most this many datagrams are handled per poll (the physics must go on).
 MAX_DATAGRAMS_PER_POLL = 200
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_SCM_TIMESTAMPNS = getattr(socket, "SCM_TIMESTAMPNS", _SO_TIMESTAMPNS)
 MSG_ID_AUTOPILOT_VERSION = 148
 MSG_ID_SET_MODE = 11
 #: Sentinel result of :meth:`SitlServer.handle_command`: the COMMAND_ACK was already sent.
@@ -270,6 +274,14 @@ class SitlServer:
         self._stream = bool(getattr(conn, "is_stream", False))  # TCP: frames may span reads
         self._next_status = self.boot_wall + config.status_interval_s
         self._udp_server = bool(getattr(conn, "udp_server", False)) and self._sock is not None
+        self._arrivals: deque[tuple[int, bytes, Any]] = deque()
+        # arrival stamps are on the monotonic clock: deferral only when the schedule runs on it too
+        self._stamped_arrivals = clock is time.monotonic
+        if self._udp_server:
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            except OSError:
+                pass
         self._rejects_reported: dict[str, int] = {}
         self._next_reject_log = self.boot_wall
         self.signing: SigningGuard | None = None
@@ -285,26 +297,54 @@ class SitlServer:
         return int(t * 1000.0 + 0.5) & 0xFFFFFFFF
 
     # ------------------------------------------------------------------ receive
-    def poll(self) -> int:
-        """Read and handle every pending datagram; returns how many were read."""
-        n = 0
-        conn, mav, counters = self.conn, self.mav, self.ap.counters
-        while n < MAX_DATAGRAMS_PER_POLL:
+    def _read_socket(self) -> None:
+        """Queue every datagram waiting in the socket with its arrival time.
+
+        On UDP the arrival time is the kernel's receive stamp (SO_TIMESTAMPNS,
+        converted to the monotonic clock), so datagrams that arrived while
+        this process was descheduled are still applied at the physics step of
+        their arrival when :meth:`run_once` catches up: a late wake-up of the
+        vehicle process does not turn into extra link delay.
+        """
+        conn, counters = self.conn, self.ap.counters
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
             addr = None
+            stamp = None
             try:
                 if self._udp_server:
-                    data, addr = self._sock.recvfrom(RECV_BUFSIZE)
+                    data, ancdata, _flags, addr = self._sock.recvmsg(RECV_BUFSIZE, 64)
+                    for level, kind, payload in ancdata:
+                        if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(payload) >= 16:
+                            sec, nsec = struct.unpack("qq", payload[:16])
+                            stamp = sec * 1_000_000_000 + nsec - (time.time_ns() - time.monotonic_ns())
                 else:
                     data = conn.recv()
             except (BlockingIOError, InterruptedError):
-                break
+                return
             except OSError:
                 counters["socket_error"] += 1
-                break
+                return
             if not data:
+                return
+            now_ns = time.monotonic_ns()
+            if stamp is None or stamp > now_ns:
+                stamp = now_ns
+            self._arrivals.append((stamp, data, addr))
+
+    def poll(self, until: float | None = None) -> int:
+        """Handle the queued datagrams that arrived by monotonic time ``until`` [s] (all if None).
+
+        Returns how many datagrams were handled.
+        """
+        n = 0
+        mav = self.mav
+        self._read_socket()
+        limit = None if (until is None or not self._stamped_arrivals) else int(until * 1e9)
+        while self._arrivals:
+            if limit is not None and self._arrivals[0][0] > limit:
                 break
+            recv_ns, data, addr = self._arrivals.popleft()
             n += 1
-            recv_ns = time.monotonic_ns()
             try:
                 msgs = mav.parse_buffer(data)
             except Exception:  # noqa: BLE001 - a bad packet must never kill the vehicle
@@ -696,7 +736,7 @@ class SitlServer:
             return
         ap = self.ap
         for i in range(n):
-            self.poll()
+            self.poll(until=clock.due_time())  # catching up: each datagram at the step of its arrival
             t = clock.sim_time()
             late = self.clock_fn() - clock.due_time()
             self.lateness.record(late)
