@@ -417,7 +417,13 @@ def run_flight(config: FlightConfig) -> dict:
         profile, hover = preflight(client, config)
         summary.update(autopilot=profile.name, hover_thrust=hover, signing=config.signing_key is not None)
         tel = client.telemetry
-        attached = tel.armed and profile.in_attitude_mode(tel.custom_mode or 0) and is_airborne(tel.position)
+        airborne = tel.armed and is_airborne(tel.position)
+        attached = airborne and profile.in_attitude_mode(tel.custom_mode or 0)
+        if airborne and not attached:  # a take-off from here would first pull it down to the ground
+            raise FlightAborted(
+                f"the vehicle is armed and airborne in {profile.mode_name(tel.custom_mode or 0)}: switch it to "
+                f"{profile.attitude_mode} to re-attach (--on-attach), or land it first"
+            )
         if not attached:
             set_mode_and_arm(client, profile, config)
         start_state = tel.reduced_state()

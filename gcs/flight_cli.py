@@ -214,6 +214,9 @@ def run(args: argparse.Namespace) -> int:
     except (FlightAborted, ConnectionFailed) as exc:
         print(f"gcs: error: {exc}", file=sys.stderr)
         return 1
+    refused = {k.removeprefix("rejected_"): v for k, v in summary.get("rejected", {}).items() if v}
+    if refused:  # every datagram or message the ground station refused, by reason
+        print("gcs: refused " + ", ".join(f"{k}={v}" for k, v in sorted(refused.items())), file=sys.stderr)
     ok = summary.get("bounded", False)
     rms = summary.get("rms_position_error_m")
     rtt = summary.get("measured_rtt_s")

@@ -6,7 +6,14 @@ import argparse
 import sys
 from typing import NoReturn
 
-from link.config import ConfigError, DirectionConfig, LinkConfig, parse_endpoint
+from link.config import (
+    BLACKOUT_DIRECTIONS,
+    ConfigError,
+    DirectionConfig,
+    LinkConfig,
+    parse_blackout,
+    parse_endpoint,
+)
 
 DEFAULT_GROUND = "udpin:127.0.0.1:14550"
 DEFAULT_VEHICLE = "udpout:127.0.0.1:14560"
@@ -49,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         for direction in ("uplink", "downlink"):
             p.add_argument(f"--{direction}-{name}", type=float, default=None, metavar=meta,
                            help=f"{what}, {direction} only (overrides --{name})")
+    p.add_argument("--blackout", action="append", default=[], metavar="START:DURATION",
+                   help="drop every datagram for DURATION seconds from START seconds after start-up "
+                   "(repeatable; SIGUSR1 toggles a blackout by hand)")
+    p.add_argument("--blackout-direction", choices=BLACKOUT_DIRECTIONS, default="both",
+                   help="which direction a blackout cuts (default both)")
     p.add_argument("--reorder", action="store_true",
                    help="let jittered datagrams overtake (default: keep FIFO order)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -102,6 +114,8 @@ def config_from_args(argv: list[str] | None) -> LinkConfig:
         decode=args.decode,
         kernel_timestamps=args.kernel_timestamps,
         spin_ms=args.spin_ms,
+        blackouts=tuple(parse_blackout(b) for b in args.blackout),
+        blackout_direction=args.blackout_direction,
     )
     cfg.validate()
     return cfg

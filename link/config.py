@@ -20,6 +20,30 @@ MODES = ("udpin", "udpout")
 MAX_DATAGRAM = 65507
 
 
+#: Directions a blackout can cut.
+BLACKOUT_DIRECTIONS = ("both", "uplink", "downlink")
+
+
+def parse_blackout(text: str) -> tuple[float, float]:
+    """Parse ``START:DURATION`` (seconds after start-up) of ``--blackout``.
+
+    Raises
+    ------
+    ConfigError
+        If it is not two finite numbers >= 0.
+    """
+    start, sep, length = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        window = (float(start), float(length))
+    except ValueError:
+        raise ConfigError(f"invalid --blackout {text!r}: expected START:DURATION in seconds") from None
+    check_seconds(window[0], "--blackout start")
+    check_seconds(window[1], "--blackout duration")
+    return window
+
+
 class ConfigError(ValueError):
     """Invalid command-line input; the message is shown to the user as one line."""
 
@@ -193,6 +217,12 @@ class LinkConfig:
         Stamp arrivals with the kernel's receive time (``SO_TIMESTAMPNS``).
     spin_ms : float
         Upper bound of the adaptive busy-wait before each release (milliseconds).
+    blackouts : tuple of (start, duration)
+        Windows [s after start-up] during which every arriving datagram of the
+        ``blackout_direction`` is dropped (a radio blackout); SIGUSR1 toggles
+        a blackout by hand as well.
+    blackout_direction : str
+        ``both``, ``uplink`` or ``downlink``.
     """
 
     ground: Endpoint
@@ -207,9 +237,17 @@ class LinkConfig:
     decode: bool = True
     kernel_timestamps: bool = True
     spin_ms: float = 0.6
+    blackouts: tuple[tuple[float, float], ...] = ()
+    blackout_direction: str = "both"
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` if any setting is out of range."""
+        for start, length in self.blackouts:
+            check_seconds(start, "--blackout start")
+            check_seconds(length, "--blackout duration")
+        if self.blackout_direction not in BLACKOUT_DIRECTIONS:
+            raise ConfigError(f"invalid --blackout-direction {self.blackout_direction!r}: "
+                              f"choose from {', '.join(BLACKOUT_DIRECTIONS)}")
         self.uplink.validate("uplink")
         self.downlink.validate("downlink")
         check_seconds(self.stats_interval, "--stats-interval")

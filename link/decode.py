@@ -71,5 +71,13 @@ class MessageCounter:
             except Exception:  # statistics only: never stop forwarding
                 self.counts["BAD_DATA"] += 1
                 continue
+            parser = self._parser
+            if parser.buf_len() > 0:  # a datagram holds whole frames: a truncated tail is junk
+                parser.buf = bytearray()
+                parser.buf_index = 0
+                parser.expected_length = 8
+                self.counts["BAD_DATA"] += 1
             for msg in msgs or ():
-                self.counts[msg.get_type()] += 1
+                name = msg.get_type()
+                # unknown ids are one bucket: random ids must not grow the table
+                self.counts["UNKNOWN" if name.startswith("UNKNOWN_") else name] += 1

@@ -123,6 +123,11 @@ class LinkProxy:
         self._parts: dict[str, dict[str, Any]] = {}
         self.up: Lane | None = None
         self.down: Lane | None = None
+        # blackouts (--blackout windows, SIGUSR1): datagrams arriving meanwhile are dropped
+        self._blackout_manual = False
+        self._blackout_windows: list[tuple[float, float]] = []
+        self._blackout_dropped = {"uplink": 0, "downlink": 0}
+        self._blackout_possible = bool(config.blackouts)
 
     # ------------------------------------------------------------------ setup
     def open(self) -> None:
@@ -151,6 +156,7 @@ class LinkProxy:
         for s in (self._wake_r, self._wake_w):
             s.setblocking(False)
         self._t0 = time.monotonic()
+        self._blackout_windows = [(self._t0 + s, self._t0 + s + d) for s, d in cfg.blackouts]
         self._cpu0 = os.times()
         self._started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
         if cfg.stats_json:
@@ -172,6 +178,9 @@ class LinkProxy:
                 self._log(f"link: warning: binding to {ep.ip}: reachable from the network")
         else:
             bind_addr = ("127.0.0.1" if ep.is_loopback else "0.0.0.0", 0)
+            if not ep.is_loopback:
+                self._log(f"link: warning: {what} {ep} is not a loopback address: binding 0.0.0.0, "
+                          "reachable from the network")
         try:
             sock.bind(bind_addr)
         except OSError as exc:
@@ -211,6 +220,8 @@ class LinkProxy:
                 extras.append(f"{name} duplicate {d.duplicate:g}")
         if cfg.reorder:
             extras.append("reorder")
+        for start, length in cfg.blackouts:
+            extras.append(f"blackout ({cfg.blackout_direction}) {start:g}-{start + length:g} s")
         if extras:
             line += ", " + ", ".join(extras) + f", seed {cfg.seed}"
         return line
@@ -257,12 +268,16 @@ class LinkProxy:
         def handler(_signum: int, _frame: FrameType | None) -> None:
             self._stopping = True
 
+        def toggle(_signum: int, _frame: FrameType | None) -> None:
+            self.set_blackout(not self._blackout_manual)
+
         assert self._wake_w is not None
         try:
             old_fd = signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
         except ValueError:  # not the main thread: rely on stop()
             return lambda: None
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        old[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, toggle)
 
         def restore() -> None:
             signal.set_wakeup_fd(old_fd)
@@ -321,6 +336,23 @@ class LinkProxy:
                 else:
                     self._drain_wake()
 
+    def set_blackout(self, on: bool) -> None:
+        """Start or end a blackout by hand (SIGUSR1 toggles it)."""
+        self._blackout_manual = on
+        self._blackout_possible = on or bool(self._blackout_windows)
+        dropped = self._blackout_dropped
+        self._log(f"link: blackout {'on' if on else 'off'} ({self.config.blackout_direction}); dropped so far "
+                  f"uplink {dropped['uplink']}, downlink {dropped['downlink']}")
+
+    def _blacked_out(self, lane: Lane, now: float) -> bool:
+        """Whether a datagram of *lane* arriving at *now* falls into a blackout."""
+        direction = self.config.blackout_direction
+        if direction != "both" and direction != lane.name:
+            return False
+        if self._blackout_manual:
+            return True
+        return any(start <= now < end for start, end in self._blackout_windows)
+
     def _adapt_margin(self, overshoot: float) -> None:
         """Track the :data:`SPIN_QUANTILE` quantile of the ``select`` wake-up lateness.
 
@@ -374,6 +406,9 @@ class LinkProxy:
                     elif kernel > now + 0.001 or kernel <= now - MAX_STAMP_AGE:
                         self._counters["stamp_fallbacks"] += 1  # wall clock stepped?
                     break
+            if self._blackout_possible and self._blacked_out(lane, now):
+                self._blackout_dropped[lane.name] += 1
+                continue
             if learner is not None:
                 learner.dest = addr
             lane.ingest(data, stamp)
@@ -501,6 +536,12 @@ class LinkProxy:
             "final": final,
             "uplink": self._parts["uplink"],
             "downlink": self._parts["downlink"],
+            "blackout": {
+                "windows_s": [list(w) for w in self.config.blackouts],
+                "direction": self.config.blackout_direction,
+                "active_by_signal": self._blackout_manual,
+                "dropped": dict(self._blackout_dropped),
+            },
             "cpu": {
                 "user_s": round(cpu.user - self._cpu0.user, 3),
                 "system_s": round(cpu.system - self._cpu0.system, 3),
