@@ -510,8 +510,14 @@ class VehicleClient:
         return None
 
     def set_param(self, name: str, value: float, timeout: float = 1.0, retries: int = 3) -> float | None:
-        """PARAM_SET and wait for the PARAM_VALUE echo; the value the vehicle reports."""
-        for _ in range(retries):
+        """PARAM_SET and wait for the PARAM_VALUE echo; the value the vehicle reports.
+
+        A PARAM_VALUE with another value may be a late or duplicated answer to an
+        earlier read (lossy, delaying links do that): it is not taken as the echo
+        until the last try, when the vehicle's latest answer is returned.
+        """
+        last = None
+        for _ in range(retries + 2):
             self.params.pop(name, None)
             self.send(
                 self.conn.mav.param_set_encode(
@@ -526,9 +532,11 @@ class VehicleClient:
             while time.monotonic() < end:
                 self.poll()
                 if name in self.params:
-                    return self.params[name]
+                    last = self.params.pop(name)
+                    if abs(last - float(value)) <= 1e-6 * max(1.0, abs(float(value))):
+                        return last
                 self.wait_readable(0.01)
-        return None
+        return last
 
     def send_timesync(self) -> None:
         """TIMESYNC request; the reply's ts1 gives the round trip."""
