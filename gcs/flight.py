@@ -27,7 +27,7 @@ from gcs.attach import attach_mission, is_airborne, metrics_window
 from gcs.attitude import quaternion_from_euler
 from gcs.autopilot import profile_for
 from gcs.controller import ControllerConfig, GroundController
-from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink
+from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.metrics import COLUMNS, compute_metrics
 from gcs.results import write_figures, write_json, write_series
 from gcs.trajectory import LemniscateMission
@@ -85,6 +85,9 @@ class FlightConfig:
         Lemniscate laps of the mission (``mission.end_s = 5 + 40 laps``).
     signing_key : bytes or None
         MAVLink 2 signing key; never written anywhere.
+    label : str
+        Prefix of this vehicle's progress messages (a fleet: ``"vehicle 3: "``); with one, the live
+        progress line is shown only when it is empty.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -106,11 +109,12 @@ class FlightConfig:
     on_attach: str = "hold"
     laps: int = 1
     signing_key: bytes | None = field(default=None, repr=False)
+    label: str = ""
 
 
 def _say(config: FlightConfig, text: str) -> None:
     if not config.quiet:
-        print(f"gcs: {text}", file=sys.stderr, flush=True)
+        print(f"gcs: {config.label}{text}", file=sys.stderr, flush=True)
 
 
 def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - returns (profile, hover)
@@ -391,31 +395,107 @@ def lap_rms(series: np.ndarray, mission: LemniscateMission, lap_s: float = 40.0)
     return out
 
 
-def run_flight(config: FlightConfig) -> dict:
-    """Fly the mission; return the summary (also written to out/summary.json)."""
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    client = VehicleClient(config.connect, tlog_path=str(out / "flight.tlog"), signing_key=config.signing_key)
-    rows: list[tuple] = []  # only the identification window (the whole series is read back from the CSV)
-    # line-buffered: a SIGKILL leaves whole rows up to the moment it struck
-    series_file = (out / "timeseries.csv").open("w", buffering=1)
-    series_file.write(",".join(FLIGHT_COLUMNS) + "\n")
-    stop: _StopRequest | None = None
-    summary: dict = {
-        "connect": config.connect,
-        "scheme": config.controller.scheme,
-        "tau_s": config.controller.tau,
-        "duration_s": config.duration_s,
-        "rate_hz": config.rate_hz,
-    }
-    failure = None
-    diverged_at = None
-    late_ticks = skipped = 0
-    mission = config.mission
-    duration = config.duration_s
-    try:
+class TickClock:
+    """A fixed-rate schedule on the monotonic clock: late ticks counted, missed slots skipped, no drift.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Loop rate [Hz]; tick n is due at ``t0 + n / rate_hz``.
+    t0 : float
+        Monotonic time of tick 0 [s].
+    """
+
+    def __init__(self, rate_hz: float, t0: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.t0 = t0
+        self.tick = 0
+        self.late_ticks = 0
+        self.skipped = 0
+
+    def wait(self, clients: list[VehicleClient]) -> tuple[float, float]:
+        """Read telemetry from every client until the next tick is due; return (now, scheduled)."""
+        period = self.period
+        scheduled = self.t0 + self.tick * period
+        while True:
+            for client in clients:
+                client.poll()
+            left = scheduled - time.monotonic()
+            if left <= 0:
+                break
+            wait_any_readable(clients, left)
+        now = time.monotonic()
+        late = now - scheduled
+        if late > period:  # missed slots: skip them, keep the grid
+            missed = int(late / period)
+            self.skipped += missed
+            self.tick += missed
+            scheduled = self.t0 + self.tick * period
+            late = now - scheduled
+        if late > 0.5 * period:
+            self.late_ticks += 1
+        return now, scheduled
+
+    def advance(self) -> None:
+        """Done with this tick."""
+        self.tick += 1
+
+
+class MissionFlight:
+    """One vehicle flying the mission from a ground loop: prepare, tick, wind down, write the results.
+
+    :func:`run_flight` drives one of these; :mod:`gcs.fleet` drives many from one loop.
+
+    Parameters
+    ----------
+    config : FlightConfig
+    """
+
+    def __init__(self, config: FlightConfig) -> None:
+        self.config = config
+        self.label = config.label
+        self.out = Path(config.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.client = VehicleClient(config.connect, tlog_path=str(self.out / "flight.tlog"),
+                                    signing_key=config.signing_key)
+        self.rows: list[tuple] = []  # only the identification window (the whole series is read back from the CSV)
+        # line-buffered: a SIGKILL leaves whole rows up to the moment it struck
+        self.series_file = (self.out / "timeseries.csv").open("w", buffering=1)
+        self.series_file.write(",".join(FLIGHT_COLUMNS) + "\n")
+        self.summary: dict = {
+            "connect": config.connect,
+            "scheme": config.controller.scheme,
+            "tau_s": config.controller.tau,
+            "duration_s": config.duration_s,
+            "rate_hz": config.rate_hz,
+        }
+        self.failure: str | None = None
+        self.diverged_at: float | None = None
+        self.mission = config.mission
+        self.duration = config.duration_s
+        self.profile = None
+        self.hover = 0.0
+        self.controller: GroundController | None = None
+        self.identified: dict | None = None
+        self.horizons: list[tuple[float, float]] = []
+        self.armed_by_us = False
+        self.t0 = 0.0
+        self.next_sync = 0.0
+        self.next_report = 1.0
+        self.late_ticks = 0
+        self.rtt: float | None = None
+        self.closed = False
+
+    def say(self, text: str) -> None:
+        """A progress line (unless quiet), prefixed with the vehicle's label."""
+        _say(self.config, text)
+
+    def prepare(self) -> None:
+        """Pre-flight checks, mode and arming (or re-attach), controller; raises FlightAborted on refusal."""
+        config, client = self.config, self.client
         profile, hover = preflight(client, config)
-        summary.update(autopilot=profile.name, hover_thrust=hover, signing=config.signing_key is not None)
+        self.profile, self.hover = profile, hover
+        self.summary.update(autopilot=profile.name, hover_thrust=hover, signing=config.signing_key is not None)
         tel = client.telemetry
         airborne = tel.armed and is_airborne(tel.position)
         attached = airborne and profile.in_attitude_mode(tel.custom_mode or 0)
@@ -426,162 +506,153 @@ def run_flight(config: FlightConfig) -> dict:
             )
         if not attached:
             set_mode_and_arm(client, profile, config)
+            self.armed_by_us = True
         start_state = tel.reduced_state()
         if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is
-            mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s, config.laps)
-            duration = min(duration, mission.duration_s)  # resume: the laps, unless --duration cuts them
-            _say(
-                config,
+            self.mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s,
+                                          config.laps)
+            self.duration = min(self.duration, self.mission.duration_s)  # resume: the laps, unless --duration
+            self.say(
                 f"vehicle already armed in {profile.attitude_mode} and airborne (z={start_state[0]:.2f} m): "
                 f"re-attaching without arming, predictor seeded from the current state, on-attach "
                 f"{config.on_attach}",
             )
         else:
-            mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
-        summary.update(attached=bool(attached), on_attach=config.on_attach if attached else None, laps=config.laps)
-        controller = GroundController(config.controller, mission)
-        identified = None
-        horizons = []
+            self.mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
+        self.summary.update(attached=bool(attached), on_attach=config.on_attach if attached else None,
+                            laps=config.laps)
+        controller = GroundController(config.controller, self.mission)
         rtt0 = client.measured_rtt()
         if config.measure_delay and rtt0 is not None:
             controller.set_horizon(rtt0)
-            horizons.append((0.0, rtt0))
+            self.horizons.append((0.0, rtt0))
         # re-attached to a moving vehicle: seed the prediction tau in the past with the measured state, so that
         # the first tick predicts it tau ahead along its velocity (hover input) with no injected error: no jump
         controller.reset(-controller.config.horizon if attached else 0.0, start_state)
-        period = 1.0 / config.rate_hz
-        t0 = time.monotonic()
-        cpu0 = time.process_time()
-        summary["_cpu0"] = (t0, cpu0)
-        n_ticks = int(round(duration * config.rate_hz))
-        t = 0.0
-        stop = _StopRequest()  # from here on SIGINT/SIGTERM end the mission loop (land or hand over)
-        next_sync = 0.0
-        next_report = 1.0
-        tick = 0
-        while tick < n_ticks:
-            scheduled = t0 + tick * period
-            while True:  # wait for the tick, reading telemetry as it arrives
-                client.poll()
-                left = scheduled - time.monotonic()
-                if left <= 0:
-                    break
-                client.wait_readable(left)
-            now = time.monotonic()
-            late = now - scheduled
-            if late > period:  # missed slots: skip them, keep the grid
-                missed = int(late / period)
-                skipped += missed
-                tick += missed
-                scheduled = t0 + tick * period
-                late = now - scheduled
-            if late > 0.5 * period:
-                late_ticks += 1
-            t = now - t0  # the actual time of this tick: a late tick is computed for when it runs
-            measured = tel.reduced_state()
-            age = now - tel.position_time
-            if age > config.telemetry_timeout_s:
-                failure = f"telemetry lost: nothing for {age:.1f} s"
-                diverged_at = t
-                summary.update(link_lost=True, setpoints_stopped_at_s=t,
-                               setpoints_sent_at_loss=client.sent_counts.get("SET_ATTITUDE_TARGET", 0))
-                if not config.quiet:
-                    sys.stderr.write("\n")
-                _say(config, f"{failure} (timeout {config.telemetry_timeout_s:g} s): no more setpoints; "
-                             "the vehicle's failsafe takes over")
-                break
-            if stop.requested is not None:
-                failure = f"interrupted by {stop.requested}"
-                summary["interrupted"] = stop.requested
-                diverged_at = t
-                break
-            if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
-                failure = f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}"
-                diverged_at = t
-                break
-            if not tel.armed and t > 1.0 and t >= mission.end_s and tel.position is not None \
-                    and tel.position[2] > -0.05:
-                summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
-                break
-            if not tel.armed and t > 1.0:
-                failure = "vehicle disarmed during the mission"
-                diverged_at = t
-                break
-            t_meas = tel.position_time - t0
-            step = controller.update(t, measured, measured_time=t_meas)
-            cmd = step.command
-            q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
-            # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
-            type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch,
-                                                       (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
-            thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, hover)
-            client.send_attitude_target(q, rates, thrust, type_mask)
-            roll, pitch = tel.attitude[0], tel.attitude[1]
-            tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
-            fed = step.fed_state
-            # tracking error is measured against the desired state at the moment the sample was taken
-            desired_meas = mission.derivatives(t_meas, order=0)[0]
-            row = (
-                t,
-                measured[4],
-                measured[5],
-                measured[0],
-                measured[1],
-                *desired_meas,
-                fed[4],
-                fed[5],
-                fed[0],
-                fed[1],
-                roll,
-                pitch,
-                cmd.roll,
-                cmd.pitch,
-                cmd.thrust_accel,
-                step.control.u1[1],
-                tilt,
-                late * 1000,
-                age * 1000,
-                thrust,
-                t_meas,
+        self.controller = controller
+
+    def begin(self, t0: float) -> None:
+        """Mission time 0 is the monotonic time ``t0``."""
+        self.t0 = t0
+
+    def hover_idle(self) -> None:
+        """Before the mission starts (other vehicles still preparing): idle setpoint, keep the stream alive."""
+        _idle_setpoint(self.client, self.profile)
+
+    def tick(self, now: float, scheduled: float) -> bool:
+        """Compute and send this tick's setpoint for the time ``now``; False once the mission has ended here."""
+        config, client, controller, mission = self.config, self.client, self.controller, self.mission
+        profile, tel = self.profile, client.telemetry
+        late = now - scheduled
+        if late > 0.5 / config.rate_hz:
+            self.late_ticks += 1
+        t = now - self.t0  # the actual time of this tick: a late tick is computed for when it runs
+        measured = tel.reduced_state()
+        age = now - tel.position_time
+        if age > config.telemetry_timeout_s:
+            self.failure = f"telemetry lost: nothing for {age:.1f} s"
+            self.diverged_at = t
+            self.summary.update(link_lost=True, setpoints_stopped_at_s=t,
+                                setpoints_sent_at_loss=client.sent_counts.get("SET_ATTITUDE_TARGET", 0))
+            if not config.quiet:
+                sys.stderr.write("\n")
+            self.say(f"{self.failure} (timeout {config.telemetry_timeout_s:g} s): no more setpoints; "
+                     "the vehicle's failsafe takes over")
+            return False
+        if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
+            self.failure = f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}"
+            self.diverged_at = t
+            return False
+        if not tel.armed and t > 1.0 and t >= mission.end_s and tel.position is not None \
+                and tel.position[2] > -0.05:
+            self.summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
+            return False
+        if not tel.armed and t > 1.0:
+            self.failure = "vehicle disarmed during the mission"
+            self.diverged_at = t
+            return False
+        t_meas = tel.position_time - self.t0
+        step = controller.update(t, measured, measured_time=t_meas)
+        cmd = step.command
+        q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
+        # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
+        type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
+        thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, self.hover)
+        client.send_attitude_target(q, rates, thrust, type_mask)
+        roll, pitch = tel.attitude[0], tel.attitude[1]
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+        fed = step.fed_state
+        # tracking error is measured against the desired state at the moment the sample was taken
+        desired_meas = mission.derivatives(t_meas, order=0)[0]
+        row = (
+            t,
+            measured[4],
+            measured[5],
+            measured[0],
+            measured[1],
+            *desired_meas,
+            fed[4],
+            fed[5],
+            fed[0],
+            fed[1],
+            roll,
+            pitch,
+            cmd.roll,
+            cmd.pitch,
+            cmd.thrust_accel,
+            step.control.u1[1],
+            tilt,
+            late * 1000,
+            age * 1000,
+            thrust,
+            t_meas,
+        )
+        if t <= config.identify_window_s[1] + 1.0:
+            self.rows.append(row)
+        self.series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
+        if tilt > CRASH_TILT_DEG:
+            self.failure = "tilt past 80 deg"
+            self.diverged_at = t
+            return False
+        if self.identified is None and t >= config.identify_window_s[1]:
+            identified = _identify(self.rows, config.identify_window_s, client.measured_rtt() or config.controller.tau)
+            self.summary["identified_attitude_lag_in_flight"] = identified
+            if identified and config.identify_attitude_lag and config.controller.uses_predictor:
+                controller.set_attitude_lag(identified["time_constant_s"])
+                self.say(f"\nidentified attitude lag {identified['time_constant_s'] * 1000:.0f} ms "
+                         f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
+            self.identified = identified or {}
+        if t >= self.next_sync:
+            rtt_now = client.measured_rtt()
+            if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
+                controller.set_horizon(rtt_now)
+                self.horizons.append((t, rtt_now))
+            client.send_timesync()
+            client.send_heartbeat()
+            self.series_file.flush()
+            self.next_sync += 1.0
+        if t >= self.next_report and not config.quiet and not self.label:
+            err = math.dist((measured[4], measured[5], measured[0]), desired_meas[:3])
+            rtt = client.measured_rtt()
+            sys.stderr.write(
+                f"\rgcs: t={t:5.1f}/{self.duration:g} s  error {err * 100:6.2f} cm  "
+                f"tilt {tilt:4.1f} deg  late {self.late_ticks}  rtt "
+                f"{'-' if rtt is None else f'{rtt * 1000:.1f} ms'}   "
             )
-            if t <= config.identify_window_s[1] + 1.0:
-                rows.append(row)
-            series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
-            if tilt > CRASH_TILT_DEG:
-                failure = "tilt past 80 deg"
-                diverged_at = t
-                break
-            if identified is None and t >= config.identify_window_s[1]:
-                identified = _identify(rows, config.identify_window_s, client.measured_rtt() or config.controller.tau)
-                summary["identified_attitude_lag_in_flight"] = identified
-                if identified and config.identify_attitude_lag and config.controller.uses_predictor:
-                    controller.set_attitude_lag(identified["time_constant_s"])
-                    _say(config, f"\nidentified attitude lag {identified['time_constant_s'] * 1000:.0f} ms "
-                                 f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
-                identified = identified or {}
-            if t >= next_sync:
-                rtt_now = client.measured_rtt()
-                if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
-                    controller.set_horizon(rtt_now)
-                    horizons.append((t, rtt_now))
-                client.send_timesync()
-                client.send_heartbeat()
-                series_file.flush()
-                next_sync += 1.0
-            if t >= next_report and not config.quiet:
-                err = math.dist((measured[4], measured[5], measured[0]), desired_meas[:3])
-                rtt = client.measured_rtt()
-                sys.stderr.write(
-                    f"\rgcs: t={t:5.1f}/{duration:g} s  error {err * 100:6.2f} cm  "
-                    f"tilt {tilt:4.1f} deg  late {late_ticks}  rtt "
-                    f"{'-' if rtt is None else f'{rtt * 1000:.1f} ms'}   "
-                )
-                sys.stderr.flush()
-                next_report += 1.0
-            tick += 1
-        if not config.quiet:
-            sys.stderr.write("\n")
-        finish(client, profile, config, summary)
+            sys.stderr.flush()
+            self.next_report += 1.0
+        return True
+
+    def stop(self, reason: str, t: float) -> None:
+        """End the mission here for an outside reason (signal)."""
+        self.failure = f"interrupted by {reason}"
+        self.summary["interrupted"] = reason
+        self.diverged_at = t
+
+    def wind_down(self) -> None:
+        """After the loop: land or hand over (:func:`finish`), disarm, collect the counters."""
+        client, summary, controller = self.client, self.summary, self.controller
+        finish(client, self.profile, self.config, summary)
         try:
             if summary["ended"].startswith("LAND requested"):
                 raise ConnectionFailed("not sent (airborne, no time to wait)")
@@ -592,47 +663,88 @@ def run_flight(config: FlightConfig) -> dict:
         summary["counts"] = dict(client.telemetry.counts)
         summary["rejected"] = client.rejection_counts()
         summary["setpoints_sent"] = client.sent_counts.get("SET_ATTITUDE_TARGET", 0)
-        summary["horizon_changes"] = horizons
+        summary["horizon_changes"] = self.horizons
         summary["horizon_s"] = controller.config.tau
         summary["tilt_limited"] = controller.tilt_limit_count
         summary["thrust_limited"] = controller.thrust_limit_count
         summary["assumption5_violations"] = controller.assumption5_count
+
+    def close(self) -> None:
+        """Close the series file and the connection (idempotent)."""
+        if self.closed:
+            return
+        self.closed = True
+        self.series_file.close()
+        self.rtt = self.client.measured_rtt()
+        self.client.close()
+
+    def results(self, clock: TickClock | None, cpu0: tuple[float, float] | None, figures: bool = True) -> dict:
+        """Metrics, summary.json, timeseries.csv and (unless ``figures`` is False) the figures."""
+        config, out, summary, mission = self.config, self.out, self.summary, self.mission
+        rtt = self.rtt
+        series = read_series(out / "timeseries.csv")
+        horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
+        window = metrics_window(mission)
+        metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, self.diverged_at, self.failure, window=window)
+        lat = series[:, FLIGHT_COLUMNS.index("lateness_ms")] if len(series) else np.zeros(1)
+        summary["lap_rms_position_error_m"] = lap_rms(series, mission)
+        elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0
+        summary.update(metrics.as_dict())
+        summary.update(
+            achieved_rate_hz=(len(series) - 1) / elapsed if elapsed > 0 else 0.0,
+            loop_cpu_percent=_loop_cpu_percent(cpu0, elapsed),
+            late_ticks=self.late_ticks,
+            skipped_ticks=clock.skipped if clock is not None else 0,
+            lateness_ms={
+                "p50": float(np.percentile(lat, 50)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+            },
+            measured_rtt_s=rtt,
+            yaw_mode=config.controller.yaw_mode,
+            estimate_bias=config.controller.estimate_bias,
+            measure_delay=config.measure_delay,
+            predictor_gains=list(config.controller.resolved_predictor_gains),
+            b=list(config.controller.gains.b),
+            c=list(config.controller.gains.c),
+        )
+        summary["identified_attitude_lag"] = _identify(list(series), (5.0, 45.0), rtt or config.controller.tau)
+        summary["attitude_lag_s"] = config.controller.attitude_lag_s
+        write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
+        written = write_figures(out, series, FLIGHT_COLUMNS, horizon) if figures and len(series) > 10 else []
+        summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *written]
+        write_json(out / "summary.json", summary)
+        return summary
+
+
+def run_flight(config: FlightConfig) -> dict:
+    """Fly the mission; return the summary (also written to out/summary.json)."""
+    flight = MissionFlight(config)
+    stop: _StopRequest | None = None
+    clock: TickClock | None = None
+    cpu0 = None
+    try:
+        flight.prepare()
+        t0 = time.monotonic()
+        cpu0 = (t0, time.process_time())
+        flight.begin(t0)
+        clock = TickClock(config.rate_hz, t0)
+        n_ticks = int(round(flight.duration * config.rate_hz))
+        stop = _StopRequest()  # from here on SIGINT/SIGTERM end the mission loop (land or hand over)
+        clients = [flight.client]
+        while clock.tick < n_ticks:
+            now, scheduled = clock.wait(clients)
+            if stop.requested is not None:
+                flight.stop(stop.requested, now - t0)
+                break
+            if not flight.tick(now, scheduled):
+                break
+            clock.advance()
+        if not config.quiet:
+            sys.stderr.write("\n")
+        flight.wind_down()
     finally:
         if stop is not None:
             stop.restore()
-        series_file.close()
-        rtt = client.measured_rtt()
-        client.close()
-    series = read_series(out / "timeseries.csv")
-    horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
-    window = metrics_window(mission)
-    metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, diverged_at, failure, window=window)
-    lat = series[:, FLIGHT_COLUMNS.index("lateness_ms")] if len(series) else np.zeros(1)
-    summary["lap_rms_position_error_m"] = lap_rms(series, mission)
-    elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0
-    summary.update(metrics.as_dict())
-    summary.update(
-        achieved_rate_hz=(len(series) - 1) / elapsed if elapsed > 0 else 0.0,
-        loop_cpu_percent=_loop_cpu_percent(summary.pop("_cpu0", None), elapsed),
-        late_ticks=late_ticks,
-        skipped_ticks=skipped,
-        lateness_ms={
-            "p50": float(np.percentile(lat, 50)),
-            "p99": float(np.percentile(lat, 99)),
-            "max": float(lat.max()),
-        },
-        measured_rtt_s=rtt,
-        yaw_mode=config.controller.yaw_mode,
-        estimate_bias=config.controller.estimate_bias,
-        measure_delay=config.measure_delay,
-        predictor_gains=list(config.controller.resolved_predictor_gains),
-        b=list(config.controller.gains.b),
-        c=list(config.controller.gains.c),
-    )
-    summary["identified_attitude_lag"] = _identify(list(series), (5.0, 45.0), rtt or config.controller.tau)
-    summary["attitude_lag_s"] = config.controller.attitude_lag_s
-    write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
-    figures = write_figures(out, series, FLIGHT_COLUMNS, horizon) if len(series) > 10 else []
-    summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *figures]
-    write_json(out / "summary.json", summary)
-    return summary
+        flight.close()
+    return flight.results(clock, cpu0)

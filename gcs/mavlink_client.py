@@ -285,16 +285,7 @@ class VehicleClient:
 
     def wait_readable(self, timeout: float) -> None:
         """Block until data may be available or ``timeout`` [s] passes."""
-        fd = getattr(self.conn, "fd", None)
-        if timeout <= 0:
-            return
-        if fd is None:
-            time.sleep(min(timeout, 0.001))
-            return
-        try:
-            select.select([fd], [], [], timeout)
-        except (OSError, ValueError):
-            time.sleep(min(timeout, 0.001))
+        wait_any_readable((self,), timeout)
 
     def poll(self) -> int:
         """Read every frame waiting; update telemetry; return how many were read.
@@ -572,3 +563,19 @@ class VehicleClient:
                 float(thrust),
             )
         )
+
+
+def wait_any_readable(clients: tuple[VehicleClient, ...] | list[VehicleClient], timeout: float) -> None:
+    """Block until one of the clients may have data or ``timeout`` [s] passes (one select over all)."""
+    if timeout <= 0:
+        return
+    fds = [fd for fd in (getattr(c.conn, "fd", None) for c in clients) if fd is not None]
+    if len(fds) < len(clients):  # e.g. a serial port without a pollable descriptor: do not block long
+        timeout = min(timeout, 0.001)
+    if not fds:
+        time.sleep(timeout)
+        return
+    try:
+        select.select(fds, [], [], timeout)
+    except (OSError, ValueError):
+        time.sleep(min(timeout, 0.001))
