@@ -33,6 +33,27 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def free_udp_port_block(count: int) -> int:
+    """The first of ``count`` consecutive UDP ports on 127.0.0.1 that are all free right now."""
+    for _ in range(200):
+        base = free_udp_port()
+        if base + count > 65535:
+            continue
+        held = []
+        try:
+            for port in range(base, base + count):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                held.append(sock)
+                sock.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for sock in held:
+                sock.close()
+    raise RuntimeError(f"no block of {count} free consecutive UDP ports on 127.0.0.1")
+
+
 @dataclass
 class Child:
     """A child process whose stderr is echoed with a prefix and watched for a ready line."""
@@ -46,6 +67,9 @@ class Child:
     lines: list[str] = field(default_factory=list)
     #: Peak resident set size seen while it ran (VmHWM) [MiB].
     peak_rss_mib: float | None = None
+    #: CPU time (user + system) last seen in /proc [s], and the wall time it ran until then [s].
+    cpu_s: float | None = None
+    wall_s: float | None = None
 
     def start(self, echo: bool) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -65,14 +89,27 @@ class Child:
         """Sample the child's peak RSS (Linux /proc) until it exits."""
         assert self.proc is not None
         path = Path(f"/proc/{self.proc.pid}/status")
+        stat = Path(f"/proc/{self.proc.pid}/stat")
+        ticks = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        started = time.monotonic()
         while self.proc.poll() is None:
             try:
                 for line in path.read_text().splitlines():
                     if line.startswith("VmHWM:"):
                         self.peak_rss_mib = int(line.split()[1]) / 1024.0
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+                self.cpu_s = (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+                self.wall_s = time.monotonic() - started
             except (OSError, ValueError, IndexError):
                 pass
             time.sleep(0.5)
+
+    @property
+    def cpu_percent(self) -> float | None:
+        """CPU used while it ran, in % of one core (sampled every 0.5 s)."""
+        if self.cpu_s is None or not self.wall_s:
+            return None
+        return 100.0 * self.cpu_s / self.wall_s
 
     def _pump(self, echo: bool) -> None:
         assert self.proc is not None and self.proc.stdout is not None
@@ -132,11 +169,15 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
-    vehicle_port, ground_port = free_udp_port(), free_udp_port()
+    vehicles = getattr(args, "vehicles", 1)
+    vehicle_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
+    ground_ports = [free_udp_port() for _ in range(vehicles)]
     py = sys.executable
     tau = config.controller.tau
     uplink = tau if args.uplink_delay is None else args.uplink_delay
     vehicle_argv = [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}", "--seed", str(args.seed)]
+    if vehicles > 1:  # one process, one 1 kHz loop for all of them (see the README's Many vehicles)
+        vehicle_argv += ["--vehicles", str(vehicles), "--spacing", str(args.spacing), "--status-interval", "0"]
     autopilot = getattr(args, "autopilot", "ardupilot")
     vehicle_argv += ["--autopilot", autopilot]
     if key_file is not None:
@@ -155,41 +196,16 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         "sitl_vehicle:",
         out / "sitl_vehicle.log",
     )
-    link = Child(
-        "link",
-        [
-            py,
-            "-m",
-            "link",
-            "--ground",
-            f"udpin:127.0.0.1:{ground_port}",
-            "--vehicle",
-            f"udpout:127.0.0.1:{vehicle_port}",
-            "--uplink-delay",
-            str(uplink),
-            "--downlink-delay",
-            str(args.downlink_delay),
-            "--stats-json",
-            str(out / "link_stats.json"),
-            "--jitter",
-            str(args.jitter),
-            "--loss",
-            str(args.loss),
-            "--duplicate",
-            str(args.duplicate),
-            "--seed",
-            str(args.seed),
-        ],
-        "link:",
-        out / "link.log",
-    )
+    links = [
+        _link_child(args, out, uplink, ground_port, vehicle_port + k, "" if vehicles == 1 else f"-{k + 1}")
+        for k, ground_port in enumerate(ground_ports)
+    ]
     gcs_argv = [
         py,
         "-m",
         "gcs",
         "fly",
-        "--connect",
-        f"udpout:127.0.0.1:{ground_port}",
+        *[arg for port in ground_ports for arg in ("--connect", f"udpout:127.0.0.1:{port}")],
         "--autopilot",
         autopilot,
         "--scheme",
@@ -227,11 +243,11 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         if on:
             gcs_argv.append(flag)
     ground = Child("gcs", gcs_argv, None, out / "gcs.log")
-    children = [vehicle, link]
+    children = [vehicle, *links]
     died = None
     interrupted = False
     try:
-        for child in (vehicle, link):
+        for child in (vehicle, *links):
             child.start(echo=not args.quiet)
             deadline = time.monotonic() + 20.0
             while not child.ready.wait(0.1):
@@ -239,15 +255,17 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
                     raise RuntimeError(_why(child))
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"{child.name} did not become ready within 20 s")
+        ports = f"{vehicle_port}" if vehicles == 1 else f"{vehicle_port}-{vehicle_port + vehicles - 1}"
+        grounds = ", ".join(f"udpin:127.0.0.1:{port}" for port in ground_ports)
         print(
-            f"demo: sitl_vehicle on udpin:127.0.0.1:{vehicle_port}, link ground udpin:127.0.0.1:{ground_port} "
-            f"(uplink {tau * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)",
+            f"demo: sitl_vehicle on udpin:127.0.0.1:{ports}, link ground {grounds} "
+            f"(uplink {uplink * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)",
             file=sys.stderr,
         )
         ground.start(echo=True)
         children.append(ground)
         while ground.alive():
-            for child in (vehicle, link):
+            for child in (vehicle, *links):
                 if not child.alive():
                     died = _why(child)
                     raise RuntimeError(died)
@@ -273,6 +291,15 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     summary = json.loads(summary_path.read_text())
     summary["exit_codes"] = codes
     summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in children}
+    summary["cpu_percent"] = {c.name: c.cpu_percent for c in children}
+    if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
+        from gcs.fleet import fleet_line
+        from gcs.results import write_json
+
+        write_json(summary_path, summary)
+        print(f"demo: {fleet_line(summary, out)}; exit codes {codes}")
+        clean = all(code == 0 for name, code in codes.items() if name != "gcs")
+        return codes.get("gcs", 1) if clean else 4
     link_stats = out / "link_stats.json"
     if link_stats.exists():
         summary["link_stats"] = json.loads(link_stats.read_text())
@@ -351,3 +378,23 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         "offline_bounded": m.bounded,
         "rms_ratio_realtime_to_offline": ratio,
     }
+
+
+def _link_child(args: argparse.Namespace, out: Path, uplink: float, ground_port: int, vehicle_port: int,
+                suffix: str) -> Child:
+    """One link process between a ground port and a vehicle port (``suffix`` names its log and stats)."""
+    argv = [
+        sys.executable, "-m", "link",
+        "--ground", f"udpin:127.0.0.1:{ground_port}",
+        "--vehicle", f"udpout:127.0.0.1:{vehicle_port}",
+        "--uplink-delay", str(uplink),
+        "--downlink-delay", str(args.downlink_delay),
+        "--stats-json", str(out / f"link_stats{suffix}.json"),
+        "--jitter", str(args.jitter),
+        "--loss", str(args.loss),
+        "--duplicate", str(args.duplicate),
+        "--seed", str(args.seed),
+    ]
+    if getattr(args, "link_spin_ms", None) is not None:
+        argv += ["--spin-ms", str(args.link_spin_ms)]
+    return Child(f"link{suffix}", argv, "link:", out / f"link{suffix}.log")

@@ -13,11 +13,14 @@ summary.json, timeseries.csv, flight.tlog and the figures.
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,6 +36,8 @@ from gcs.results import write_figures, write_json, write_series
 from gcs.trajectory import LemniscateMission
 
 FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
+#: Fast streams the controller does not read (switched off with ``stop_unused_streams``).
+UNUSED_FAST_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET)
 CRASH_TILT_DEG = 80.0
 
 
@@ -88,6 +93,9 @@ class FlightConfig:
     label : str
         Prefix of this vehicle's progress messages (a fleet: ``"vehicle 3: "``); with one, the live
         progress line is shown only when it is empty.
+    stop_unused_streams : bool
+        Switch off ATTITUDE_QUATERNION and ATTITUDE_TARGET (SET_MESSAGE_INTERVAL -1), which the controller
+        does not read; a fleet does, to save the one ground loop their decoding.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -110,6 +118,7 @@ class FlightConfig:
     laps: int = 1
     signing_key: bytes | None = field(default=None, repr=False)
     label: str = ""
+    stop_unused_streams: bool = False
 
 
 def _say(config: FlightConfig, text: str) -> None:
@@ -139,6 +148,11 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         result = client.set_message_interval(msg_id, config.stream_rate_hz)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}) answered {result}")
+    if config.stop_unused_streams:  # a fleet: every decoded message costs the one ground loop time
+        for msg_id in UNUSED_FAST_STREAMS:
+            result = client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}, off) answered {result}")
     option = client.get_param(profile.thrust_option_param) if profile.thrust_option_param else None
     if profile.thrust_option_param and option is None:
         raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {profile.thrust_option_param}")
@@ -393,6 +407,22 @@ def lap_rms(series: np.ndarray, mission: LemniscateMission, lap_s: float = 40.0)
             out.append(float(np.sqrt(np.mean(err[m] ** 2))))
         start += lap_s
     return out
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Around a mission loop: collect once and freeze what survives (``gc.freeze``).
+
+    The cyclic garbage collector then scans only the objects the loop itself creates; without this its
+    full passes over everything imported and set up before (matplotlib, pymavlink, numpy) took 10-25 ms
+    and showed as late and skipped ticks (measured in a 10-vehicle fleet).
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 class TickClock:
@@ -678,7 +708,7 @@ class MissionFlight:
         self.rtt = self.client.measured_rtt()
         self.client.close()
 
-    def results(self, clock: TickClock | None, cpu0: tuple[float, float] | None, figures: bool = True) -> dict:
+    def results(self, skipped: int, cpu0: tuple[float, float] | None, figures: bool = True) -> dict:
         """Metrics, summary.json, timeseries.csv and (unless ``figures`` is False) the figures."""
         config, out, summary, mission = self.config, self.out, self.summary, self.mission
         rtt = self.rtt
@@ -694,7 +724,7 @@ class MissionFlight:
             achieved_rate_hz=(len(series) - 1) / elapsed if elapsed > 0 else 0.0,
             loop_cpu_percent=_loop_cpu_percent(cpu0, elapsed),
             late_ticks=self.late_ticks,
-            skipped_ticks=clock.skipped if clock is not None else 0,
+            skipped_ticks=skipped,
             lateness_ms={
                 "p50": float(np.percentile(lat, 50)),
                 "p99": float(np.percentile(lat, 99)),
@@ -725,21 +755,22 @@ def run_flight(config: FlightConfig) -> dict:
     cpu0 = None
     try:
         flight.prepare()
-        t0 = time.monotonic()
-        cpu0 = (t0, time.process_time())
-        flight.begin(t0)
-        clock = TickClock(config.rate_hz, t0)
-        n_ticks = int(round(flight.duration * config.rate_hz))
-        stop = _StopRequest()  # from here on SIGINT/SIGTERM end the mission loop (land or hand over)
-        clients = [flight.client]
-        while clock.tick < n_ticks:
-            now, scheduled = clock.wait(clients)
-            if stop.requested is not None:
-                flight.stop(stop.requested, now - t0)
-                break
-            if not flight.tick(now, scheduled):
-                break
-            clock.advance()
+        with frozen_heap():  # (its one full collection before the clock starts)
+            t0 = time.monotonic()
+            cpu0 = (t0, time.process_time())
+            flight.begin(t0)
+            clock = TickClock(config.rate_hz, t0)
+            n_ticks = int(round(flight.duration * config.rate_hz))
+            stop = _StopRequest()  # from here on SIGINT/SIGTERM end the mission loop (land or hand over)
+            clients = [flight.client]
+            while clock.tick < n_ticks:
+                now, scheduled = clock.wait(clients)
+                if stop.requested is not None:
+                    flight.stop(stop.requested, now - t0)
+                    break
+                if not flight.tick(now, scheduled):
+                    break
+                clock.advance()
         if not config.quiet:
             sys.stderr.write("\n")
         flight.wind_down()
@@ -747,4 +778,4 @@ def run_flight(config: FlightConfig) -> dict:
         if stop is not None:
             stop.restore()
         flight.close()
-    return flight.results(clock, cpu0)
+    return flight.results(clock.skipped if clock is not None else 0, cpu0)

@@ -19,6 +19,30 @@ def probability(text: str) -> float:
 
 
 AUTOPILOTS = ("auto", "ardupilot", "px4")
+DEFAULT_CONNECT = "udpout:127.0.0.1:14550"
+
+
+class _AppendOverDefault(argparse.Action):
+    """A repeatable option whose default list is replaced (not extended) by the first value given."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        given = getattr(namespace, "_given_" + self.dest, False)
+        current = list(getattr(namespace, self.dest)) if given else []
+        setattr(namespace, self.dest, [*current, values])
+        setattr(namespace, "_given_" + self.dest, True)
+MAX_VEHICLES = 64
+
+
+def _vehicle_count(text: str) -> int:
+    """argparse type: a vehicle count 1..MAX_VEHICLES."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if not 1 <= value <= MAX_VEHICLES:
+        raise argparse.ArgumentTypeError(f"must be 1..{MAX_VEHICLES}, got {value}")
+    return value
 
 
 def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callable) -> None:
@@ -26,9 +50,11 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     fly = sub.add_parser("fly", help="fly the mission against a MAVLink vehicle (SITL, link, or a real autopilot)")
     fly.add_argument(
         "--connect",
-        default="udpout:127.0.0.1:14550",
+        action=_AppendOverDefault,
+        default=[DEFAULT_CONNECT],
         help="pymavlink connection string (udpout:/udpin:/tcp:HOST:PORT or serial; "
-        "default udpout:127.0.0.1:14550, the link's ground port)",
+        "default udpout:127.0.0.1:14550, the link's ground port); repeat it to fly several vehicles from this "
+        "one process (results in OUT/vehicle-K/, the fleet's in OUT/summary.json)",
     )
     fly.add_argument(
         "--autopilot",
@@ -70,6 +96,22 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         help="flavour of the SITL and profile of the ground station (default ardupilot)",
     )
     demo.add_argument("--no-offline", action="store_true", help="skip the offline side-by-side")
+    demo.add_argument(
+        "--vehicles",
+        type=_vehicle_count,
+        default=1,
+        help="fly N vehicles: one sitl_vehicle process with N vehicles (sysids 1..N, SPACING m apart east), "
+        "N link processes, one ground station flying all of them (default 1)",
+    )
+    demo.add_argument(
+        "--link-spin-ms",
+        type=nonnegative_float,
+        default=None,
+        help="the links' --spin-ms (busy-wait before each release; default the link's 0.6 ms, 0 = sleep only)",
+    )
+    demo.add_argument(
+        "--spacing", type=nonnegative_float, default=3.0, help="east spacing of the vehicles [m] (default 3)"
+    )
     demo.add_argument(
         "--sitl-param",
         action="append",
@@ -178,7 +220,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         on_attach=args.on_attach,
         telemetry_timeout_s=args.telemetry_timeout,
         signing_key=signing_key,
-        connect=getattr(args, "connect", "udpout:127.0.0.1:14550"),
+        connect=(getattr(args, "connect", None) or [DEFAULT_CONNECT])[0],
         autopilot=getattr(args, "autopilot", "auto"),
         controller=controller,
         duration_s=float(duration),
@@ -206,9 +248,13 @@ def run(args: argparse.Namespace) -> int:
     config = flight_config(args)
     from gcs.mavlink_client import exposure_warning
 
-    warning = exposure_warning(config.connect)
-    if warning:
-        print(f"gcs: warning: {warning}", file=sys.stderr)
+    connects = args.connect or [config.connect]
+    for url in connects:
+        warning = exposure_warning(url)
+        if warning:
+            print(f"gcs: warning: {warning}", file=sys.stderr)
+    if len(connects) > 1:
+        return _run_fleet(config, connects)
     try:
         summary = run_flight(config)
     except (FlightAborted, ConnectionFailed) as exc:
@@ -229,3 +275,21 @@ def run(args: argparse.Namespace) -> int:
         f"late ticks {summary['late_ticks']}, rtt {rtt_text}, {state} -> {config.out}/"
     )
     return 0 if ok else 3
+
+
+def _run_fleet(config, connects: list[str]) -> int:  # noqa: ANN001 - FlightConfig
+    """``gcs fly --connect A --connect B ...``: every vehicle from this one process."""
+    from gcs.fleet import fleet_configs, fleet_line, run_fleet
+    from gcs.flight import FlightAborted
+    from gcs.mavlink_client import ConnectionFailed
+
+    if len(set(connects)) < len(connects):
+        print("gcs: error: the same --connect given twice", file=sys.stderr)
+        return 2
+    try:
+        summary = run_fleet(fleet_configs(config, connects, config.out), config.out)
+    except (FlightAborted, ConnectionFailed) as exc:
+        print(f"gcs: error: {exc}", file=sys.stderr)
+        return 1
+    print(fleet_line(summary, config.out))
+    return 0 if summary["all_bounded"] else 3

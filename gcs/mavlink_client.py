@@ -57,7 +57,9 @@ class SampleClock:
     """
 
     window: int = 500
+    #: (sample number, offset) with increasing offsets: the sliding-window minimum is the first
     _offsets: deque = field(default_factory=deque)
+    _samples: int = 0
     _last_stamp: float = -math.inf
 
     def ground_time(self, stamp_s: float, arrival: float) -> float:
@@ -68,10 +70,14 @@ class SampleClock:
             self._offsets.clear()
         self._last_stamp = stamp_s
         offset = arrival - stamp_s
-        self._offsets.append(offset)
-        if len(self._offsets) > self.window:
-            self._offsets.popleft()
-        return min(stamp_s + min(self._offsets), arrival)
+        self._samples += 1
+        offsets = self._offsets
+        while offsets and offsets[-1][1] >= offset:  # never the minimum again while this one is in the window
+            offsets.pop()
+        offsets.append((self._samples, offset))
+        if offsets[0][0] <= self._samples - self.window:
+            offsets.popleft()
+        return min(stamp_s + offsets[0][1], arrival)
 
 
 @dataclass

@@ -213,6 +213,9 @@ class Autopilot:
         self.mode = flavour.start_mode
         self.armed = False
         self.crashed = False
+        #: Where the vehicle boots and where a non-finite state with no usable position is reset to
+        #: (north, east) [m, local NED]; see :meth:`place`.
+        self.start_xy: tuple[float, float] = (0.0, 0.0)
         self.state: list[float] = initial_state()
         self.landed = True
         self.counters: Counter[str] = Counter()
@@ -232,6 +235,19 @@ class Autopilot:
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
+
+    def place(self, north_m: float, east_m: float) -> None:
+        """Put the vehicle at rest on the ground at (north, east) [m] of the local NED frame, heading 0.
+
+        Meant before the first step (a fleet shares one local frame: each
+        vehicle starts at its own spot).  The spot also becomes
+        :attr:`start_xy`, where a non-finite state without a finite position
+        is reset to.
+        """
+        if not (math.isfinite(north_m) and math.isfinite(east_m)):
+            raise ValueError(f"start position must be finite, got ({north_m!r}, {east_m!r})")
+        self.start_xy = (float(north_m), float(east_m))
+        self.state = initial_state(self.start_xy[0], self.start_xy[1], 0.0, 0.0)
 
     # ------------------------------------------------------------------ params
     def refresh_params(self) -> None:
@@ -619,7 +635,7 @@ class Autopilot:
     def _reset_nonfinite(self, now: float, prev: list[float]) -> None:
         x, y, yaw = prev[0], prev[1], prev[8]
         if not all(math.isfinite(v) for v in (x, y, yaw)):
-            x = y = yaw = 0.0
+            (x, y), yaw = self.start_xy, 0.0
         was_armed = self.armed
         self._motors_off()
         self.state = initial_state(x, y, 0.0, yaw)

@@ -59,7 +59,11 @@ GAIN_OPTIONS = {
 }
 #: Top-level keys a --config file may hold (besides the [vehicle], [onboard], [params] tables).
 CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", "noise_pos",
-               "noise_vel", "seed", "quiet", "status_interval", "attitude_response")
+               "noise_vel", "seed", "quiet", "status_interval", "attitude_response", "vehicles", "spacing")
+#: Most vehicles one process flies (--vehicles).
+MAX_VEHICLES = 64
+#: Largest --spacing [m] (the fleet's east extent stays a local flat-Earth frame).
+MAX_SPACING_M = 1000.0
 
 
 def _param_list() -> str:
@@ -99,6 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-vel", type=float, default=None, metavar="M",
                    help="std dev of Gaussian noise on reported velocity [m/s] (SIM_NOISE_VEL)")
     p.add_argument("--seed", type=int, default=None, help="telemetry noise seed (default 0)")
+    p.add_argument("--vehicles", type=int, default=None, metavar="N",
+                   help=f"fly N vehicles (1..{MAX_VEHICLES}) in this process on one 1 kHz loop; vehicle i "
+                   "(from 0) listens on the --mavlink port + i (udpin only when N > 1), has system id "
+                   "--sysid + i and noise seed --seed + i, and starts on the ground at north 0, east "
+                   "i * --spacing in one shared local frame (default 1)")
+    p.add_argument("--spacing", type=float, default=None, metavar="M",
+                   help=f"east distance between neighbouring vehicles of --vehicles [m] (0..{MAX_SPACING_M:g}, "
+                   "default 3)")
     p.add_argument("--attitude-response", default=None, choices=sorted(ATTITUDE_RESPONSES),
                    help="attitude response ahead of eq. (3): paper (none), ardupilot (first-order input "
                    "shaping, ATC_INPUT_TC = 0.15 s), px4 (first-order, T = 1/MC_ROLL_P = 0.154 s); "
@@ -146,6 +158,8 @@ class Settings:
     status_interval: float = 10.0
     params: tuple[tuple[str, float], ...] = ()
     signing_key_file: str | None = None
+    vehicles: int = 1
+    spacing_m: float = 3.0
 
 
 def _parse_assignment(text: str) -> tuple[str, float]:
@@ -260,6 +274,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
         status_interval=pick("status_interval", 10.0),
         params=tuple(params),
         signing_key_file=args.signing_key_file,
+        vehicles=pick("vehicles", 1),
+        spacing_m=pick("spacing", 3.0),
     )
     _validate(settings)
     return settings
@@ -286,11 +302,105 @@ def _validate(s: Settings) -> None:
         split_url(s.mavlink)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    _validate_fleet(s)
     table = FLAVOURS[s.autopilot].new_param_table()
     try:
         table.set_many(s.params)
     except ParamError as exc:
         raise UsageError(f"parameter: {exc}") from None
+
+
+def _validate_fleet(s: Settings) -> None:
+    """Check --vehicles and --spacing against the endpoint and the system id (``s.mavlink`` is valid)."""
+    from sitl_vehicle.endpoint import split_url
+
+    n = s.vehicles
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_VEHICLES:
+        raise UsageError(f"--vehicles must be 1..{MAX_VEHICLES}, got {n!r}")
+    spacing = s.spacing_m
+    if isinstance(spacing, bool) or not isinstance(spacing, (int, float)) or not 0.0 <= spacing <= MAX_SPACING_M:
+        raise UsageError(f"--spacing must be a finite number of metres in [0, {MAX_SPACING_M:g}], got {spacing!r}")
+    if n == 1:
+        return
+    if s.sysid + n - 1 > 255:
+        raise UsageError(f"--vehicles {n} with --sysid {s.sysid} needs system ids up to {s.sysid + n - 1} (max 255)")
+    scheme, _, port = split_url(s.mavlink)
+    if scheme != "udpin":
+        raise UsageError(f"--vehicles {n} needs a udpin:HOST:PORT --mavlink endpoint, got {s.mavlink!r}")
+    if port + n - 1 > 65535:
+        raise UsageError(f"--vehicles {n} from port {port} needs ports up to {port + n - 1} (max 65535)")
+
+
+def vehicle_urls(settings: Settings) -> list[str]:
+    """The endpoint of each vehicle: the --mavlink URL itself for one, else its port + i."""
+    from sitl_vehicle.endpoint import split_url
+
+    if settings.vehicles == 1:
+        return [settings.mavlink]
+    scheme, host, port = split_url(settings.mavlink)
+    return [f"{scheme}:{host}:{port + i}" for i in range(settings.vehicles)]
+
+
+def _startup_line(settings: Settings) -> str:
+    """The one line printed when the vehicles are up (the single-vehicle form is unchanged)."""
+    n = settings.vehicles
+    if n == 1:
+        return f"{PROG}: {settings.autopilot} sysid {settings.sysid} on {settings.mavlink}"
+    urls = vehicle_urls(settings)
+    last_port = urls[-1].rsplit(":", 1)[1]
+    return (f"{PROG}: {settings.autopilot} sysid {settings.sysid}..{settings.sysid + n - 1} on "
+            f"{urls[0]}..{last_port} ({n} vehicles, {settings.spacing_m:g} m apart east)")
+
+
+def _close_all(conns: list[Any]) -> None:
+    for conn in conns:
+        try:
+            conn.close()
+        except OSError:
+            pass
+
+
+def _open_all(settings: Settings) -> list[Any]:
+    """Open every vehicle's endpoint; on failure close the ones already open and re-raise StartupError."""
+    from sitl_vehicle.server import open_connection
+
+    conns: list[Any] = []
+    try:
+        for i, url in enumerate(vehicle_urls(settings)):
+            conns.append(open_connection(url, settings.sysid + i))
+    except BaseException:
+        _close_all(conns)
+        raise
+    return conns
+
+
+def _build_servers(settings: Settings, conns: list[Any], signing_key: bytes | None) -> list[Any]:
+    """One Autopilot and SitlServer per open endpoint; vehicle i at east i * spacing, all booting together."""
+    import time
+
+    from sitl_vehicle.autopilot import Autopilot
+    from sitl_vehicle.flavour import FLAVOURS
+    from sitl_vehicle.server import ServerConfig, SitlServer
+
+    flavour = FLAVOURS[settings.autopilot]
+    fleet = len(conns) > 1
+    autopilots = []
+    for i in range(len(conns)):
+        table = flavour.new_param_table()
+        table.set_many(settings.params)
+        autopilot = Autopilot(flavour, table)
+        autopilot.place(0.0, i * float(settings.spacing_m))
+        autopilots.append(autopilot)
+    origin = time.monotonic()  # one boot instant: every vehicle's steps fall due together
+    servers = []
+    for i, (url, conn, autopilot) in enumerate(zip(vehicle_urls(settings), conns, autopilots)):
+        sysid = settings.sysid + i
+        config = ServerConfig(url=url, sysid=sysid,
+                              stream_rate_hz=float(settings.stream_rate_hz), seed=settings.seed + i,
+                              status_interval_s=float(settings.status_interval), quiet=settings.quiet,
+                              signing_key=signing_key, label=f"{PROG}[{sysid}]" if fleet else PROG)
+        servers.append(SitlServer(config, autopilot, conn, origin=origin))
+    return servers
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -312,57 +422,50 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
 
     # clean stop on SIGINT/SIGTERM from here on, even during start-up
-    holder: dict[str, Any] = {"stop": False, "server": None}
+    holder: dict[str, Any] = {"stop": False, "runner": None}
 
     def _stop(signum: int, frame: Any) -> None:
         holder["stop"] = True
-        if holder["server"] is not None:
-            holder["server"].stop_requested = True
+        if holder["runner"] is not None:
+            holder["runner"].stop_requested = True
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
 
-    from sitl_vehicle.autopilot import Autopilot
     from sitl_vehicle.endpoint import is_loopback, split_url
-    from sitl_vehicle.flavour import FLAVOURS
-    from sitl_vehicle.server import ServerConfig, SitlServer, StartupError, open_connection
+    from sitl_vehicle.fleet import SitlFleet
+    from sitl_vehicle.server import StartupError
 
     _, host, _ = split_url(settings.mavlink)
     if not is_loopback(host):
         print(f"{PROG}: warning: {settings.mavlink} is not a loopback address; the simulated "
               "vehicle will accept commands from the network", file=sys.stderr, flush=True)
     try:
-        conn = open_connection(settings.mavlink, settings.sysid)
+        conns = _open_all(settings)
     except StartupError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE
 
-    flavour = FLAVOURS[settings.autopilot]
-    table = flavour.new_param_table()
-    table.set_many(settings.params)
-    autopilot = Autopilot(flavour, table)
-    config = ServerConfig(url=settings.mavlink, sysid=settings.sysid,
-                          stream_rate_hz=float(settings.stream_rate_hz), seed=settings.seed,
-                          status_interval_s=float(settings.status_interval), quiet=settings.quiet,
-                          signing_key=signing_key)
     warning = key_file_warning(settings.signing_key_file)
     if warning:
         print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
     if signing_key is not None:
         print(f"{PROG}: MAVLink 2 signing on (key from {key_source}); unsigned commands and setpoints "
               "are refused", file=sys.stderr, flush=True)
-    server = SitlServer(config, autopilot, conn)
-    holder["server"] = server
-    server.stop_requested = holder["stop"]
-    print(f"{PROG}: {settings.autopilot} sysid {settings.sysid} on {settings.mavlink}",
-          file=sys.stderr, flush=True)
     try:
-        server.run()
+        servers = _build_servers(settings, conns, signing_key)
+    except BaseException:
+        _close_all(conns)
+        raise
+    runner = servers[0] if len(servers) == 1 else SitlFleet(servers)  # one vehicle: its own loop, as ever
+    holder["runner"] = runner
+    runner.stop_requested = holder["stop"]
+    print(_startup_line(settings), file=sys.stderr, flush=True)
+    try:
+        runner.run()
     finally:
-        try:
-            conn.close()
-        except OSError:
-            pass
+        _close_all(conns)
     if not settings.quiet:
-        print(server.summary(), file=sys.stderr, flush=True)
+        for server in servers:
+            print(server.summary(), file=sys.stderr, flush=True)
     return 0

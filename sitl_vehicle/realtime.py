@@ -14,6 +14,7 @@ an argument, so they are unit-testable without sleeping.
 
 from __future__ import annotations
 
+import gc
 import math
 from dataclasses import dataclass, field
 
@@ -163,3 +164,13 @@ class CpuMeter:
         """Fraction of one core used since construction."""
         dw = wall - self.wall0
         return (cpu - self.cpu0) / dw if dw > 0 else 0.0
+
+
+def freeze_heap() -> None:
+    """Before a real-time loop: collect once and freeze what survives (``gc.freeze``).
+
+    The cyclic collector then scans only objects created by the loop; its full passes over everything
+    set up before cost 10-25 ms stalls (measured in the ground station) that would show as late steps.
+    """
+    gc.collect()
+    gc.freeze()

@@ -10,6 +10,11 @@ the 1 kHz loop on a :class:`~sitl_vehicle.realtime.StepClock`:
 * run every due step back to back (catch-up), polling the socket before each;
 * after the last step of a burst send the due telemetry (freshest sample).
 
+The step part (:meth:`SitlServer.step_due`), the wait (:func:`wait_for_datagrams`)
+and the periodic chores (:meth:`SitlServer.housekeeping`) are separate so that
+:class:`~sitl_vehicle.fleet.SitlFleet` runs many vehicles on one loop with the
+same code.
+
 Every datagram is parsed on its own inside try/except: a bad packet is
 counted, never fatal.
 """
@@ -26,7 +31,7 @@ import struct
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -48,7 +53,7 @@ from sitl_vehicle.dynamics import euler_rates_to_body_rates  # noqa: E402
 from sitl_vehicle.endpoint import split_url  # noqa: E402
 from sitl_vehicle.onboard import wrap_angle  # noqa: E402
 from sitl_vehicle.paramtable import ParamError  # noqa: E402
-from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock  # noqa: E402
+from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock, freeze_heap  # noqa: E402
 from sitl_vehicle.signing import SigningGuard, install  # noqa: E402
 from sitl_vehicle.telemetry import (  # noqa: E402
     DATA_STREAM_GROUPS,
@@ -158,6 +163,9 @@ class ServerConfig:
         refused datagram, message and setpoint since the previous line).
     signing_key : bytes or None
         MAVLink 2 signing key (32 bytes); None: no signing.  Never printed.
+    label : str
+        Prefix of this vehicle's stderr lines (``sitl_vehicle``; in a fleet
+        ``sitl_vehicle[SYSID]``, so that the vehicles can be told apart).
     """
 
     url: str = "udpin:127.0.0.1:14560"
@@ -169,6 +177,7 @@ class ServerConfig:
     resync_after_s: float = 0.5
     reject_log_interval_s: float = 5.0
     signing_key: bytes | None = field(default=None, repr=False)
+    label: str = "sitl_vehicle"
 
 
 def open_connection(url: str, sysid: int) -> Any:
@@ -218,6 +227,32 @@ def open_connection(url: str, sysid: int) -> Any:
     return conn
 
 
+def wait_for_datagrams(servers: Sequence[SitlServer], timeout: float) -> None:
+    """Wait up to ``timeout`` [s] with one ``select`` over the servers' sockets; poll the readable ones.
+
+    Returns at once if ``timeout <= 0``; sleeps the whole ``timeout`` if no
+    server has anything to wait on (or ``select`` fails).  A datagram that
+    arrives meanwhile is answered at once (TIMESYNC before the next step).
+    """
+    if timeout <= 0.0:
+        return
+    by_handle: dict[Any, SitlServer] = {}
+    for server in servers:
+        handle = server.selectable()
+        if handle is not None:
+            by_handle[handle] = server
+    if not by_handle:
+        time.sleep(timeout)
+        return
+    try:
+        readable, _, _ = select.select(list(by_handle), [], [], timeout)
+    except (OSError, ValueError):
+        time.sleep(timeout)
+        return
+    for handle in readable:
+        by_handle[handle].poll()
+
+
 class SitlServer:
     """One simulated vehicle on one MAVLink endpoint.
 
@@ -231,18 +266,27 @@ class SitlServer:
         Where status lines go (stderr).
     clock : callable
         Monotonic wall clock [s] (``time.monotonic``).
+    origin : float or None
+        Wall time of boot, when physics step 0 is due [s on ``clock``]; None:
+        now.  A fleet gives all its vehicles one origin, so that their steps
+        fall due together and one wake-up serves them all.
     """
 
     def __init__(self, config: ServerConfig, autopilot: Autopilot, conn: Any,
-                 log: TextIO = sys.stderr, clock: Callable[[], float] = time.monotonic) -> None:
+                 log: TextIO = sys.stderr, clock: Callable[[], float] = time.monotonic,
+                 origin: float | None = None) -> None:
         self.config = config
         self.ap = autopilot
         self.conn = conn
         self.mav = conn.mav
         self.log = log
         self.clock_fn = clock
-        self.boot_wall = clock()
-        self.boot_ns = time.monotonic_ns()
+        if origin is None:
+            self.boot_wall = clock()
+            self.boot_ns = time.monotonic_ns()
+        else:  # the monotonic-ns instant of that origin (TIMESYNC answers count from it)
+            self.boot_wall = origin
+            self.boot_ns = time.monotonic_ns() - int((clock() - origin) * 1e9)
         self.step_clock = StepClock(origin=self.boot_wall, dt=autopilot.dt,
                                     resync_after_s=config.resync_after_s)
         self.streams = StreamScheduler(default_intervals(config.stream_rate_hz))
@@ -273,6 +317,7 @@ class SitlServer:
         }
         self._stream = bool(getattr(conn, "is_stream", False))  # TCP: frames may span reads
         self._next_status = self.boot_wall + config.status_interval_s
+        self._next_load = self.boot_wall + 1.0
         self._udp_server = bool(getattr(conn, "udp_server", False)) and self._sock is not None
         self._arrivals: deque[tuple[int, bytes, Any]] = deque()
         # arrival stamps are on the monotonic clock: deferral only when the schedule runs on it too
@@ -414,7 +459,7 @@ class SitlServer:
         except Exception as exc:  # noqa: BLE001 - never die of one message
             self.ap.count("handler_error", self.vehicle_time(), "Internal error handling message")
             if self.ap.limiter.allow("handler_error_log", self.vehicle_time()):
-                print(f"sitl_vehicle: error handling {msg!r:.120}: {exc!r}", file=self.log, flush=True)
+                print(f"{self.config.label}: error handling {msg!r:.120}: {exc!r}", file=self.log, flush=True)
         self.flush_outbox()
         return good
 
@@ -709,31 +754,31 @@ class SitlServer:
                 self._rejects_reported[kind] = value
         if not grown:
             return None
-        return "sitl_vehicle: rejected: " + " ".join(grown)
+        return f"{self.config.label}: rejected: " + " ".join(grown)
+
+    def selectable(self) -> Any | None:
+        """What ``select`` waits on for this vehicle: the UDP socket, else the TCP client or listener (or None)."""
+        return self._sock if self._sock is not None else getattr(self.conn, "fd", None)
 
     def _wait(self, timeout: float) -> None:
-        if timeout <= 0.0:
-            return
-        sock = self._sock if self._sock is not None else getattr(self.conn, "fd", None)  # TCP: client or listener
-        if sock is None:
-            time.sleep(timeout)
-            return
-        try:
-            readable, _, _ = select.select([sock], [], [], timeout)
-        except (OSError, ValueError):
-            time.sleep(timeout)
-            return
-        if readable:
-            self.poll()
+        wait_for_datagrams([self], timeout)
 
-    def run_once(self) -> None:
-        """Wait for the next step (answering datagrams meanwhile) and run what is due."""
+    def step_due(self, now: float | None = None) -> int:
+        """Run every physics step due at wall time ``now`` [s] (None: read the clock), back to back.
+
+        Before each step the datagrams that arrived by its scheduled time are
+        handled (catching up: each at the step of its arrival); each step's
+        lateness is recorded; after the last step the due telemetry is sent
+        (the freshest sample).
+
+        Returns
+        -------
+        int
+            Steps run; 0 while the next step is still in the future (it is due
+            at ``step_clock.due_time()``).
+        """
         clock = self.step_clock
-        now = self.clock_fn()
-        n = clock.steps_due(now)
-        if n == 0:
-            self._wait(clock.due_time() - now)
-            return
+        n = clock.steps_due(self.clock_fn() if now is None else now)
         ap = self.ap
         for i in range(n):
             self.poll(until=clock.due_time())  # catching up: each datagram at the step of its arrival
@@ -747,26 +792,36 @@ class SitlServer:
                 self.flush_outbox()
             if i == n - 1:
                 self.send_telemetry(t + ap.dt)
+        return n
+
+    def run_once(self) -> None:
+        """Wait for the next step (answering datagrams meanwhile) and run what is due."""
+        now = self.clock_fn()
+        if self.step_due(now) == 0:
+            self._wait(self.step_clock.due_time() - now)
+
+    def housekeeping(self, wall: float) -> None:
+        """The periodic chores at wall time ``wall`` [s]: SYS_STATUS load, "rejected" line, status line."""
+        if wall >= self._next_load:  # SYS_STATUS.load: CPU over the last second
+            self._next_load = wall + 1.0
+            self.cpu_frac = self.load_meter.sample(wall, time.process_time())
+        if wall >= self._next_reject_log and self.config.reject_log_interval_s > 0:
+            line = self.report_rejections(wall)
+            if line is not None and not self.config.quiet:
+                print(line, file=self.log, flush=True)
+        if self.config.status_interval_s > 0 and wall >= self._next_status:
+            self._next_status = wall + self.config.status_interval_s
+            cpu = self.cpu.sample(wall, time.process_time())
+            if not self.config.quiet:
+                print(self.status_line(self.period_lateness, cpu), file=self.log, flush=True)
+            self.period_lateness = LatenessStats()
 
     def run(self) -> None:
         """Run until :attr:`stop_requested` is set (signal handler)."""
-        next_load = self.boot_wall + 1.0
+        freeze_heap()
         while not self.stop_requested:
             self.run_once()
-            wall = self.clock_fn()
-            if wall >= next_load:  # SYS_STATUS.load: CPU over the last second
-                next_load = wall + 1.0
-                self.cpu_frac = self.load_meter.sample(wall, time.process_time())
-            if wall >= self._next_reject_log and self.config.reject_log_interval_s > 0:
-                line = self.report_rejections(wall)
-                if line is not None and not self.config.quiet:
-                    print(line, file=self.log, flush=True)
-            if self.config.status_interval_s > 0 and wall >= self._next_status:
-                self._next_status = wall + self.config.status_interval_s
-                cpu = self.cpu.sample(wall, time.process_time())
-                if not self.config.quiet:
-                    print(self.status_line(self.period_lateness, cpu), file=self.log, flush=True)
-                self.period_lateness = LatenessStats()
+            self.housekeeping(self.clock_fn())
 
     # ------------------------------------------------------------------ reports
     def status_line(self, stats: LatenessStats, cpu_frac: float) -> str:
@@ -774,7 +829,7 @@ class SitlServer:
         ap = self.ap
         c = ap.counters
         return (
-            f"sitl_vehicle: t={self.vehicle_time():.1f}s {ap.mode_name} "
+            f"{self.config.label}: t={self.vehicle_time():.1f}s {ap.mode_name} "
             f"{'ARMED' if ap.armed else 'disarmed'}{' CRASHED' if ap.crashed else ''} "
             f"z={ap.state[2]:.2f}m steps={stats.count} late={stats.late} "
             f"p99={stats.percentile(0.99) * 1e3:.2f}ms max={stats.max_s * 1e3:.2f}ms "
@@ -786,7 +841,8 @@ class SitlServer:
         """Exit summary: overall status line plus every non-zero counter."""
         wall = self.clock_fn()
         cpu = self.cpu.overall(wall, time.process_time())
-        line = self.status_line(self.lateness, cpu).replace("sitl_vehicle:", "sitl_vehicle: exit:", 1)
+        label = self.config.label
+        line = self.status_line(self.lateness, cpu).replace(f"{label}:", f"{label}: exit:", 1)
         t1 = os.times()
         elapsed = max(wall - self.boot_wall, 1e-9)
         user = (t1.user - self._times0.user) / elapsed * 100.0
@@ -794,5 +850,5 @@ class SitlServer:
         counters = " ".join(f"{k}={v}" for k, v in sorted(self.ap.counters.items()) if v)
         return (f"{line} (user {user:.1f}% sys {system:.1f}%) "
                 f"skipped_steps={self.step_clock.skipped_steps}\n"
-                f"sitl_vehicle: counters: {counters or 'none'}")
+                f"{label}: counters: {counters or 'none'}")
 

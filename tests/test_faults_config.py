@@ -139,7 +139,7 @@ def test_loopback_by_default() -> None:
     assert DEFAULT_URL.startswith("udpin:127.0.0.1:")
     assert DEFAULT_GROUND.startswith("udpin:127.0.0.1:") and DEFAULT_VEHICLE.startswith("udpout:127.0.0.1:")
     args = build_parser().parse_args(["fly"])
-    assert args.connect.startswith("udpout:127.0.0.1:")
+    assert args.connect == ["udpout:127.0.0.1:14550"]  # repeatable (a fleet); one vehicle by default
     # the ground station's udpout socket ends up bound to 127.0.0.1 (connected to its peer), not 0.0.0.0
     client = VehicleClient(f"udpout:127.0.0.1:{free_udp_port()}")
     try:

@@ -1,0 +1,122 @@
+"""Many vehicles from one ground station (issue: performance, "many vehicles").
+
+For each fleet size N runs ``gcs demo --vehicles N`` (one sitl_vehicle process holding N vehicles, N link
+processes with tau = 0.1 s uplink, one ``gcs fly`` process flying all N at 100 Hz, each vehicle on its own
+copy of the mission shifted east) and prints, per run: vehicles bounded, worst RMS position error, the
+ground loop's CPU, setpoint lateness p50/p99/max, late setpoints (computed more than half a period after
+their tick) and skipped ticks, the CPU of every process, and peak RSS.
+
+A size "holds" when every vehicle is bounded and flew at >= 99 Hz, at most 0.1 % of its setpoints were late
+(computed more than half a period after their slot) or skipped (a whole period late: this VM's 15-20 ms
+stalls), and the lateness p99 over all setpoints is under 2 ms.  The largest N that holds in every
+repetition is printed last; N = 1 shows the machine's own baseline.
+
+    python tests/bench/bench_fleet.py [--sizes 1,4,8,10,12] [--reps 1] [--duration 50]
+
+Not collected by pytest (file name bench_*).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+LATE_FRACTION_LIMIT = 1e-3
+P99_LIMIT_MS = 2.0
+
+
+def one_run(vehicles: int, duration: float, rate: float, out: Path) -> dict:
+    """Fly one fleet; return its figures."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "demo", "--vehicles", str(vehicles), "--duration", str(duration),
+         "--rate", str(rate), "--no-offline", "--quiet", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=duration + 120 + 10 * vehicles,
+    )
+    path = out / "summary.json"
+    if not path.exists():
+        return {"vehicles": vehicles, "exit": proc.returncode, "error": (proc.stderr or proc.stdout)[-400:]}
+    summary = json.loads(path.read_text())
+    cpu = summary.get("cpu_percent", {})
+    links = [v for k, v in cpu.items() if k.startswith("link") and v is not None]
+    sitl_late = []
+    for line in (out / "sitl_vehicle.log").read_text().splitlines():
+        m = re.search(r"exit: .*p99=([\d.]+)ms max=([\d.]+)ms", line)
+        if m:
+            sitl_late.append((float(m.group(1)), float(m.group(2))))
+    per = summary.get("per_vehicle", [])
+    setpoints = sum((v.get("achieved_rate_hz") or 0) * duration for v in per) or 1.0
+    late_fraction = (summary.get("late_ticks", 0) + summary.get("skipped_ticks", 0)) / setpoints
+    rss = summary.get("peak_rss_mib", {})
+    result = {
+        "vehicles": vehicles,
+        "exit": proc.returncode,
+        "bounded": sum(1 for v in per if v.get("bounded")),
+        "worst_rms_mm": (summary.get("worst_rms_position_error_m") or float("nan")) * 1000,
+        "min_rate_hz": min((v.get("achieved_rate_hz") or 0 for v in per), default=0.0),
+        "gcs_loop_cpu": summary.get("loop_cpu_percent"),
+        "p50": summary["lateness_ms"]["p50"],
+        "p99": summary["lateness_ms"]["p99"],
+        "max": summary["lateness_ms"]["max"],
+        "late": summary.get("late_ticks"),
+        "late_fraction": late_fraction,
+        "skipped": summary.get("skipped_ticks"),
+        "sitl_cpu": cpu.get("sitl_vehicle"),
+        "sitl_step_p99_max": max((p for p, _ in sitl_late), default=None),
+        "sitl_step_max": max((m for _, m in sitl_late), default=None),
+        "links_cpu_total": sum(links),
+        "gcs_cpu": cpu.get("gcs"),
+        "rss_gcs": rss.get("gcs"),
+        "rss_sitl": rss.get("sitl_vehicle"),
+    }
+    result["holds"] = (
+        proc.returncode == 0 and result["bounded"] == vehicles and result["min_rate_hz"] >= 0.99 * rate
+        and late_fraction <= LATE_FRACTION_LIMIT and result["p99"] < P99_LIMIT_MS
+    )
+    return result
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.2f}" if abs(v) >= 0.01 or v == 0 else f"{v:.1e}"
+    return "-" if v is None else str(v)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="1,4,8,10,12", help="fleet sizes, comma-separated")
+    parser.add_argument("--reps", type=int, default=1)
+    parser.add_argument("--duration", type=float, default=50.0)
+    parser.add_argument("--rate", type=float, default=100.0)
+    parser.add_argument("--keep", type=Path, default=None, help="keep the run directories here")
+    args = parser.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    keys = ("vehicles", "holds", "bounded", "worst_rms_mm", "min_rate_hz", "gcs_loop_cpu", "p50", "p99", "max",
+            "late", "skipped", "late_fraction", "sitl_cpu", "sitl_step_p99_max", "sitl_step_max", "links_cpu_total",
+            "gcs_cpu", "rss_gcs", "rss_sitl", "exit")
+    print(" ".join(keys), flush=True)
+    held: dict[int, bool] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = args.keep or Path(tmp)
+        for n in sizes:
+            for rep in range(args.reps):
+                result = one_run(n, args.duration, args.rate, base / f"fleet{n}-{rep}")
+                if "error" in result:
+                    print(f"{n} failed (exit {result['exit']}): {result['error']}", flush=True)
+                    held[n] = False
+                    continue
+                print(" ".join(_fmt(result[k]) for k in keys), flush=True)
+                held[n] = held.get(n, True) and result["holds"]
+    holding = [n for n in sizes if held.get(n)]
+    print(f"largest fleet that holds at {args.rate:g} Hz: {max(holding) if holding else 'none'} "
+          f"(sizes tried {sizes}, {args.reps} run(s) each, {args.duration:g} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

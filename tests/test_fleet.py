@@ -1,0 +1,70 @@
+"""One ground-station process flying several vehicles, each through its own link (issue: many vehicles).
+
+``gcs demo --vehicles N`` starts one ``sitl_vehicle --vehicles N`` process (system ids 1..N, placed
+``--spacing`` m apart east), N ``link`` processes and one ``gcs fly --connect ... --connect ...``; every
+vehicle flies its own copy of the mission centred where it stands.  The fleet size benchmark is
+``tests/bench/bench_fleet.py``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from interop_support import Client, free_udp_port, run_gcs, running, start_sitl
+from test_system import no_stray_processes, run_demo
+
+
+def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: Path) -> None:
+    out = tmp_path / "fleet"
+    proc = run_demo(out, "--vehicles", "3", "--spacing", "4", "--duration", "12", "--no-offline", timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["vehicles"] == 3
+    assert summary["all_bounded"] is True
+    per = summary["per_vehicle"]
+    assert sorted(v["sysid"] for v in per) == [1, 2, 3]  # distinct system ids, one connection each
+    assert len({v["connect"] for v in per}) == 3
+    # each flies its own copy of the mission, centred where it stands: 4 m apart east
+    easts = sorted(v["origin"][1] for v in per)
+    assert easts == pytest.approx([0.0, 4.0, 8.0], abs=0.05)
+    for v in per:
+        # take-off and 7 s of the lemniscate through a 0.1 s uplink each: centimetre tracking
+        assert v["rms_position_error_m"] < 0.02, v
+        assert 95.0 < v["achieved_rate_hz"] < 105.0, v
+        assert v["measured_rtt_s"] == pytest.approx(0.1, abs=0.006), v
+        assert (out / v["dir"] / "timeseries.csv").exists()
+        assert (out / v["dir"] / "flight.tlog").stat().st_size > 10_000
+    assert summary["skipped_ticks"] < 10
+    assert summary["late_ticks"] < 0.05 * 3 * 12 * 100
+    assert summary["exit_codes"] == {"gcs": 0, "link-1": 0, "link-2": 0, "link-3": 0, "sitl_vehicle": 0}
+    assert set(summary["cpu_percent"]) == set(summary["exit_codes"])
+    assert (out / "fleet.png").stat().st_size > 10_000
+    assert no_stray_processes(out)
+
+
+def test_fleet_with_a_silent_vehicle_takes_off_nobody(tmp_path: Path) -> None:
+    sitl, url = start_sitl()
+    port = int(url.rsplit(":", 1)[1])
+    silent = free_udp_port()
+    with running(sitl):
+        proc = run_gcs("fly", "--connect", f"udpout:127.0.0.1:{port}", "--connect", f"udpout:127.0.0.1:{silent}",
+                       "--connect-timeout", "3", "--quiet", "--out", str(tmp_path / "fly"),
+                       timeout=90)
+        assert proc.returncode == 1, proc.stdout + proc.stderr
+        assert "vehicle 2:" in proc.stderr and str(silent) in proc.stderr, proc.stderr
+        assert "none took off" in proc.stderr
+        client = Client(url)
+        try:
+            beat = client.recv("HEARTBEAT", 3.0)
+            assert not beat.base_mode & 128  # vehicle 1 was armed for the flight, then disarmed again
+        finally:
+            client.close()
+
+
+def test_the_same_vehicle_twice_is_refused(tmp_path: Path) -> None:
+    proc = run_gcs("fly", "--connect", "udpout:127.0.0.1:14999", "--connect", "udpout:127.0.0.1:14999",
+                   "--out", str(tmp_path / "fly"), timeout=30)
+    assert proc.returncode == 2
+    assert "the same --connect given twice" in proc.stderr
