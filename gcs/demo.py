@@ -171,7 +171,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
     vehicles = getattr(args, "vehicles", 1)
     vehicle_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
-    ground_ports = [free_udp_port() for _ in range(vehicles)]
+    ground_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
+    ground_ports = [ground_port + k for k in range(vehicles)]
     py = sys.executable
     tau = config.controller.tau
     uplink = tau if args.uplink_delay is None else args.uplink_delay
@@ -196,10 +197,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         "sitl_vehicle:",
         out / "sitl_vehicle.log",
     )
-    links = [
-        _link_child(args, out, uplink, ground_port, vehicle_port + k, "" if vehicles == 1 else f"-{k + 1}")
-        for k, ground_port in enumerate(ground_ports)
-    ]
+    # one link process, one link per vehicle (``link --links N``: ports + k, stats link_stats-K.json)
+    links = [_link_child(args, out, uplink, ground_port, vehicle_port, vehicles)]
     gcs_argv = [
         py,
         "-m",
@@ -381,20 +380,22 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
 
 
 def _link_child(args: argparse.Namespace, out: Path, uplink: float, ground_port: int, vehicle_port: int,
-                suffix: str) -> Child:
-    """One link process between a ground port and a vehicle port (``suffix`` names its log and stats)."""
+                count: int) -> Child:
+    """The link process: ``count`` links from ground ports ``ground_port + k`` to ``vehicle_port + k``."""
     argv = [
         sys.executable, "-m", "link",
         "--ground", f"udpin:127.0.0.1:{ground_port}",
         "--vehicle", f"udpout:127.0.0.1:{vehicle_port}",
         "--uplink-delay", str(uplink),
         "--downlink-delay", str(args.downlink_delay),
-        "--stats-json", str(out / f"link_stats{suffix}.json"),
+        "--stats-json", str(out / "link_stats.json"),
         "--jitter", str(args.jitter),
         "--loss", str(args.loss),
         "--duplicate", str(args.duplicate),
         "--seed", str(args.seed),
     ]
+    if count > 1:
+        argv += ["--links", str(count)]
     if getattr(args, "link_spin_ms", None) is not None:
         argv += ["--spin-ms", str(args.link_spin_ms)]
-    return Child(f"link{suffix}", argv, "link:", out / f"link{suffix}.log")
+    return Child("link", argv, "link:", out / "link.log")

@@ -101,7 +101,7 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         type=_vehicle_count,
         default=1,
         help="fly N vehicles: one sitl_vehicle process with N vehicles (sysids 1..N, SPACING m apart east), "
-        "N link processes, one ground station flying all of them (default 1)",
+        "one link process with N links, one ground station flying all of them (default 1)",
     )
     demo.add_argument(
         "--link-spin-ms",

@@ -8,11 +8,14 @@ from typing import NoReturn
 
 from link.config import (
     BLACKOUT_DIRECTIONS,
+    MAX_LINKS,
     ConfigError,
     DirectionConfig,
     LinkConfig,
+    check_link_count,
     parse_blackout,
     parse_endpoint,
+    replicate_links,
 )
 
 DEFAULT_GROUND = "udpin:127.0.0.1:14550"
@@ -77,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-ms", type=float, default=0.6, metavar="MS",
                    help="upper bound of the adaptive busy-wait before each release "
                    "(default 0.6; 0 = never spin)")
+    p.add_argument("--links", type=int, default=1, metavar="N",
+                   help=f"run N independent links (1..{MAX_LINKS}, default 1) in this process: link K "
+                   "(0-based) uses the --ground and --vehicle ports + K, seed --seed + K and, with "
+                   "--stats-json FILE, FILE with -K+1 before the extension (stats-1.json ...)")
     return p
 
 
@@ -100,7 +107,24 @@ def config_from_args(argv: list[str] | None) -> LinkConfig:
     ConfigError
         On any invalid input.
     """
+    return _config(build_parser().parse_args(argv))
+
+
+def configs_from_args(argv: list[str] | None) -> list[LinkConfig]:
+    """Parse and validate the command line; return one configuration per ``--links``.
+
+    Raises
+    ------
+    ConfigError
+        On any invalid input.
+    """
     args = build_parser().parse_args(argv)
+    check_link_count(args.links)
+    return replicate_links(_config(args), args.links)
+
+
+def _config(args: argparse.Namespace) -> LinkConfig:
+    """Build and validate the (first link's) configuration from parsed arguments."""
     cfg = LinkConfig(
         ground=parse_endpoint(args.ground, "ground"),
         vehicle=parse_endpoint(args.vehicle, "vehicle"),
@@ -135,11 +159,13 @@ def main(argv: list[str] | None = None) -> int:
         0 after a clean stop (SIGINT/SIGTERM), 2 on invalid input or bind failure.
     """
     try:
-        cfg = config_from_args(argv)
-        from link.proxy import LinkProxy  # imported late: fast failure on bad input
+        cfgs = configs_from_args(argv)
+        from link.multi import LinkGroup  # imported late: fast failure on bad input
+        from link.proxy import LinkProxy
 
-        proxy = LinkProxy(cfg)
-        proxy.open()
+        labels = ["link"] if len(cfgs) == 1 else [f"link[{k + 1}]" for k in range(len(cfgs))]
+        group = LinkGroup([LinkProxy(cfg, label=label) for cfg, label in zip(cfgs, labels, strict=True)])
+        group.open()
     except ConfigError as exc:
         sys.stderr.write(f"link: error: {exc}\n")
         sys.stderr.flush()
@@ -148,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 0
     except KeyboardInterrupt:
         return 0
-    return proxy.run()
+    return group.run()
 
 
 if __name__ == "__main__":

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import os
 import socket
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 #: Connection-string modes understood by :func:`parse_endpoint` (``udp`` is an alias of
@@ -264,3 +265,67 @@ class LinkConfig:
         out["ground"] = str(self.ground)
         out["vehicle"] = str(self.vehicle)
         return out
+
+
+#: Largest ``--links`` count.
+MAX_LINKS = 64
+
+
+def check_link_count(count: int) -> None:
+    """Raise :class:`ConfigError` unless *count* is a valid ``--links`` value (1..MAX_LINKS)."""
+    if not 1 <= count <= MAX_LINKS:
+        raise ConfigError(f"invalid --links {count}: must be in 1..{MAX_LINKS}")
+
+
+def numbered_path(path: str, number: int) -> str:
+    """Insert ``-NUMBER`` before the extension: ``stats.json`` -> ``stats-3.json``."""
+    root, ext = os.path.splitext(path)
+    return f"{root}-{number}{ext}"
+
+
+def replicate_links(cfg: LinkConfig, count: int) -> list[LinkConfig]:
+    """Configurations of ``--links count`` independent links derived from *cfg*.
+
+    Link ``k`` (0-based) uses the ground and vehicle ports ``+ k`` (a ``udpin`` port 0
+    stays 0: every link gets its own free port), seed ``cfg.seed + k`` and, for
+    ``count > 1``, the stats file :func:`numbered_path` ``(cfg.stats_json, k + 1)``.
+    ``count == 1`` returns ``[cfg]`` unchanged.
+
+    Raises
+    ------
+    ConfigError
+        If *count* is out of range, a port would exceed 65535, or the ground ports of
+        some link are the vehicle ports of another (datagrams would cross links).
+    """
+    check_link_count(count)
+    if count == 1:
+        return [cfg]
+    for ep, what in ((cfg.ground, "ground"), (cfg.vehicle, "vehicle")):
+        if ep.port and ep.port + count - 1 > 65535:
+            raise ConfigError(f"invalid --{what} {ep}: port {ep.port} + {count - 1} exceeds 65535 "
+                              f"with --links {count}")
+    if _ranges_overlap(cfg.ground, cfg.vehicle, count):
+        raise ConfigError(f"--ground {cfg.ground} and --vehicle {cfg.vehicle}: the port ranges of "
+                          f"--links {count} overlap")
+    return [
+        replace(
+            cfg,
+            ground=_shifted(cfg.ground, k),
+            vehicle=_shifted(cfg.vehicle, k),
+            seed=cfg.seed + k,
+            stats_json=numbered_path(cfg.stats_json, k + 1) if cfg.stats_json else None,
+        )
+        for k in range(count)
+    ]
+
+
+def _shifted(ep: Endpoint, k: int) -> Endpoint:
+    """*ep* with its port + *k* (port 0, "any free port", is kept)."""
+    return ep.with_port(ep.port + k) if ep.port else ep
+
+
+def _ranges_overlap(a: Endpoint, b: Endpoint, count: int) -> bool:
+    """Whether the port ranges ``port .. port + count - 1`` of *a* and *b* on one IP overlap."""
+    if not a.port or not b.port or a.ip != b.ip:
+        return False
+    return abs(a.port - b.port) < count

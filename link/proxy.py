@@ -16,15 +16,18 @@ release time and sends.  The margin adapts to the measured ``select`` wake-up la
 the CPU use low.  Statistics folding, the periodic report and MAVLink decoding are cut
 into small tasks that run in idle gaps of the schedule (or, if none come, forced one at a
 time); the JSON file is serialised and written by a helper thread.
+
+The loop itself lives in :class:`link.multi.LinkGroup`, which drives one or several
+independent links (``--links N``) with a single ``select``: each :class:`LinkProxy`
+contributes its sockets and per-iteration work (:meth:`LinkProxy.service`,
+:meth:`LinkProxy.run_idle_task`, :meth:`LinkProxy.decode_some`), the group applies one
+spin margin policy (:class:`SpinMargin`) to the earliest release of all links.
 """
 
 from __future__ import annotations
 
 import ctypes
-import gc
 import os
-import select
-import signal
 import socket
 import struct
 import sys
@@ -32,13 +35,16 @@ import time
 from collections import deque
 from collections.abc import Callable
 from datetime import datetime, timezone
-from types import FrameType
-from typing import Any
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 from link.config import ConfigError, Endpoint, LinkConfig
 from link.decode import MessageCounter
 from link.lane import INF, Address, Lane
 from link.stats import BackgroundWriter, write_json_atomic
+
+if TYPE_CHECKING:
+    from link.multi import LinkGroup
 
 #: Linux values (the ``socket`` module does not export them on every Python).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -80,6 +86,54 @@ SWITCH_INTERVAL = 0.0002
 _TIMESPEC = struct.Struct("@qq")
 
 
+class SpinMargin:
+    """Adaptive busy-wait margin of one ``select`` loop and its wake-up counters.
+
+    One instance is shared by every link driven by the same loop.
+
+    Parameters
+    ----------
+    spin_ms : float
+        Upper bound of the margin (milliseconds, ``--spin-ms``).
+
+    Attributes
+    ----------
+    value : float
+        Current margin (s): the loop sleeps until this long before the next release.
+    limit : float
+        Upper bound (s).
+    sleeps, spin_polls : int
+        Number of ``select`` sleeps and of zero-timeout polls within the margin.
+    """
+
+    __slots__ = ("value", "limit", "sleeps", "spin_polls")
+
+    def __init__(self, spin_ms: float) -> None:
+        self.limit = spin_ms / 1e3
+        self.value = min(self.limit, INITIAL_MARGIN)
+        self.sleeps = 0
+        self.spin_polls = 0
+
+    def adapt(self, overshoot: float) -> None:
+        """Track the :data:`SPIN_QUANTILE` quantile of the ``select`` wake-up lateness.
+
+        Stochastic quantile estimation: the margin moves up by ``q * step`` when a wake-up
+        was later than the margin and down by ``(1 - q) * step`` otherwise; it is clamped
+        to ``[MIN_MARGIN, spin_ms]``.
+
+        Parameters
+        ----------
+        overshoot : float
+            How much later than requested ``select`` returned (s).
+        """
+        m = self.value
+        if overshoot > m:
+            m += SPIN_QUANTILE * MARGIN_STEP
+        else:
+            m -= (1.0 - SPIN_QUANTILE) * MARGIN_STEP
+        self.value = min(max(m, MIN_MARGIN), self.limit)
+
+
 class LinkProxy:
     """UDP proxy between a ground station and a vehicle with emulated link impairments.
 
@@ -89,6 +143,8 @@ class LinkProxy:
         Validated configuration.
     log : callable, optional
         Receives each stderr line (default: write to ``sys.stderr`` and flush).
+    label : str, optional
+        Prefix of this link's stderr lines (default ``"link"``; ``"link[K]"`` in a group).
 
     Examples
     --------
@@ -98,15 +154,19 @@ class LinkProxy:
     0
     """
 
-    def __init__(self, config: LinkConfig, log: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self, config: LinkConfig, log: Callable[[str], None] | None = None, label: str = "link"
+    ) -> None:
         self.config = config
+        self.label = label
         self._log = log or _stderr_line
-        self._stopping = False
-        self._max_margin = config.spin_ms / 1e3
-        self._margin = min(self._max_margin, INITIAL_MARGIN)
+        #: the loop's margin; a :class:`link.multi.LinkGroup` shares one among its links
+        self.margin = SpinMargin(config.spin_ms)
+        self.group: LinkGroup | None = None
+        #: set by :meth:`stop` (a group created afterwards does not start forwarding)
+        self.stop_requested = False
         self._offset = 0.0
-        self._counters = {"stamp_fallbacks": 0, "sleeps": 0, "spin_polls": 0, "tasks": 0,
-                          "forced_tasks": 0}
+        self._counters = {"stamp_fallbacks": 0, "tasks": 0, "forced_tasks": 0}
         self._task_max = 0.0
         self._tasks: deque[Callable[[], None]] = deque()
         self._task_since = INF
@@ -117,8 +177,6 @@ class LinkProxy:
         self.ground_address: Endpoint = config.ground
         self.vehicle_address: Endpoint = config.vehicle
         self._socks: list[socket.socket] = []
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
         self._writer: BackgroundWriter | None = None
         self._parts: dict[str, dict[str, Any]] = {}
         self.up: Lane | None = None
@@ -130,6 +188,11 @@ class LinkProxy:
         self._blackout_possible = bool(config.blackouts)
 
     # ------------------------------------------------------------------ setup
+    @property
+    def is_open(self) -> bool:
+        """Whether :meth:`bind` has run (and :meth:`close` has not)."""
+        return bool(self._socks)
+
     def open(self) -> None:
         """Create and bind the sockets and write the initial JSON document.
 
@@ -138,6 +201,17 @@ class LinkProxy:
         ConfigError
             If an address cannot be bound (e.g. port in use) or the stats file is not
             writable.
+        """
+        self.bind()
+        self.write_initial()
+
+    def bind(self) -> None:
+        """Create and bind the sockets, create the lanes and start the clocks.
+
+        Raises
+        ------
+        ConfigError
+            If an address cannot be bound (e.g. port in use); nothing stays open then.
         """
         cfg = self.config
         try:
@@ -152,13 +226,20 @@ class LinkProxy:
         if cfg.decode:
             for lane in (self.up, self.down):
                 lane.decoder = MessageCounter(lane.stats.messages)
-        self._wake_r, self._wake_w = socket.socketpair()
-        for s in (self._wake_r, self._wake_w):
-            s.setblocking(False)
         self._t0 = time.monotonic()
         self._blackout_windows = [(self._t0 + s, self._t0 + s + d) for s, d in cfg.blackouts]
         self._cpu0 = os.times()
         self._started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+    def write_initial(self) -> None:
+        """Write the initial (``final: false``) JSON document if ``--stats-json`` is set.
+
+        Raises
+        ------
+        ConfigError
+            If the file is not writable (the sockets are closed then).
+        """
+        cfg = self.config
         if cfg.stats_json:
             try:
                 write_json_atomic(cfg.stats_json, self.stats_doc(final=False))
@@ -175,12 +256,12 @@ class LinkProxy:
         if ep.mode == "udpin":
             bind_addr: Address = (ep.ip, ep.port)
             if not ep.is_loopback:
-                self._log(f"link: warning: binding to {ep.ip}: reachable from the network")
+                self._warn(f"binding to {ep.ip}: reachable from the network")
         else:
             bind_addr = ("127.0.0.1" if ep.is_loopback else "0.0.0.0", 0)
             if not ep.is_loopback:
-                self._log(f"link: warning: {what} {ep} is not a loopback address: binding 0.0.0.0, "
-                          "reachable from the network")
+                self._warn(f"{what} {ep} is not a loopback address: binding 0.0.0.0, "
+                           "reachable from the network")
         try:
             sock.bind(bind_addr)
         except OSError as exc:
@@ -205,11 +286,19 @@ class LinkProxy:
 
     def ready_line(self) -> str:
         """The startup line (printed once the sockets are bound)."""
+        return (f"link: ground {self.ground_address} <-> vehicle {self.vehicle_address}, "
+                f"{self.settings_text()}")
+
+    def settings_text(self, seed: str | None = None) -> str:
+        """The impairment part of the startup line (delays, then any extras and the seed).
+
+        Parameters
+        ----------
+        seed : str, optional
+            Text shown for the seed (default: this link's seed).
+        """
         cfg = self.config
-        line = (
-            f"link: ground {self.ground_address} <-> vehicle {self.vehicle_address}, "
-            f"uplink {cfg.uplink.delay * 1e3:.1f} ms, downlink {cfg.downlink.delay * 1e3:.1f} ms"
-        )
+        line = f"uplink {cfg.uplink.delay * 1e3:.1f} ms, downlink {cfg.downlink.delay * 1e3:.1f} ms"
         extras = []
         for name, d in (("uplink", cfg.uplink), ("downlink", cfg.downlink)):
             if d.jitter:
@@ -223,126 +312,109 @@ class LinkProxy:
         for start, length in cfg.blackouts:
             extras.append(f"blackout ({cfg.blackout_direction}) {start:g}-{start + length:g} s")
         if extras:
-            line += ", " + ", ".join(extras) + f", seed {cfg.seed}"
+            line += ", " + ", ".join(extras) + f", seed {cfg.seed if seed is None else seed}"
         return line
 
     # ------------------------------------------------------------------ running
     def run(self) -> int:
         """Forward until stopped; print the final summary and write the JSON.
 
+        Runs a :class:`link.multi.LinkGroup` of this one link (binding first if needed).
+
         Returns
         -------
         int
             Exit status (0).
         """
-        if self.up is None:
-            self.open()
-        restore = self._install_signals()
-        _reduce_timer_slack()
-        # the writer thread must not hold the GIL for long when the loop wakes up
-        sys.setswitchinterval(SWITCH_INTERVAL)
-        self._writer = BackgroundWriter(self.config.stats_json, self._log)
-        gc.collect()
-        gc.freeze()
-        self._sync_clock()
-        self._log(self.ready_line())
-        try:
-            self._loop()
-        finally:
-            restore()
-            self._finish()
-        return 0
+        from link.multi import LinkGroup  # imported late: link.multi imports this module
+
+        return LinkGroup([self], self._log).run()
 
     def stop(self) -> None:
         """Ask the loop to stop (safe from signal handlers and other threads)."""
-        self._stopping = True
-        if self._wake_w is not None:
-            try:
-                self._wake_w.send(b"\0")
-            except OSError:
-                pass
+        self.stop_requested = True
+        if self.group is not None:
+            self.group.stop()
 
-    def _install_signals(self) -> Callable[[], None]:
-        """Install SIGINT/SIGTERM handlers; return a function restoring the old ones."""
+    def start_running(self) -> None:
+        """Prepare to forward: writer thread, clock offset (called once, before the loop)."""
+        self._writer = BackgroundWriter(self.config.stats_json, self._log)
+        self._sync_clock()
 
-        def handler(_signum: int, _frame: FrameType | None) -> None:
-            self._stopping = True
-
-        def toggle(_signum: int, _frame: FrameType | None) -> None:
-            self.set_blackout(not self._blackout_manual)
-
-        assert self._wake_w is not None
-        try:
-            old_fd = signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
-        except ValueError:  # not the main thread: rely on stop()
-            return lambda: None
-        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-        old[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, toggle)
-
-        def restore() -> None:
-            signal.set_wakeup_fd(old_fd)
-            for s, h in old.items():
-                signal.signal(s, h)
-
-        return restore
-
-    def _loop(self) -> None:
-        """The forwarding loop (see the module docstring)."""
-        assert self.up is not None and self.down is not None
-        up, down = self.up, self.down
-        gsock, vsock = self._socks
-        rlist = [gsock, vsock, self._wake_r]
-        mono = time.monotonic
-        sel = select.select
-        learn_ground = self.config.ground.mode == "udpin"
-        learn_vehicle = self.config.vehicle.mode == "udpin"
-        counters = self._counters
-        now = mono()
+    def start_schedule(self, now: float) -> None:
+        """Arm the housekeeping and report timers (the loop starts at *now*, monotonic s)."""
         interval = self.config.stats_interval
         self._period = min(HOUSEKEEPING_PERIOD, interval) if interval > 0 else HOUSEKEEPING_PERIOD
         self._next_housekeeping = now + self._period
         self._next_report = now + interval if interval > 0 else INF
         self._last_report = now
-        while not self._stopping:
-            now = mono()
-            nxt = min(up.release_due(now), down.release_due(now))
-            if now >= self._next_housekeeping:
-                self._queue_housekeeping(now)
-            wait = nxt - mono()
-            if self._tasks and (
-                wait > self._margin + TASK_SLACK or now - self._task_since > FORCE_AFTER
-            ):
-                self._run_task(forced=wait <= self._margin + TASK_SLACK)
-                continue
-            if wait > DECODE_SLACK and self._decode():
-                timeout = 0.0  # poll the sockets between decoding bursts
-            elif wait > self._margin:  # sleep until the spin margin, a datagram or
-                timeout = min(  # the next housekeeping round
-                    wait - self._margin, MAX_WAIT, self._next_housekeeping - now + 1e-4
-                )
-                counters["sleeps"] += 1
-            else:  # within the spin margin: poll until the release time
-                timeout = 0.0
-                counters["spin_polls"] += 1
-            t_sel = mono()
-            ready = sel(rlist, [], [], timeout)[0]
-            if timeout > 0.0 and not ready:
-                self._adapt_margin(mono() - t_sel - timeout)
-            for s in ready:
-                if s is gsock:
-                    self._drain(gsock, up, down if learn_ground else None)
-                elif s is vsock:
-                    self._drain(vsock, down, up if learn_vehicle else None)
-                else:
-                    self._drain_wake()
+
+    @property
+    def next_housekeeping(self) -> float:
+        """Time (monotonic s) of the next housekeeping round."""
+        return self._next_housekeeping
+
+    def readers(self) -> list[tuple[socket.socket, Callable[[], None]]]:
+        """This link's sockets, each with the call that drains it into its lane."""
+        assert self.up is not None and self.down is not None
+        gsock, vsock = self._socks
+        learn_ground = self.config.ground.mode == "udpin"
+        learn_vehicle = self.config.vehicle.mode == "udpin"
+        return [
+            (gsock, partial(self._drain, gsock, self.up, self.down if learn_ground else None)),
+            (vsock, partial(self._drain, vsock, self.down, self.up if learn_vehicle else None)),
+        ]
+
+    def service(self, now: float) -> float:
+        """Release what is due on both lanes and queue housekeeping if its time has come.
+
+        Parameters
+        ----------
+        now : float
+            Current time (monotonic s).
+
+        Returns
+        -------
+        float
+            Release time (monotonic s) of this link's next queued datagram, ``inf`` if none.
+        """
+        assert self.up is not None and self.down is not None
+        nxt = min(self.up.release_due(now), self.down.release_due(now))
+        if now >= self._next_housekeeping:
+            self._queue_housekeeping(now)
+        return nxt
+
+    def run_idle_task(self, now: float, idle: bool) -> bool:
+        """Run this link's oldest queued task if there is idle time or it waited too long.
+
+        Parameters
+        ----------
+        now : float
+            Time (monotonic s) the loop iteration started.
+        idle : bool
+            Whether the next release (of any link) leaves time for a task.
+
+        Returns
+        -------
+        bool
+            Whether a task ran.
+        """
+        if not self._tasks or not (idle or now - self._task_since > FORCE_AFTER):
+            return False
+        self._run_task(forced=not idle)
+        return True
 
     def set_blackout(self, on: bool) -> None:
         """Start or end a blackout by hand (SIGUSR1 toggles it)."""
         self._blackout_manual = on
         self._blackout_possible = on or bool(self._blackout_windows)
         dropped = self._blackout_dropped
-        self._log(f"link: blackout {'on' if on else 'off'} ({self.config.blackout_direction}); dropped so far "
+        self._log(f"{self.label}: blackout {'on' if on else 'off'} ({self.config.blackout_direction}); dropped so far "
                   f"uplink {dropped['uplink']}, downlink {dropped['downlink']}")
+
+    def toggle_blackout(self) -> None:
+        """Start a blackout by hand, or end it if one is on (SIGUSR1)."""
+        self.set_blackout(not self._blackout_manual)
 
     def _blacked_out(self, lane: Lane, now: float) -> bool:
         """Whether a datagram of *lane* arriving at *now* falls into a blackout."""
@@ -352,25 +424,6 @@ class LinkProxy:
         if self._blackout_manual:
             return True
         return any(start <= now < end for start, end in self._blackout_windows)
-
-    def _adapt_margin(self, overshoot: float) -> None:
-        """Track the :data:`SPIN_QUANTILE` quantile of the ``select`` wake-up lateness.
-
-        Stochastic quantile estimation: the margin moves up by ``q * step`` when a wake-up
-        was later than the margin and down by ``(1 - q) * step`` otherwise; it is clamped
-        to ``[MIN_MARGIN, spin_ms]``.
-
-        Parameters
-        ----------
-        overshoot : float
-            How much later than requested ``select`` returned (s).
-        """
-        m = self._margin
-        if overshoot > m:
-            m += SPIN_QUANTILE * MARGIN_STEP
-        else:
-            m -= (1.0 - SPIN_QUANTILE) * MARGIN_STEP
-        self._margin = min(max(m, MIN_MARGIN), self._max_margin)
 
     def _drain(self, sock: socket.socket, lane: Lane, learner: Lane | None) -> None:
         """Read up to :data:`RECV_BATCH` datagrams from *sock* into *lane*.
@@ -413,15 +466,6 @@ class LinkProxy:
                 learner.dest = addr
             lane.ingest(data, stamp)
 
-    def _drain_wake(self) -> None:
-        """Empty the signal wake-up socket."""
-        assert self._wake_r is not None
-        try:
-            while self._wake_r.recv(512):
-                pass
-        except OSError:
-            pass
-
     # ------------------------------------------------------------------ idle work
     def _queue_housekeeping(self, now: float) -> None:
         """Queue the periodic tasks (each is short; they run in idle gaps)."""
@@ -451,7 +495,7 @@ class LinkProxy:
         self._counters["forced_tasks"] += forced
         self._task_since = done if self._tasks else INF
 
-    def _decode(self) -> bool:
+    def decode_some(self) -> bool:
         """Decode MAVLink for at most :data:`DECODE_BUDGET`; return whether work was done."""
         assert self.up is not None and self.down is not None
         worked = False
@@ -467,7 +511,7 @@ class LinkProxy:
         now = time.monotonic()
         elapsed, self._last_report = now - self._last_report, now
         line = (
-            f"link: {now - self._t0:.0f}s {self.up.stats.interval_line(elapsed)} | "
+            f"{self.label}: {now - self._t0:.0f}s {self.up.stats.interval_line(elapsed)} | "
             f"{self.down.stats.interval_line(elapsed)} | cpu {self._cpu_percent():.0f}%"
         )
         if self._writer is not None:
@@ -497,7 +541,7 @@ class LinkProxy:
 
     def _warn(self, message: str) -> None:
         """Print a warning line."""
-        self._log(f"link: warning: {message}")
+        self._log(f"{self.label}: warning: {message}")
 
     # ------------------------------------------------------------------ results
     def _cpu_percent(self) -> float:
@@ -549,14 +593,18 @@ class LinkProxy:
             },
             "scheduler": {
                 "spin_ms": self.config.spin_ms,
-                "spin_margin_ms": round(self._margin * 1e3, 3),
+                "spin_margin_ms": round(self.margin.value * 1e3, 3),
                 "kernel_timestamps": self.config.kernel_timestamps,
                 "task_max_ms": round(self._task_max * 1e3, 3),
-                **self._counters,
+                "stamp_fallbacks": self._counters["stamp_fallbacks"],
+                "sleeps": self.margin.sleeps,  # of the whole loop (shared in a group)
+                "spin_polls": self.margin.spin_polls,
+                "tasks": self._counters["tasks"],
+                "forced_tasks": self._counters["forced_tasks"],
             },
         }
 
-    def _finish(self) -> None:
+    def finish(self) -> None:
         """Final summary, final JSON, close sockets."""
         if self._writer is not None:
             self._writer.close()  # before the final write, so it cannot overwrite it
@@ -568,11 +616,11 @@ class LinkProxy:
             if not self.config.quiet:
                 wall = time.monotonic() - self._t0
                 self._log(
-                    f"link: stopped after {wall:.1f} s, cpu {self._cpu_percent():.1f}% "
+                    f"{self.label}: stopped after {wall:.1f} s, cpu {self._cpu_percent():.1f}% "
                     "of one core"
                 )
-                self._log(f"link: {self.up.stats.final_line()}")
-                self._log(f"link: {self.down.stats.final_line()}")
+                self._log(f"{self.label}: {self.up.stats.final_line()}")
+                self._log(f"{self.label}: {self.down.stats.final_line()}")
             if self.config.stats_json:
                 try:
                     write_json_atomic(self.config.stats_json, self.stats_doc(final=True))
@@ -582,11 +630,9 @@ class LinkProxy:
 
     def close(self) -> None:
         """Close all sockets (idempotent)."""
-        for s in [*self._socks, self._wake_r, self._wake_w]:
-            if s is not None:
-                s.close()
+        for s in self._socks:
+            s.close()
         self._socks = []
-        self._wake_r = self._wake_w = None
 
 
 def _peer(ep: Endpoint) -> Address | None:

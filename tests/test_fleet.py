@@ -1,7 +1,7 @@
 """One ground-station process flying several vehicles, each through its own link (issue: many vehicles).
 
 ``gcs demo --vehicles N`` starts one ``sitl_vehicle --vehicles N`` process (system ids 1..N, placed
-``--spacing`` m apart east), N ``link`` processes and one ``gcs fly --connect ... --connect ...``; every
+``--spacing`` m apart east), one ``link --links N`` process and one ``gcs fly --connect ... --connect ...``; every
 vehicle flies its own copy of the mission centred where it stands.  The fleet size benchmark is
 ``tests/bench/bench_fleet.py``.
 """
@@ -38,8 +38,13 @@ def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: P
         assert (out / v["dir"] / "flight.tlog").stat().st_size > 10_000
     assert summary["skipped_ticks"] < 10
     assert summary["late_ticks"] < 0.05 * 3 * 12 * 100
-    assert summary["exit_codes"] == {"gcs": 0, "link-1": 0, "link-2": 0, "link-3": 0, "sitl_vehicle": 0}
+    assert summary["exit_codes"] == {"gcs": 0, "link": 0, "sitl_vehicle": 0}  # three processes
     assert set(summary["cpu_percent"]) == set(summary["exit_codes"])
+    # each vehicle had its own link: its own statistics, its own uplink delay
+    for k in (1, 2, 3):
+        uplink = json.loads((out / f"link_stats-{k}.json").read_text())["uplink"]
+        assert uplink["packets_out"] > 800
+        assert uplink["delay_ms"]["p50"] == pytest.approx(100.0, abs=2.0)
     assert (out / "fleet.png").stat().st_size > 10_000
     assert no_stray_processes(out)
 
