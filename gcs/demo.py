@@ -33,11 +33,11 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def free_udp_port_block(count: int) -> int:
-    """The first of ``count`` consecutive UDP ports on 127.0.0.1 that are all free right now."""
+def free_udp_port_block(count: int, avoid: range = range(0)) -> int:
+    """The first of ``count`` consecutive UDP ports on 127.0.0.1 that are all free right now (none in ``avoid``)."""
     for _ in range(200):
         base = free_udp_port()
-        if base + count > 65535:
+        if base + count > 65535 or (base < avoid.stop and avoid.start < base + count):
             continue
         held = []
         try:
@@ -171,7 +171,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
     vehicles = getattr(args, "vehicles", 1)
     vehicle_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
-    ground_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
+    ground_port = free_udp_port_block(vehicles, range(vehicle_port, vehicle_port + vehicles)) if vehicles > 1 \
+        else free_udp_port()
     ground_ports = [ground_port + k for k in range(vehicles)]
     py = sys.executable
     tau = config.controller.tau

@@ -32,7 +32,7 @@ from gcs.flight import (
     frozen_heap,
     read_series,
 )
-from gcs.mavlink_client import ConnectionFailed, mavlink, wait_any_readable
+from gcs.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.results import write_json
 
 
@@ -74,15 +74,18 @@ class SlotClock:
         return self.t0 + self.slot * self.period / self.vehicles
 
     def wait(self, clients: list) -> float:
-        """Read telemetry from the clients until the next slot is due; the time it is then."""
+        """Read telemetry from the clients until the next slot is due; the time it is then.
+
+        Only the clients that select() reports readable are read (polling all N at every slot cost more
+        than the computations themselves at N = 10).
+        """
         due = self.due()
         while True:
-            for client in clients:
-                client.poll()
             left = due - time.monotonic()
+            for client in readable_clients(clients, left):
+                client.poll()
             if left <= 0:
                 return time.monotonic()
-            wait_any_readable(clients, left)
 
     def advance(self) -> None:
         """On to the next slot."""

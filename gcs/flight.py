@@ -33,6 +33,7 @@ from gcs.controller import ControllerConfig, GroundController
 from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.metrics import COLUMNS, compute_metrics
 from gcs.results import write_figures, write_json, write_series
+from gcs.stability import check_sampled_predictor
 from gcs.trajectory import LemniscateMission
 
 FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
@@ -119,6 +120,12 @@ class FlightConfig:
     signing_key: bytes | None = field(default=None, repr=False)
     label: str = ""
     stop_unused_streams: bool = False
+
+    def __post_init__(self) -> None:
+        if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
+            raise ValueError(f"loop rate must be a positive number of Hz, got {self.rate_hz}")
+        if self.controller.uses_predictor:  # Lemma 3 holds (ControllerConfig); now at this loop's period
+            check_sampled_predictor(self.controller.tau, self.controller.resolved_predictor_gains, 1.0 / self.rate_hz)
 
 
 def _say(config: FlightConfig, text: str) -> None:
@@ -313,12 +320,16 @@ def _identify(rows: list[tuple], window: tuple[float, float], delay_s: float) ->
     if not rows:
         return None
     data = np.array(rows, dtype=float)
+    data = data[np.all(np.isfinite(data), axis=1)]
     col = {n: i for i, n in enumerate(FLIGHT_COLUMNS)}
     t = data[:, col["t"]]
     m = (t >= window[0]) & (t <= window[1])
-    est = identify_attitude_lag(
-        t[m], data[m][:, [col["roll_cmd"], col["pitch_cmd"]]], data[m][:, [col["roll"], col["pitch"]]], delay_s
-    )
+    try:
+        est = identify_attitude_lag(
+            t[m], data[m][:, [col["roll_cmd"], col["pitch_cmd"]]], data[m][:, [col["roll"], col["pitch"]]], delay_s
+        )
+    except (np.linalg.LinAlgError, ValueError):  # degenerate data: nothing to identify
+        return None
     return None if est is None else est.as_dict()
 
 
@@ -604,6 +615,10 @@ class MissionFlight:
         t_meas = tel.position_time - self.t0
         step = controller.update(t, measured, measured_time=t_meas)
         cmd = step.command
+        if not all(math.isfinite(v) for v in (cmd.roll, cmd.pitch, cmd.yaw, cmd.thrust_accel)):
+            self.failure = "controller output not finite (predictor or law diverged)"  # nothing sent
+            self.diverged_at = t
+            return False
         q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
         # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
         type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))

@@ -571,6 +571,26 @@ class VehicleClient:
         )
 
 
+def readable_clients(clients: list[VehicleClient], timeout: float) -> list[VehicleClient]:
+    """The clients with data waiting, after at most ``timeout`` [s] (one select; a client without a
+    pollable descriptor, e.g. some serial ports, always counts as readable)."""
+    by_fd: dict[int, VehicleClient] = {}
+    always = []
+    for client in clients:
+        fd = getattr(client.conn, "fd", None)
+        if fd is None:
+            always.append(client)
+        else:
+            by_fd[fd] = client
+    if always:
+        timeout = 0.0
+    try:
+        ready, _, _ = select.select(list(by_fd), [], [], max(timeout, 0.0))
+    except (OSError, ValueError):
+        return list(clients)
+    return always + [by_fd[fd] for fd in ready]
+
+
 def wait_any_readable(clients: tuple[VehicleClient, ...] | list[VehicleClient], timeout: float) -> None:
     """Block until one of the clients may have data or ``timeout`` [s] passes (one select over all)."""
     if timeout <= 0:

@@ -23,6 +23,7 @@ import numpy as np
 
 from gcs.controller import ControllerConfig, GroundController
 from gcs.metrics import COLUMNS, FlightMetrics, compute_metrics
+from gcs.stability import check_sampled_predictor
 from gcs.trajectory import LemniscateMission
 from sitl_vehicle.dynamics import (
     CRASH_IMPACT_SPEED_M_S,
@@ -106,6 +107,9 @@ class SimulationConfig:
             raise ValueError(f"dt must be in (0, 0.01] s, got {self.dt}")
         if not (0 < self.control_rate_hz <= 1.0 / self.dt + 1e-9):
             raise ValueError(f"control rate must be in (0, {1.0 / self.dt:g}] Hz, got {self.control_rate_hz}")
+        if self.controller.uses_predictor:  # Lemma 3 holds (ControllerConfig); now at this loop's period
+            check_sampled_predictor(self.controller.tau, self.controller.resolved_predictor_gains,
+                                    1.0 / self.control_rate_hz)
         if self.mass_error <= -1.0:
             raise ValueError(f"mass error must be > -1, got {self.mass_error}")
         if self.measurement_stamps not in ("taken", "arrival"):

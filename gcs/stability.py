@@ -14,6 +14,7 @@ import math
 import sys
 from collections.abc import Sequence
 
+import numpy as np
 from scipy.special import lambertw
 
 LEMMA3_LIMIT = math.pi / 2.0
@@ -86,6 +87,58 @@ def check_predictor_gains(tau: float, gains: Sequence[float]) -> None:
             raise UnstablePredictorGains(
                 f"Lemma 3 violated: tau*k_{i} = {tau:g} s * {k:g} 1/s = {tau * k:.4g} >= pi/2; "
                 f"the predictor diverges (need k_{i} < pi/(2 tau) = {LEMMA3_LIMIT / tau:.4g} 1/s)"
+            )
+
+
+def sampled_error_radius(tau: float, k: float, period: float) -> float:
+    """Spectral radius of one error channel of eq. (7) as the ground loop runs it, sampled every ``period``.
+
+    The loop holds the injected error over each period and reads a_p(t - tau) from the prediction history by
+    linear interpolation (README design item 7), so with d = tau / period = m + f (m whole, 0 <= f < 1) the
+    error x of a channel x' = -k x(t - tau) obeys, tick to tick,
+    x[n+1] = x[n] - k T ((1 - f) x[n-m] + f x[n-m-1]): the sampled counterpart of Lemma 3's scalar
+    equation.  It is stable iff the radius is < 1.  For a period much shorter than tau it tends to Lemma 3;
+    with tau of the order of the period or shorter, a large k (the paper's e^-1 / tau) breaks it even
+    though tau k < pi/2.
+
+    Parameters
+    ----------
+    tau : float
+        Predictor horizon [s].
+    k : float
+        Predictor gain [1/s].
+    period : float
+        Ground loop period T [s].
+    """
+    d = tau / period
+    m = int(math.floor(d + 1e-12))
+    f = max(0.0, d - m)
+    kt = k * period
+    # characteristic polynomial z^(m+2) - z^(m+1) + kT (1 - f) z + kT f, highest power first
+    coeffs = np.zeros(m + 3)
+    coeffs[0], coeffs[1] = 1.0, -1.0
+    coeffs[m + 1] += kt * (1.0 - f)
+    coeffs[m + 2] += kt * f
+    return float(np.max(np.abs(np.roots(coeffs))))
+
+
+def check_sampled_predictor(tau: float, gains: Sequence[float], period: float) -> None:
+    """Refuse predictor gains whose sampled error recurrence (:func:`sampled_error_radius`) diverges.
+
+    Raises
+    ------
+    UnstablePredictorGains
+        The message names the gain, tau, the loop period and the radius.
+    """
+    if not (period > 0.0 and math.isfinite(period)) or tau <= 0.0:
+        return
+    for i, k in enumerate(gains, start=1):
+        radius = sampled_error_radius(tau, k, period)
+        if radius >= 1.0:
+            raise UnstablePredictorGains(
+                f"the sampled predictor diverges: k_{i} = {k:g} 1/s with tau = {tau:g} s at a {1.0 / period:g} Hz "
+                f"loop (k T = {k * period:.3g}) gives an error radius {radius:.3g} >= 1 although tau*k < pi/2; "
+                "lower --k or raise the loop rate"
             )
 
 

@@ -73,3 +73,22 @@ def test_the_same_vehicle_twice_is_refused(tmp_path: Path) -> None:
                    "--out", str(tmp_path / "fly"), timeout=30)
     assert proc.returncode == 2
     assert "the same --connect given twice" in proc.stderr
+
+
+@pytest.mark.slow
+def test_ten_vehicles_fly_the_whole_mission_on_time(tmp_path: Path) -> None:
+    """The issue's target: N >= 10 from one ground station at 100 Hz, all bounded, the ticks on time."""
+    out = tmp_path / "fleet10"
+    proc = run_demo(out, "--vehicles", "10", "--no-offline", timeout=400)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["all_bounded"] is True
+    assert sorted(v["sysid"] for v in summary["per_vehicle"]) == list(range(1, 11))
+    for v in summary["per_vehicle"]:
+        assert v["rms_position_error_m"] < 0.002, v  # the paper's sub-millimetre tracking, each vehicle
+        assert v["achieved_rate_hz"] > 98.0, v
+    setpoints = 10 * 50 * 100
+    # this VM stalls every process for 15-20 ms now and then, which makes every vehicle's slot in it late:
+    # allow those, not a loop that cannot keep up (that shows as a high p99 and thousands of late ticks)
+    assert summary["late_ticks"] + summary["skipped_ticks"] < 0.02 * setpoints
+    assert summary["lateness_ms"]["p99"] < 3.0

@@ -182,3 +182,53 @@ def test_controller_config_refuses_unstable_gains():
     for tau in (0.02, 0.1, 0.5):
         cfg = ControllerConfig(scheme="paper", tau=tau)
         assert cfg.resolved_predictor_gains == pytest.approx((math.exp(-1) / tau,) * 8)
+
+
+def _sampled_predictor_error(tau: float, k: float, period: float, duration: float) -> float:
+    """Run eq. (7) at a ground-loop period on a vehicle at rest, started 0.1 m off in z; |error| at the end."""
+    from gcs.predictor import StatePredictor
+
+    predictor = StatePredictor(tau=tau, gains=[k] * 8)
+    predictor.reset(0.0, [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    t = 0.0
+    for _ in range(int(round(duration / period))):
+        predictor.measure(t, [0.0] * 8)  # the true state: at rest at the origin
+        predictor.step(period, (0.0, 0.0), (0.0, 0.0))
+        t += period
+    return max(abs(v) for v in predictor.predicted_state[:4])
+
+
+def test_sampled_predictor_condition_tends_to_lemma3_for_short_periods() -> None:
+    from gcs.stability import sampled_error_radius
+
+    tau = 0.1
+    limit = math.pi / (2 * tau)
+    assert sampled_error_radius(tau, 0.97 * limit, 1e-4) < 1.0 < sampled_error_radius(tau, 1.03 * limit, 1e-4)
+
+
+def test_sampled_predictor_diverges_where_the_condition_says_although_lemma3_holds() -> None:
+    from gcs.stability import UnstablePredictorGains, check_sampled_predictor, sampled_error_radius
+
+    tau, period = 0.015, 0.01  # a delay of 1.5 loop periods; Lemma 3 allows k < 104.7 1/s
+    stable_k, unstable_k = 80.0, 90.0
+    assert tau * unstable_k < math.pi / 2
+    assert sampled_error_radius(tau, stable_k, period) < 1.0 < sampled_error_radius(tau, unstable_k, period)
+    assert _sampled_predictor_error(tau, stable_k, period, 20.0) < 1e-3  # from 0.1 m
+    assert _sampled_predictor_error(tau, unstable_k, period, 20.0) > 1.0
+    with pytest.raises(UnstablePredictorGains, match="sampled predictor diverges"):
+        check_sampled_predictor(tau, [unstable_k] * 8, period)
+    check_sampled_predictor(tau, [stable_k] * 8, period)
+
+
+def test_flight_and_simulation_refuse_a_sampled_predictor_that_diverges() -> None:
+    from gcs.controller import ControllerConfig
+    from gcs.flight import FlightConfig
+    from gcs.offline import SimulationConfig
+    from gcs.stability import UnstablePredictorGains
+
+    tiny = ControllerConfig(tau=0.0001)  # k = e^-1 / tau = 3679 1/s: Lemma 3 holds, k T = 36.8 at 100 Hz
+    with pytest.raises(UnstablePredictorGains):
+        FlightConfig(controller=tiny, rate_hz=100.0)
+    with pytest.raises(UnstablePredictorGains):
+        SimulationConfig(controller=tiny, control_rate_hz=100.0)
+    FlightConfig(controller=ControllerConfig(tau=0.1), rate_hz=100.0)
