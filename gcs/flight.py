@@ -748,6 +748,7 @@ class MissionFlight:
             measured_rtt_s=rtt,
             yaw_mode=config.controller.yaw_mode,
             estimate_bias=config.controller.estimate_bias,
+            measurement_filter_hz=config.controller.measurement_filter_hz,
             measure_delay=config.measure_delay,
             predictor_gains=list(config.controller.resolved_predictor_gains),
             b=list(config.controller.gains.b),

@@ -43,7 +43,7 @@ def stall_episodes(out: Path, rate: float, window_s: float = 0.1) -> int:
     late_col = FLIGHT_COLUMNS.index("lateness_ms")
     period = 1.0 / rate
     times = []
-    for path in sorted(out.glob("vehicle-*/timeseries.csv")):
+    for path in sorted(out.glob("vehicle-*/timeseries.csv")) or [out / "timeseries.csv"]:  # a fleet / one
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
         if len(data) < 2:
             continue
