@@ -7,6 +7,10 @@ their ready lines, runs the ground station, then stops the others
 (SIGTERM, then SIGKILL), also on Ctrl-C or when one of them dies, and says
 which one died.  Afterwards it simulates the same settings offline and
 writes a side-by-side (comparison.png, keys ``offline_*`` in summary.json).
+
+With ``--vehicles N`` it is still three processes: ``sitl_vehicle --vehicles N`` (ports V..V+N-1),
+``link --links N`` (ground ports G..G+N-1) and one ``gcs fly`` with N ``--connect`` (:mod:`gcs.fleet`);
+no offline side-by-side then.
 """
 
 from __future__ import annotations

@@ -55,6 +55,9 @@ def free_port() -> int:
 class LinkProcess:
     """A running ``python -m link`` with its stderr collected by a thread."""
 
+    #: The startup line that says the link is ready (its groups are read by the address properties).
+    ready_pattern = READY
+
     def __init__(self, args: list[str], stats_json: Path | None) -> None:
         cmd = [sys.executable, "-m", "link", *args]
         if stats_json is not None:
@@ -76,7 +79,7 @@ class LinkProcess:
             if not line:
                 break
             self.lines.append(line.rstrip("\n"))
-            m = READY.match(line)
+            m = self.ready_pattern.match(line)
             if m:
                 return m
         self.proc.kill()

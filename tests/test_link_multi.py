@@ -73,23 +73,7 @@ def port_block(count: int, hold: bool) -> tuple[int, list[socket.socket]]:
 class MultiLinkProcess(LinkProcess):
     """A ``python -m link --links N`` process (its startup line lists the port ranges)."""
 
-    READY_MULTI = re.compile(r"^link: (\d+) links, ground (\S+) <-> vehicle (\S+), ")
-
-    def _wait_ready(self, timeout: float = 15.0) -> re.Match[str]:
-        assert self.proc.stderr is not None
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not select.select([self.proc.stderr], [], [], 0.1)[0]:
-                continue
-            line = self.proc.stderr.readline()
-            if not line:
-                break
-            self.lines.append(line.rstrip("\n"))
-            m = self.READY_MULTI.match(line)
-            if m:
-                return m
-        self.proc.kill()
-        raise AssertionError(f"link did not start: {self.lines}")
+    ready_pattern = re.compile(r"^link: (\d+) links, ground (\S+) <-> vehicle (\S+), ")
 
 
 def exchange(grounds: list[socket.socket], vehicles: list[socket.socket], gport: int,
