@@ -29,6 +29,7 @@ from typing import Any
 
 os.environ["MAVLINK20"] = "1"
 
+from interop_support import free_udp_port, quat_from_euler  # noqa: E402, F401 - one copy, re-exported
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v10 import ardupilotmega as mav1  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
@@ -38,28 +39,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def rss_kb(pid: int) -> int:
     """Resident set size of a process [kB] (``VmRSS`` in /proc/PID/status)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     raise RuntimeError(f"no VmRSS for {pid}")
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
-    """(w, x, y, z) of ZYX Euler angles."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
 class Proc:

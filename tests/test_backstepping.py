@@ -6,31 +6,16 @@ import math
 
 import numpy as np
 import pytest
+from reference_plant import G, rk4
 
 from gcs.backstepping import ASSUMPTION5_MARGIN_M_S2, BacksteppingGains, backstepping_control
 from gcs.controller import ControllerConfig, GroundController
 from gcs.reduced_model import inputs_from_attitude
 from gcs.trajectory import LemniscateMission
 
-G = 9.81
 MISSION = LemniscateMission()
 #: Distinct gains so that an index mix-up cannot hide.
 GAINS = BacksteppingGains(b=(1.1, 1.7, 2.3, 2.9, 1.3, 1.9, 2.6, 3.1), c=(4.1, 3.3, 5.2, 6.1, 2.7, 4.6, 3.8, 5.5))
-
-
-def reduced_rhs(s: np.ndarray, u1, u2) -> np.ndarray:
-    """Eq. (5)/(6) (state order z, psi, dz, dpsi, x, y, dx, dy)."""
-    c, sn = math.cos(s[1]), math.sin(s[1])
-    k = u1[0] - G
-    return np.array([s[2], s[3], u1[0], u1[1], s[6], s[7], k * (c * u2[0] + sn * u2[1]), k * (sn * u2[0] - c * u2[1])])
-
-
-def rk4(s: np.ndarray, u1, u2, dt: float) -> np.ndarray:
-    k1 = reduced_rhs(s, u1, u2)
-    k2 = reduced_rhs(s + 0.5 * dt * k1, u1, u2)
-    k3 = reduced_rhs(s + 0.5 * dt * k2, u1, u2)
-    k4 = reduced_rhs(s + dt * k3, u1, u2)
-    return s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def g_np(psi: float) -> np.ndarray:

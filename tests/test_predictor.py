@@ -10,32 +10,17 @@ import math
 
 import numpy as np
 import pytest
+from reference_plant import G, rk4
 
 import gcs.predictor as predictor_module
 from gcs.predictor import OpenLoopPredictor, StatePredictor
 from gcs.reduced_model import g_matrix
 from gcs.stability import UnstablePredictorGains, decay_rate, paper_predictor_gain, simulate_error_channel
 
-G = 9.81
 HOVER = ((0.0, 0.0), (0.0, 0.0))
 
 
-# ---------------------------------------------------------------- the exact reduced plant (5)
-def reduced_rhs(s: np.ndarray, u1, u2) -> np.ndarray:
-    """Eq. (5) (state order z, psi, dz, dpsi, x, y, dx, dy)."""
-    c, sn = math.cos(s[1]), math.sin(s[1])
-    k = u1[0] - G
-    return np.array([s[2], s[3], u1[0], u1[1], s[6], s[7], k * (c * u2[0] + sn * u2[1]), k * (sn * u2[0] - c * u2[1])])
-
-
-def rk4(s: np.ndarray, u1, u2, dt: float) -> np.ndarray:
-    k1 = reduced_rhs(s, u1, u2)
-    k2 = reduced_rhs(s + 0.5 * dt * k1, u1, u2)
-    k3 = reduced_rhs(s + 0.5 * dt * k2, u1, u2)
-    k4 = reduced_rhs(s + dt * k3, u1, u2)
-    return s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
+# ---------------------------------------------------------------- inputs for the exact reduced plant (5)
 def inputs(t: float):
     """Smooth bounded open-loop inputs (Assumption 2), all channels active."""
     return (0.8 * math.sin(1.3 * t), 0.5 * math.cos(0.9 * t)), (0.1 * math.sin(0.7 * t), 0.08 * math.cos(1.1 * t))

@@ -23,28 +23,13 @@ from typing import Any
 os.environ["MAVLINK20"] = "1"
 
 import pytest  # noqa: E402
+from interop_support import deadline, free_udp_port, quat_from_euler  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 M = mavutil.mavlink
 STARTUP_TIMEOUT_S = 15.0
 HOVER_ATTITUDE = (1.0, 0.0, 0.0, 0.0)
 ALL_RATES_IGNORED = 7
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
-    """(w, x, y, z) of ZYX Euler angles."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
 class Sitl:
@@ -213,22 +198,6 @@ def sitl(*args: str) -> Iterator[Sitl]:
         if ok:
             assert rc == 0, "".join(vehicle.stderr_lines)
             assert not any("Traceback" in line for line in vehicle.stderr_lines), vehicle.stderr_lines
-
-
-@contextmanager
-def deadline(seconds: int) -> Iterator[None]:
-    """Raise TimeoutError if the block takes longer (guards pymavlink's endless waits)."""
-
-    def _raise(signum: int, frame: Any) -> None:
-        raise TimeoutError(f"took longer than {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, _raise)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 # ---------------------------------------------------------------------------- identity & commands
