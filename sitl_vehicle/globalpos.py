@@ -45,14 +45,15 @@ def send(mav: Any, name: str, ap: Any, time_boot_ms: int) -> bool:
             _cm(s[5]),
             hdg,
         )
-    elif name == "HOME_POSITION":
-        lat0, lon0, alt0 = home
+    elif name == "HOME_POSITION":  # where this vehicle started (a fleet: each its own spot of the shared frame)
+        north, east = getattr(ap, "start_xy", (0.0, 0.0))
+        lat0, lon0, alt0 = ned_to_global(home, north, east, 0.0)
         mav.home_position_send(
             int(round(lat0 * 1e7)),
             int(round(lon0 * 1e7)),
             int(round(alt0 * 1000.0)),
-            0.0,
-            0.0,
+            north,
+            east,
             0.0,
             [1.0, 0.0, 0.0, 0.0],
             0.0,

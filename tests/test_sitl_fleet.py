@@ -142,6 +142,26 @@ def test_place_sets_the_start_and_a_nonfinite_reset_returns_there() -> None:
         ap.place(0.0, math.nan)
 
 
+def test_home_position_is_each_vehicles_own_start_spot() -> None:
+    from sitl_vehicle import globalpos
+
+    sent: dict[str, Any] = {}
+
+    class Recorder:
+        def home_position_send(self, lat: int, lon: int, alt: int, x: float, y: float, *rest: Any) -> None:
+            sent.update(lat=lat, lon=lon, alt=alt, x=x, y=y)
+
+    ap = Autopilot(ARDUPILOT, ParamTable())
+    assert globalpos.send(Recorder(), "HOME_POSITION", ap, 0)
+    lon_at_origin = sent["lon"]
+    ap.place(0.0, 8.0)
+    assert globalpos.send(Recorder(), "HOME_POSITION", ap, 0)
+    assert (sent["x"], sent["y"]) == (0.0, 8.0)
+    lat0 = ARDUPILOT.home[0]
+    metres_per_deg_lon = math.radians(1.0) * globalpos.EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    assert (sent["lon"] - lon_at_origin) * 1e-7 * metres_per_deg_lon == pytest.approx(8.0, abs=0.02)
+
+
 # ---------------------------------------------------------------------------- a real process
 def _heartbeat(client: Client, sysid: int, cond: Any = None, timeout: float = 3.0) -> Any:
     """A HEARTBEAT of vehicle ``sysid`` (satisfying ``cond``), asked for with REQUEST_MESSAGE."""
