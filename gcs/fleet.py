@@ -30,7 +30,6 @@ from gcs.flight import (
     MissionFlight,
     _StopRequest,
     frozen_heap,
-    read_series,
 )
 from gcs.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.results import write_json
@@ -164,6 +163,7 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
             last_tick = [int(round(f.duration * lead.rate_hz)) for f in flights]
             stop = _StopRequest()
             active = set(range(len(flights)))
+            clients = [f.client for f in flights]  # of the active vehicles (rebuilt when one ends)
             next_report = 1.0
             while active:
                 k, tick = slots.vehicle, slots.tick
@@ -173,9 +173,10 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
                 flight = flights[k]
                 if tick >= last_tick[k]:
                     active.discard(k)
+                    clients = [flights[j].client for j in sorted(active)]
                     continue
                 scheduled = slots.due()
-                now = slots.wait([flights[j].client for j in active])
+                now = slots.wait(clients)
                 if stop.requested is not None:
                     for j in active:
                         flights[j].stop(stop.requested, now - t0)
@@ -184,6 +185,7 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
                     skipped[k] += 1
                 elif not flight.tick(now, scheduled):
                     active.discard(k)
+                    clients = [flights[j].client for j in sorted(active)]
                 if not lead.quiet and k == 0 and now - t0 >= next_report:
                     next_report += 1.0
                     sys.stderr.write(f"\rgcs: fleet t={now - t0:5.1f} s  flying {len(active)}/{len(flights)}  "
@@ -205,9 +207,7 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
 
 def _fleet_summary(flights: list[MissionFlight], summaries: list[dict], out: Path) -> dict:
     """The fleet's summary.json: per vehicle and overall (bounded, on time, CPU)."""
-    lateness = np.concatenate([
-        read_series(f.out / "timeseries.csv")[:, FLIGHT_COLUMNS.index("lateness_ms")] for f in flights
-    ] or [np.zeros(1)])
+    lateness = np.concatenate([f.series[:, FLIGHT_COLUMNS.index("lateness_ms")] for f in flights] or [np.zeros(1)])
     if lateness.size == 0:
         lateness = np.zeros(1)
     vehicles = [
@@ -266,7 +266,7 @@ def _fleet_figure(flights: list[MissionFlight], out: Path) -> list[str]:
     col = {n: i for i, n in enumerate(FLIGHT_COLUMNS)}
     fig, (trace, error) = plt.subplots(1, 2, figsize=(12, 5))
     for k, flight in enumerate(flights, start=1):
-        series = read_series(flight.out / "timeseries.csv")
+        series = flight.series
         if len(series) == 0:
             continue
         line, = trace.plot(series[:, col["y"]], series[:, col["x"]], lw=1.0, label=f"vehicle {k}")

@@ -437,7 +437,7 @@ def frozen_heap() -> Iterator[None]:
 
 
 class TickClock:
-    """A fixed-rate schedule on the monotonic clock: late ticks counted, missed slots skipped, no drift.
+    """A fixed-rate schedule on the monotonic clock: missed slots skipped (and counted), no drift.
 
     Parameters
     ----------
@@ -451,7 +451,6 @@ class TickClock:
         self.period = 1.0 / rate_hz
         self.t0 = t0
         self.tick = 0
-        self.late_ticks = 0
         self.skipped = 0
 
     def wait(self, clients: list[VehicleClient]) -> tuple[float, float]:
@@ -472,10 +471,7 @@ class TickClock:
             self.skipped += missed
             self.tick += missed
             scheduled = self.t0 + self.tick * period
-            late = now - scheduled
-        if late > 0.5 * period:
-            self.late_ticks += 1
-        return now, scheduled
+        return now, scheduled  # (a tick later than half a period is counted by the vehicle it is for)
 
     def advance(self) -> None:
         """Done with this tick."""
@@ -526,6 +522,8 @@ class MissionFlight:
         self.late_ticks = 0
         self.rtt: float | None = None
         self.closed = False
+        #: The whole time series (FLIGHT_COLUMNS), read back by :meth:`results`.
+        self.series = np.empty((0, len(FLIGHT_COLUMNS)))
 
     def say(self, text: str) -> None:
         """A progress line (unless quiet), prefixed with the vehicle's label."""
@@ -727,7 +725,7 @@ class MissionFlight:
         """Metrics, summary.json, timeseries.csv and (unless ``figures`` is False) the figures."""
         config, out, summary, mission = self.config, self.out, self.summary, self.mission
         rtt = self.rtt
-        series = read_series(out / "timeseries.csv")
+        series = self.series = read_series(out / "timeseries.csv")
         horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
         window = metrics_window(mission)
         metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, self.diverged_at, self.failure, window=window)

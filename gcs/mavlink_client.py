@@ -571,9 +571,12 @@ class VehicleClient:
         )
 
 
-def readable_clients(clients: list[VehicleClient], timeout: float) -> list[VehicleClient]:
-    """The clients with data waiting, after at most ``timeout`` [s] (one select; a client without a
-    pollable descriptor, e.g. some serial ports, always counts as readable)."""
+def readable_clients(clients: list[VehicleClient] | tuple[VehicleClient, ...], timeout: float) -> list[VehicleClient]:
+    """The clients with data waiting, after at most ``timeout`` [s] (one select over all of them).
+
+    A client without a pollable descriptor (some serial ports) always counts as readable, and then the
+    wait is at most 1 ms, so that it is read often without spinning.
+    """
     by_fd: dict[int, VehicleClient] = {}
     always = []
     for client in clients:
@@ -582,26 +585,18 @@ def readable_clients(clients: list[VehicleClient], timeout: float) -> list[Vehic
             always.append(client)
         else:
             by_fd[fd] = client
+    timeout = max(timeout, 0.0)
     if always:
-        timeout = 0.0
+        timeout = min(timeout, 0.001)
     try:
-        ready, _, _ = select.select(list(by_fd), [], [], max(timeout, 0.0))
+        ready, _, _ = select.select(list(by_fd), [], [], timeout)
     except (OSError, ValueError):
+        time.sleep(min(timeout, 0.001))
         return list(clients)
     return always + [by_fd[fd] for fd in ready]
 
 
-def wait_any_readable(clients: tuple[VehicleClient, ...] | list[VehicleClient], timeout: float) -> None:
-    """Block until one of the clients may have data or ``timeout`` [s] passes (one select over all)."""
-    if timeout <= 0:
-        return
-    fds = [fd for fd in (getattr(c.conn, "fd", None) for c in clients) if fd is not None]
-    if len(fds) < len(clients):  # e.g. a serial port without a pollable descriptor: do not block long
-        timeout = min(timeout, 0.001)
-    if not fds:
-        time.sleep(timeout)
-        return
-    try:
-        select.select(fds, [], [], timeout)
-    except (OSError, ValueError):
-        time.sleep(min(timeout, 0.001))
+def wait_any_readable(clients: list[VehicleClient] | tuple[VehicleClient, ...], timeout: float) -> None:
+    """Block until one of the clients may have data or ``timeout`` [s] passes."""
+    if timeout > 0:
+        readable_clients(clients, timeout)
