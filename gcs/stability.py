@@ -12,7 +12,7 @@ from __future__ import annotations
 import cmath
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.special import lambertw
@@ -142,6 +142,19 @@ def check_sampled_predictor(tau: float, gains: Sequence[float], period: float) -
             )
 
 
+def _newton(f_df: Callable[[complex], tuple[complex, complex]], lam: complex, iterations: int) -> complex:
+    """Newton's method on a characteristic function from the seed ``lam`` (f_df returns f and f')."""
+    for _ in range(iterations):
+        f, df = f_df(lam)
+        if df == 0:
+            break
+        step = f / df
+        lam -= step
+        if abs(step) < 1e-12 * (1 + abs(lam)):
+            break
+    return lam
+
+
 def bias_channel_roots(tau: float, k: float, l: float, n_seeds: int = 24) -> list[complex]:
     """Roots of lambda^2 + (k lambda + l) exp(-tau lambda) near the right half-plane.
 
@@ -153,21 +166,16 @@ def bias_channel_roots(tau: float, k: float, l: float, n_seeds: int = 24) -> lis
     ones lie in that box).
     """
     tau = max(tau, 1e-9)
+
+    def f_df(lam: complex) -> tuple[complex, complex]:
+        ex = cmath.exp(-tau * lam)
+        return lam * lam + (k * lam + l) * ex, 2 * lam + k * ex - tau * (k * lam + l) * ex
+
     roots: list[complex] = []
     for i in range(n_seeds):
         for j in range(6):
-            lam = complex(-6.0 / tau + j * 1.6 / tau, i * 40.0 / (tau * n_seeds))
-            for _ in range(60):
-                ex = cmath.exp(-tau * lam)
-                f = lam * lam + (k * lam + l) * ex
-                df = 2 * lam + k * ex - tau * (k * lam + l) * ex
-                if df == 0:
-                    break
-                step = f / df
-                lam -= step
-                if abs(step) < 1e-12 * (1 + abs(lam)):
-                    break
-            if abs(lam * lam + (k * lam + l) * cmath.exp(-tau * lam)) < 1e-8 * (1 + abs(lam) ** 2):
+            lam = _newton(f_df, complex(-6.0 / tau + j * 1.6 / tau, i * 40.0 / (tau * n_seeds)), 60)
+            if abs(f_df(lam)[0]) < 1e-8 * (1 + abs(lam) ** 2):
                 if all(abs(lam - r) > 1e-6 for r in roots):
                     roots.append(lam)
     return sorted(roots, key=lambda r: -r.real)
@@ -236,14 +244,7 @@ def filtered_channel_roots(tau: float, k: float, cutoff_hz: float, l: float = 0.
         for j in range(n_re):
             lam = complex(re_lo + j * (re_hi - re_lo) / (n_re - 1), i * im_hi / n_im)
             try:
-                for _ in range(80):
-                    f, df = f_df(lam)
-                    if df == 0:
-                        break
-                    step = f / df
-                    lam -= step
-                    if abs(step) < 1e-12 * (1 + abs(lam)):
-                        break
+                lam = _newton(f_df, lam, 80)
                 residual = abs(f_df(lam)[0])
             except OverflowError:  # Newton wandered far into the left half-plane: no root of interest
                 continue
