@@ -122,7 +122,8 @@ class Demand:
     Vertical: normalised ``thrust`` if ``use_thrust`` else ``climb_rate``
     [m/s, up].  ``external`` tells a wire setpoint from an internal hold.
     ``yaw_rate`` is a yaw-rate-only feed-forward (PX4); ``hold_xy`` a
-    horizontal position (x, y) held by the position loop (PX4 Hold).
+    horizontal position (x, y) held by the position loop (PX4 Hold);
+    ``sent_s`` the wire setpoint's own stamp [s] (see :meth:`AttitudeReference.receive`).
     """
 
     roll: float
@@ -136,6 +137,7 @@ class Demand:
     external: bool
     yaw_rate: float | None = None
     hold_xy: tuple[float, float] | None = None
+    sent_s: float | None = None
 
     @property
     def positive(self) -> bool:
@@ -343,7 +345,7 @@ class Autopilot:
         if demand.rate_only:
             rates = rates or _ZERO3
         target = AttitudeTarget(demand.roll, demand.pitch, demand.yaw, rates, 0.0)
-        self.reference.receive(now, target)
+        self.reference.receive(now, target, demand.sent_s)
 
     def _hold_demand(self, climb_rate: float = 0.0) -> Demand:
         """Level at the attitude target's yaw, zero rates, the given climb rate."""
@@ -418,7 +420,8 @@ class Autopilot:
                 if limited:
                     self.counters["lean_limited"] += 1
         return Demand(roll, pitch, yaw, setpoint.body_rates, rate_only, setpoint.use_thrust,
-                      setpoint.thrust, setpoint.climb_rate, True, yaw_rate=setpoint.yaw_rate)
+                      setpoint.thrust, setpoint.climb_rate, True, yaw_rate=setpoint.yaw_rate,
+                      sent_s=setpoint.sent_s)
 
     # ------------------------------------------------------------------ commands
     def arm(self, now: float, force: bool = False) -> int:

@@ -68,18 +68,36 @@ class AttitudeReference:
     angles: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accels: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sent_s: float | None = None
 
-    def receive(self, t: float, target: AttitudeTarget) -> None:
-        """Take a new setpoint that arrived at time ``t`` [s]."""
+    def receive(self, t: float, target: AttitudeTarget, sent_s: float | None = None) -> None:
+        """Take a new setpoint that arrived at time ``t`` [s].
+
+        ``sent_s`` is the sender's own stamp of the setpoint [s] (the
+        SET_ATTITUDE_TARGET's ``time_boot_ms``), or None.  Derivatives are
+        backward differences over the interval between the setpoints' stamps
+        when both carry one and it is positive, else over their arrival
+        times: a link with delay jitter delivers setpoints in bunches (a FIFO
+        releases a held one right behind its late predecessor), and dividing
+        a 10 ms change by a 1 ms arrival gap made a tenfold acceleration
+        spike.  Equal stamps (a duplicated datagram) or equal arrival times
+        replace the setpoint and keep the derivatives it had.
+        """
         angles = (target.roll, target.pitch, target.yaw)
-        dt = t - self.received_at
-        fresh = self.target is not None and 1e-5 < dt <= self.gap_s
+        arrival_dt = t - self.received_at
+        sender_dt = sent_s - self.sent_s if sent_s is not None and self.sent_s is not None else None
+        dt = sender_dt if sender_dt is not None and sender_dt > 0.0 else arrival_dt
+        # same instant: equal stamps (a duplicated datagram), or equal arrival times when unstamped
+        same_instant = self.target is not None and (arrival_dt <= 1e-5 if sender_dt is None else sender_dt == 0.0)
+        fresh = self.target is not None and not same_instant and 1e-5 < dt <= self.gap_s and arrival_dt <= self.gap_s
         given = target.euler_rates
         if given is not None and None not in given:
             rates = tuple(given)
         else:
             if fresh:
                 rates = tuple(wrap_angle(a - b) / dt for a, b in zip(angles, self.angles))
+            elif same_instant:
+                rates = self.rates
             else:
                 rates = (0.0, 0.0, 0.0)
             if given is not None:
@@ -88,10 +106,11 @@ class AttitudeReference:
             accels = tuple((a - b) / dt for a, b in zip(rates, self.rates))
         else:
             accels = (0.0, 0.0, 0.0)
-        if self.target is not None and dt <= 1e-5:
-            # a second setpoint in the same instant replaces the first one
-            # without differencing over a zero interval
+        if same_instant:
+            # a second setpoint in the same instant (or a copy of the last one)
+            # replaces the first one without differencing over a zero interval
             accels = self.accels
+        self.sent_s = sent_s
         self.target = target
         self.received_at = t
         self.angles = angles

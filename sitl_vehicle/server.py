@@ -32,7 +32,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
 os.environ["MAVLINK20"] = "1"
@@ -657,6 +657,8 @@ class SitlServer:
             result = exc
         if not isinstance(result, SetpointRejected):
             result = _hostile_setpoint(result, msg.thrust) or result
+        if not isinstance(result, SetpointRejected) and msg.time_boot_ms:
+            result = replace(result, sent_s=msg.time_boot_ms / 1000.0)  # derivatives over the sender's clock
         ap.handle_setpoint(self.vehicle_time(), result)
 
     # ------------------------------------------------------------------ send

@@ -57,6 +57,8 @@ class GuidedSetpoint:
     yaw_rate : float or None
         Yaw-rate feed-forward d(psi)/dt [rad/s] that comes with an attitude
         whose roll/pitch rates are not used (PX4's ``yaw_sp_move_rate``), or None.
+    sent_s : float or None
+        The sender's stamp (``time_boot_ms`` / 1000) [s], or None when it sent 0.
     """
 
     attitude: tuple[float, float, float] | None
@@ -65,6 +67,7 @@ class GuidedSetpoint:
     thrust: float = 0.0
     climb_rate: float = 0.0
     yaw_rate: float | None = None
+    sent_s: float | None = None
 
 
 class SetpointRejected(ValueError):

@@ -365,3 +365,60 @@ def test_settings_precedence(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
         settings_from_args(["--config", str(cfg)])
     with pytest.raises(UsageError):
         settings_from_args(["--max-torque", "1,2"])
+
+
+def _bunched_stream(stamped: bool) -> tuple[list[float], list[float]]:
+    """Feed rates r(t) = sin(2 pi t) sent every 10 ms through a FIFO link with +-20 ms jitter.
+
+    Arrival times are quantised to the 1 ms physics step, as the vehicle sees
+    them; a setpoint drawn a shorter delay than its predecessor leaves right
+    behind it (FIFO), so arrivals bunch.  Returns the vehicle's accelerations
+    and the true ones, dr/dt = 2 pi cos(2 pi t), at each accepted setpoint.
+    """
+    from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget
+
+    rng = random.Random(3)
+    reference = AttitudeReference()
+    released = -math.inf
+    got, true = [], []
+    for n in range(300):
+        sent = 1.0 + 0.01 * n
+        released = max(released + 1e-4, sent + 0.1 + rng.uniform(-0.02, 0.02))
+        arrival = math.ceil(released * 1000.0) / 1000.0
+        rate = math.sin(2.0 * math.pi * sent)
+        reference.receive(arrival, AttitudeTarget(0.0, 0.0, 0.0, (rate, 0.0, 0.0), 0.0), sent if stamped else None)
+        if n > 1:
+            got.append(reference.accels[0])
+            true.append(2.0 * math.pi * math.cos(2.0 * math.pi * sent))
+    return got, true
+
+
+def test_attitude_reference_differences_over_the_senders_stamps() -> None:
+    """NOTES item 12 (README design 2): theta_dd of eq. (3) from jittered, bunched arrivals.
+
+    Over the senders' stamps the backward difference of a 1 Hz sine's rate
+    stays within its truncation error of the true derivative (h/2 max|r''|
+    = 2 pi^2 * 10 ms ≈ 0.197 rad/s^2 on a peak of 2 pi); over the arrival
+    times alone the bunched setpoints give spikes many times the peak.
+    """
+    got, true = _bunched_stream(stamped=True)
+    assert max(abs(g - t) for g, t in zip(got, true)) < 0.21
+    by_arrival, _ = _bunched_stream(stamped=False)
+    assert max(abs(a) for a in by_arrival) > 5 * 2.0 * math.pi
+
+
+def test_attitude_reference_copy_and_unstamped_sender() -> None:
+    """A duplicated setpoint (same stamp) keeps the derivatives; a sender that stamps 0 falls back to arrivals."""
+    from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget
+
+    reference = AttitudeReference()
+    for k, (t, pitch) in enumerate(((0.0, 0.0), (0.01, 0.001), (0.02, 0.003))):
+        reference.receive(t, AttitudeTarget(0.0, pitch, 0.0, None, 0.0), 5.0 + 0.01 * k)
+    rates, accels = reference.rates, reference.accels
+    assert rates[1] == pytest.approx(0.2) and accels[1] == pytest.approx(10.0)
+    reference.receive(0.021, AttitudeTarget(0.0, 0.003, 0.0, None, 0.0), 5.02)  # the link's duplicate, 1 ms later
+    assert reference.rates == rates and reference.accels == accels
+    plain = AttitudeReference()
+    for t, pitch in ((0.0, 0.0), (0.01, 0.001), (0.02, 0.003)):
+        plain.receive(t, AttitudeTarget(0.0, pitch, 0.0, None, 0.0))
+    assert plain.rates[1] == pytest.approx(0.2) and plain.accels[1] == pytest.approx(10.0)
