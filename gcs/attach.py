@@ -132,6 +132,13 @@ def brake_time(velocity: Sequence[float]) -> float:
     return max(MIN_BRAKE_S, _SMOOTHSTEP9_MAX_SLOPE * speed / BRAKE_ACCEL_M_S2)
 
 
+def coast(state: Sequence[float], dt: float) -> list[float]:
+    """A reduced state (z, psi, dz, dpsi, x, y, dx, dy) carried ``dt`` [s] forward at constant velocity."""
+    z, psi, dz, dpsi, x, y, dx, dy = state
+    dt = max(dt, 0.0)
+    return [z + dz * dt, psi + dpsi * dt, dz, dpsi, x + dx * dt, y + dy * dt, dx, dy]
+
+
 def is_airborne(position: Sequence[float] | None) -> bool:
     """Whether a LOCAL_POSITION_NED (x, y, z, vx, vy, vz) is clearly off the ground."""
     return position is not None and position[2] < AIRBORNE_Z_M

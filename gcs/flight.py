@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.attach import attach_mission, is_airborne, metrics_window
+from gcs.attach import attach_mission, coast, is_airborne, metrics_window
 from gcs.attitude import quaternion_from_euler
 from gcs.autopilot import profile_for
 from gcs.controller import ControllerConfig, GroundController
@@ -516,6 +516,7 @@ class MissionFlight:
         self.identified: dict | None = None
         self.horizons: list[tuple[float, float]] = []
         self.armed_by_us = False
+        self.attached = False
         self.t0 = 0.0
         self.next_sync = 0.0
         self.next_report = 1.0
@@ -547,6 +548,7 @@ class MissionFlight:
             set_mode_and_arm(client, profile, config)
             self.armed_by_us = True
         start_state = tel.reduced_state()
+        self.attached = attached
         if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is
             self.mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s,
                                           config.laps)
@@ -571,8 +573,23 @@ class MissionFlight:
         self.controller = controller
 
     def begin(self, t0: float) -> None:
-        """Mission time 0 is the monotonic time ``t0``."""
+        """Mission time 0 is the monotonic time ``t0``.
+
+        Re-attached to a moving vehicle, the reference and the prediction are
+        seeded again from the last measurement carried forward to ``t0`` at
+        its velocity: between :meth:`prepare` and here (controller set-up,
+        the heap's one full collection) a vehicle coasting at 1 m/s moved
+        5 cm, and a reference that starts 5 cm behind it is a 9 deg first
+        command instead of a level one.
+        """
         self.t0 = t0
+        if self.attached:
+            tel, config = self.client.telemetry, self.config
+            start_state = coast(tel.reduced_state(), t0 - tel.position_time)
+            self.mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s,
+                                          config.laps)
+            self.controller.mission = self.mission
+            self.controller.reset(-self.controller.config.horizon, start_state)
 
     def hover_idle(self) -> None:
         """Before the mission starts (other vehicles still preparing): idle setpoint, keep the stream alive."""
