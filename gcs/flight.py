@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.attach import attach_mission, coast, is_airborne, metrics_window
+from gcs.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
 from gcs.attitude import quaternion_from_euler
 from gcs.autopilot import profile_for
 from gcs.controller import ControllerConfig, GroundController
@@ -550,8 +550,7 @@ class MissionFlight:
         start_state = tel.reduced_state()
         self.attached = attached
         if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is
-            self.mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s,
-                                          config.laps)
+            self.mission = self._attach_mission(start_state)
             self.duration = min(self.duration, self.mission.duration_s)  # resume: the laps, unless --duration
             self.say(
                 f"vehicle already armed in {profile.attitude_mode} and airborne (z={start_state[0]:.2f} m): "
@@ -572,6 +571,10 @@ class MissionFlight:
         controller.reset(-controller.config.horizon if attached else 0.0, start_state)
         self.controller = controller
 
+    def _attach_mission(self, start_state: list[float]) -> AttachMission:
+        config = self.config
+        return attach_mission(config.mission, start_state, config.on_attach, config.duration_s, config.laps)
+
     def begin(self, t0: float) -> None:
         """Mission time 0 is the monotonic time ``t0``.
 
@@ -584,10 +587,9 @@ class MissionFlight:
         """
         self.t0 = t0
         if self.attached:
-            tel, config = self.client.telemetry, self.config
+            tel = self.client.telemetry
             start_state = coast(tel.reduced_state(), t0 - tel.position_time)
-            self.mission = attach_mission(config.mission, start_state, config.on_attach, config.duration_s,
-                                          config.laps)
+            self.mission = self._attach_mission(start_state)
             self.controller.mission = self.mission
             self.controller.reset(-self.controller.config.horizon, start_state)
 
