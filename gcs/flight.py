@@ -250,9 +250,9 @@ def _command_streaming(client: VehicleClient, profile, config: FlightConfig, com
                                                         command, attempt, *p))
         while time.monotonic() - sent < timeout:
             _stream_idle(client, profile, config, 1.0 / config.rate_hz)
-            for cmd, result, when in list(client.acks):
-                if cmd == command and when >= sent:
-                    return int(result)
+            result = client.ack_result(command, sent)
+            if result is not None:
+                return result
     raise ConnectionFailed(f"no COMMAND_ACK for command {command} after {retries + 1} tries")
 
 

@@ -420,6 +420,10 @@ class VehicleClient:
                 if 0 < rtt < 10e9:
                     self.rtt_samples.append(rtt / 1e9)
         elif mtype == "COMMAND_ACK":
+            # MAVLink 2 names the requester: an answer to another ground station on the same vehicle is not ours
+            if getattr(msg, "target_system", 0) not in (0, self.conn.mav.srcSystem):
+                self._count("ignored_ack_for_another_gcs")
+                return True
             self.acks.append((msg.command, msg.result, now))
         elif mtype == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
@@ -460,6 +464,18 @@ class VehicleClient:
             self.wait_readable(0.05)
         raise ConnectionFailed(f"no vehicle HEARTBEAT on {self.url} within {timeout:g} s (is the vehicle running?)")
 
+    def ack_result(self, command: int, since: float) -> int | None:
+        """The MAV_RESULT of the first final COMMAND_ACK for ``command`` received at or after ``since``, or None.
+
+        Only ACKs addressed to this ground station (or to nobody, MAVLink 1)
+        are kept; MAV_RESULT_IN_PROGRESS is not final (the vehicle answers
+        again when the command completes).
+        """
+        for cmd, result, when in self.acks:
+            if cmd == command and when >= since and result != mavlink.MAV_RESULT_IN_PROGRESS:
+                return int(result)
+        return None
+
     def command_long(self, command: int, params: tuple[float, ...], timeout: float = 0.6, retries: int = 3) -> int:
         """Send COMMAND_LONG and wait for its COMMAND_ACK; return the MAV_RESULT.
 
@@ -474,9 +490,9 @@ class VehicleClient:
             )
             while time.monotonic() - sent < timeout:
                 self.poll()
-                for cmd, result, when in list(self.acks):
-                    if cmd == command and when >= sent:
-                        return int(result)
+                result = self.ack_result(command, sent)
+                if result is not None:
+                    return result
                 self.wait_readable(0.01)
         raise ConnectionFailed(f"no COMMAND_ACK for command {command} from {self.url} after {retries + 1} tries")
 

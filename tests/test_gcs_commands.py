@@ -1,0 +1,78 @@
+"""COMMAND_LONG / COMMAND_ACK matching of the ground station's client, against a real UDP peer.
+
+A vehicle serving two ground stations answers each with a COMMAND_ACK whose
+``target_system`` names the requester (ArduPilot and PX4 both fill it); an
+answer meant for the other one, or a MAV_RESULT_IN_PROGRESS, is not this
+ground station's result.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from interop_support import deadline, free_udp_port
+from pymavlink import mavutil
+
+from gcs.mavlink_client import GCS_SYSTEM_ID, VehicleClient
+
+mavlink = mavutil.mavlink
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+
+
+def _vehicle(port: int, answers: list[tuple[int, int]], stop: threading.Event) -> None:
+    """A vehicle endpoint on ``port``: HEARTBEATs, and ``answers`` ((result, target_system), ...) to each command."""
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    next_hb = 0.0
+    try:
+        while not stop.is_set():
+            msg = conn.recv_match(blocking=True, timeout=0.05)
+            if time.monotonic() >= next_hb:
+                try:
+                    conn.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3)
+                except OSError:
+                    pass  # (no peer learned yet)
+                next_hb = time.monotonic() + 0.2
+            if msg is not None and msg.get_type() == "COMMAND_LONG":
+                for result, target in answers:
+                    conn.mav.command_ack_send(msg.command, result, 0, 0, target, 190)
+    finally:
+        conn.close()
+
+
+def _command_with_answers(answers: list[tuple[int, int]]) -> tuple[int | None, dict]:
+    port = free_udp_port()
+    stop = threading.Event()
+    thread = threading.Thread(target=_vehicle, args=(port, answers, stop), daemon=True)
+    thread.start()
+    client = VehicleClient(f"udpout:127.0.0.1:{port}")
+    try:
+        with deadline(20):
+            client.wait_vehicle(5.0)
+            try:
+                result = client.command_long(ARM, (1.0,), timeout=0.3, retries=1)
+            except Exception:  # noqa: BLE001 - "no COMMAND_ACK" is one of the outcomes under test
+                result = None
+        return result, dict(client.telemetry.counts)
+    finally:
+        stop.set()
+        thread.join(2.0)
+        client.close()
+
+
+def test_an_ack_for_another_ground_station_is_not_ours() -> None:
+    answers = [(mavlink.MAV_RESULT_DENIED, 42), (mavlink.MAV_RESULT_ACCEPTED, GCS_SYSTEM_ID)]
+    result, counts = _command_with_answers(answers)
+    assert result == mavlink.MAV_RESULT_ACCEPTED
+    assert counts.get("ignored_ack_for_another_gcs", 0) >= 1
+
+
+def test_only_acks_for_another_ground_station_mean_no_answer() -> None:
+    result, counts = _command_with_answers([(mavlink.MAV_RESULT_ACCEPTED, 42)])
+    assert result is None and counts["ignored_ack_for_another_gcs"] >= 2  # one per try
+
+
+def test_in_progress_is_not_final_and_mavlink1_acks_still_count() -> None:
+    answers = [(mavlink.MAV_RESULT_IN_PROGRESS, 0), (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0)]
+    result, _ = _command_with_answers(answers)
+    assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
