@@ -18,6 +18,9 @@ import numpy as np
 from scipy.special import lambertw
 
 LEMMA3_LIMIT = math.pi / 2.0
+#: Up to this degree the sampled error polynomial's roots are all computed (eigenvalues); beyond, the
+#: dominant ones are refined from Lemma 3's (:func:`sampled_error_radius`).
+_EXACT_MAX_DEGREE = 64
 #: The branch point of the Lambert W function, W(-1/e) = -1 on W0 and W-1.
 _BRANCH_POINT = -math.exp(-1.0)
 
@@ -114,12 +117,33 @@ def sampled_error_radius(tau: float, k: float, period: float) -> float:
     m = int(math.floor(d + 1e-12))
     f = max(0.0, d - m)
     kt = k * period
-    # characteristic polynomial z^(m+2) - z^(m+1) + kT (1 - f) z + kT f, highest power first
-    coeffs = np.zeros(m + 3)
-    coeffs[0], coeffs[1] = 1.0, -1.0
-    coeffs[m + 1] += kt * (1.0 - f)
-    coeffs[m + 2] += kt * f
-    return float(np.max(np.abs(np.roots(coeffs))))
+    if m + 2 <= _EXACT_MAX_DEGREE:
+        # characteristic polynomial z^(m+2) - z^(m+1) + kT (1 - f) z + kT f, highest power first
+        coeffs = np.zeros(m + 3)
+        coeffs[0], coeffs[1] = 1.0, -1.0
+        coeffs[m + 1] += kt * (1.0 - f)
+        coeffs[m + 2] += kt * f
+        return float(np.max(np.abs(np.roots(coeffs))))
+
+    # many periods of delay: all m + 2 roots by eigenvalues would cost O(m^3) (9 s at tau = 1 s, 1 kHz); the
+    # largest ones lie next to z = exp(lambda T) of Lemma 3's rightmost roots, eq. (10): refine those.  Seeds
+    # are also moved off them a little, since the paper's gain makes a double root (Newton from a real seed
+    # never reaches a complex pair)
+    def p_dp(z: complex) -> tuple[complex, complex]:
+        zm = z**m
+        return (zm * z * z - zm * z + kt * (1.0 - f) * z + kt * f,
+                (m + 2) * zm * z - (m + 1) * zm + kt * (1.0 - f))
+
+    radius = 0.0
+    for lam in spectrum(tau, k, (0, -1, 1)):
+        for offset in (0.0, 0.1j, -0.1j, 0.1, -0.1):
+            try:
+                z = _newton(p_dp, cmath.exp((lam + offset / tau) * period), 100)
+            except (OverflowError, ZeroDivisionError):
+                continue
+            if abs(p_dp(z)[0]) < 1e-9 * (1.0 + kt):  # converged to a root
+                radius = max(radius, abs(z))
+    return radius
 
 
 def check_sampled_predictor(tau: float, gains: Sequence[float], period: float) -> None:
@@ -132,7 +156,10 @@ def check_sampled_predictor(tau: float, gains: Sequence[float], period: float) -
     """
     if not (period > 0.0 and math.isfinite(period)) or tau <= 0.0:
         return
+    first_index: dict[float, int] = {}
     for i, k in enumerate(gains, start=1):
+        first_index.setdefault(k, i)  # each distinct gain once (usually all eight are the same)
+    for k, i in first_index.items():
         radius = sampled_error_radius(tau, k, period)
         if radius >= 1.0:
             raise UnstablePredictorGains(

@@ -232,3 +232,26 @@ def test_flight_and_simulation_refuse_a_sampled_predictor_that_diverges() -> Non
     with pytest.raises(UnstablePredictorGains):
         SimulationConfig(controller=tiny, control_rate_hz=100.0)
     FlightConfig(controller=ControllerConfig(tau=0.1), rate_hz=100.0)
+
+
+def test_sampled_radius_for_long_delays_matches_all_the_roots() -> None:
+    """Beyond 64 periods of delay the radius comes from Newton near Lemma 3's roots: it must equal the largest
+    modulus of all the roots of z^(m+2) - z^(m+1) + kT (1 - f) z + kT f (numpy's eigenvalues), the paper's
+    double-root gain e^-1/tau and gains on both sides of the limit included."""
+    import numpy as np
+
+    from gcs.stability import sampled_error_radius
+
+    def all_roots_radius(tau: float, k: float, period: float) -> float:
+        d = tau / period
+        m = int(math.floor(d + 1e-12))
+        f, kt = d - m, k * period
+        coeffs = np.zeros(m + 3)
+        coeffs[0], coeffs[1] = 1.0, -1.0
+        coeffs[m + 1] += kt * (1.0 - f)
+        coeffs[m + 2] += kt * f
+        return float(np.max(np.abs(np.roots(coeffs))))
+
+    for tau, period in ((0.1, 0.001), (0.1, 0.0013), (0.3, 0.002), (0.07, 0.0005)):
+        for k in (math.exp(-1) / tau, *(x * math.pi / (2 * tau) for x in (0.05, 0.6, 0.97, 1.03, 1.45))):
+            assert sampled_error_radius(tau, k, period) == pytest.approx(all_roots_radius(tau, k, period), abs=1e-9)
