@@ -566,9 +566,8 @@ class MissionFlight:
         if config.measure_delay and rtt0 is not None:
             controller.set_horizon(rtt0)
             self.horizons.append((0.0, rtt0))
-        # re-attached to a moving vehicle: seed the prediction tau in the past with the measured state, so that
-        # the first tick predicts it tau ahead along its velocity (hover input) with no injected error: no jump
-        controller.reset(-controller.config.horizon if attached else 0.0, start_state)
+        if not attached:  # (re-attached: seeded in begin(), where the vehicle is at t0)
+            controller.reset(0.0, start_state)
         self.controller = controller
 
     def _attach_mission(self, start_state: list[float]) -> AttachMission:
@@ -591,6 +590,8 @@ class MissionFlight:
             start_state = coast(tel.reduced_state(), t0 - tel.position_time)
             self.mission = self._attach_mission(start_state)
             self.controller.mission = self.mission
+            # the prediction seeded tau in the past with the measured state, so that the first tick predicts
+            # it tau ahead along its velocity (hover input) with no injected error: no jump
             self.controller.reset(-self.controller.config.horizon, start_state)
 
     def hover_idle(self) -> None:

@@ -17,6 +17,7 @@ from sitl_vehicle.autopilot import (
 )
 from sitl_vehicle.cli import UsageError, settings_from_args
 from sitl_vehicle.flavour import ARDUPILOT, MAV_MODE_FLAG_GUIDED_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED
+from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget
 from sitl_vehicle.paramtable import ParamError, ParamTable
 from sitl_vehicle.realtime import LatenessStats, StepClock
 from sitl_vehicle.telemetry import StreamScheduler, default_intervals
@@ -375,8 +376,6 @@ def _bunched_stream(stamped: bool) -> tuple[list[float], list[float]]:
     behind it (FIFO), so arrivals bunch.  Returns the vehicle's accelerations
     and the true ones, dr/dt = 2 pi cos(2 pi t), at each accepted setpoint.
     """
-    from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget
-
     rng = random.Random(3)
     reference = AttitudeReference()
     released = -math.inf
@@ -409,8 +408,6 @@ def test_attitude_reference_differences_over_the_senders_stamps() -> None:
 
 def test_attitude_reference_copy_and_unstamped_sender() -> None:
     """A duplicated setpoint (same stamp) keeps the derivatives; a sender that stamps 0 falls back to arrivals."""
-    from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget
-
     reference = AttitudeReference()
     for k, (t, pitch) in enumerate(((0.0, 0.0), (0.01, 0.001), (0.02, 0.003))):
         reference.receive(t, AttitudeTarget(0.0, pitch, 0.0, None, 0.0), 5.0 + 0.01 * k)
