@@ -36,15 +36,12 @@ from collections import deque
 from collections.abc import Callable
 from datetime import datetime, timezone
 from functools import partial
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from link.config import ConfigError, Endpoint, LinkConfig
 from link.decode import MessageCounter
 from link.lane import INF, Address, Lane
 from link.stats import BackgroundWriter, write_json_atomic
-
-if TYPE_CHECKING:
-    from link.multi import LinkGroup
 
 #: Linux values (the ``socket`` module does not export them on every Python).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -162,7 +159,7 @@ class LinkProxy:
         self._log = log or _stderr_line
         #: the loop's margin; a :class:`link.multi.LinkGroup` shares one among its links
         self.margin = SpinMargin(config.spin_ms)
-        self.group: LinkGroup | None = None
+        self.group: Any = None  # the link.multi.LinkGroup driving this link, once it runs
         #: set by :meth:`stop` (a group created afterwards does not start forwarding)
         self.stop_requested = False
         self._offset = 0.0
@@ -316,20 +313,6 @@ class LinkProxy:
         return line
 
     # ------------------------------------------------------------------ running
-    def run(self) -> int:
-        """Forward until stopped; print the final summary and write the JSON.
-
-        Runs a :class:`link.multi.LinkGroup` of this one link (binding first if needed).
-
-        Returns
-        -------
-        int
-            Exit status (0).
-        """
-        from link.multi import LinkGroup  # imported late: link.multi imports this module
-
-        return LinkGroup([self], self._log).run()
-
     def stop(self) -> None:
         """Ask the loop to stop (safe from signal handlers and other threads)."""
         self.stop_requested = True

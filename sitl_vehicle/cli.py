@@ -282,7 +282,7 @@ def settings_from_args(argv: list[str] | None) -> Settings:
 
 
 def _validate(s: Settings) -> None:
-    from sitl_vehicle.endpoint import split_url
+    from gcs.protocol.endpoint import split_url
     from sitl_vehicle.flavour import FLAVOURS
     from sitl_vehicle.paramtable import ParamError
 
@@ -312,7 +312,7 @@ def _validate(s: Settings) -> None:
 
 def _validate_fleet(s: Settings) -> None:
     """Check --vehicles and --spacing against the endpoint and the system id (``s.mavlink`` is valid)."""
-    from sitl_vehicle.endpoint import split_url
+    from gcs.protocol.endpoint import split_url
 
     n = s.vehicles
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_VEHICLES:
@@ -333,7 +333,7 @@ def _validate_fleet(s: Settings) -> None:
 
 def vehicle_urls(settings: Settings) -> list[str]:
     """The endpoint of each vehicle: the --mavlink URL itself for one, else its port + i."""
-    from sitl_vehicle.endpoint import split_url
+    from gcs.protocol.endpoint import split_url
 
     if settings.vehicles == 1:
         return [settings.mavlink]
@@ -432,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
 
-    from sitl_vehicle.endpoint import is_loopback, split_url
+    from gcs.protocol.endpoint import is_loopback, split_url
     from sitl_vehicle.fleet import SitlFleet
     from sitl_vehicle.server import StartupError
 

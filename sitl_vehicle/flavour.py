@@ -38,6 +38,22 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from gcs.protocol.modes import (  # noqa: F401 - re-exported for the server
+    MAV_AUTOPILOT_ARDUPILOTMEGA,
+    MAV_AUTOPILOT_PX4,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_MAIN_ALTCTL,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_MANUAL,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    PX4_MAIN_STABILIZED,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_RTL,
+    px4_custom_mode,
+    px4_split_mode,
+)
 from sitl_vehicle.paramtable import PX4_SPECS, SPECS, ParamSpec, ParamTable
 from sitl_vehicle.wire import (
     GUID_OPTION_THRUST_AS_THRUST,
@@ -52,9 +68,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 # MAVLink enum values used here (common.xml)
 MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_AUTO_ENABLED = 4
 MAV_MODE_FLAG_GUIDED_ENABLED = 8
 MAV_MODE_FLAG_STABILIZE_ENABLED = 16
@@ -70,28 +83,6 @@ MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_TEMPORARILY_REJECTED = 1
 MAV_RESULT_DENIED = 2
 MAV_RESULT_FAILED = 4
-
-# PX4 px4_custom_mode.h
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_RTL = 5
-PX4_SUB_AUTO_LAND = 6
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """HEARTBEAT custom_mode of a PX4 main/sub mode (main in bits 16-23, sub in 24-31)."""
-    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
-
-
-def px4_split_mode(custom_mode: int) -> tuple[int, int]:
-    """(main_mode, sub_mode) of a PX4 custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
 
 @dataclass(frozen=True)
 class FlavourSettings:

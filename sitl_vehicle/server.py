@@ -39,6 +39,7 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set first)
 
+from gcs.protocol.endpoint import split_url  # noqa: E402
 from sitl_vehicle import ftp, globalpos  # noqa: E402
 from sitl_vehicle.autopilot import (  # noqa: E402
     FORCE_ARM_MAGIC,
@@ -50,7 +51,6 @@ from sitl_vehicle.autopilot import (  # noqa: E402
     Autopilot,
 )
 from sitl_vehicle.dynamics import euler_rates_to_body_rates  # noqa: E402
-from sitl_vehicle.endpoint import split_url  # noqa: E402
 from sitl_vehicle.onboard import wrap_angle  # noqa: E402
 from sitl_vehicle.paramtable import ParamError  # noqa: E402
 from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock, freeze_heap  # noqa: E402

@@ -1,7 +1,7 @@
 """MAVLink 2 message signing for the simulated vehicle.
 
 The key conventions, the hardened signature check and the counters are the
-ground station's (:mod:`gcs.signing`; the ground station must not import
+ground station's (:mod:`gcs.protocol.signing`; the ground station must not import
 ``sitl_vehicle``, the vehicle may use the ground station's module).  The one
 difference is the vehicle's policy: with a key it accepts, unsigned, only
 HEARTBEAT and RADIO_STATUS (as PX4 does); every other message must carry a
@@ -14,8 +14,8 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-from gcs import signing as _gcs_signing
-from gcs.signing import SigningGuard, SigningKeyError, key_file_warning, key_from_text, load_key
+from gcs.protocol import signing as _gcs_signing
+from gcs.protocol.signing import SigningGuard, SigningKeyError, key_file_warning, key_from_text, load_key
 
 #: Messages that may arrive unsigned when signing is on (PX4's list: HEARTBEAT, RADIO_STATUS).
 UNSIGNED_ALLOWED = frozenset({0, 109})

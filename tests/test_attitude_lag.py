@@ -4,7 +4,7 @@
   offline and in the real SITL process (``--attitude-response ardupilot``, a pymavlink client);
 * the lag-aware predictor (``attitude_lag_s``) converges on a plant that is the reduced model
   plus a first-order attitude lag, and the paper's predictor does not;
-* :func:`gcs.identification.identify_attitude_lag` recovers the lag from offline flight data.
+* :func:`gcs.control.identification.identify_attitude_lag` recovers the lag from offline flight data.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.controller import ControllerConfig
-from gcs.identification import identify_attitude_lag
-from gcs.metrics import COLUMNS
-from gcs.offline import SimulationConfig, simulate
-from gcs.predictor import StatePredictor
-from gcs.reduced_model import attitude_from_inputs, horizontal_accel, inputs_from_attitude
-from gcs.stability import paper_predictor_gain
+from gcs.control.controller import ControllerConfig
+from gcs.control.identification import identify_attitude_lag
+from gcs.control.predictor import StatePredictor
+from gcs.control.reduced_model import attitude_from_inputs, horizontal_accel, inputs_from_attitude
+from gcs.control.stability import paper_predictor_gain
+from gcs.report.metrics import COLUMNS
+from gcs.sim.offline import SimulationConfig, simulate
 from sitl_vehicle.onboard import ATTITUDE_RESPONSES, AttitudeReference, AttitudeTarget, FirstOrderShaping
 
 G = 9.81

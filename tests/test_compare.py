@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from gcs.cli import build_parser, main
-from gcs.compare import (
+from gcs.control.trajectory import LemniscateMission
+from gcs.report.metrics import COLUMNS
+from gcs.sim.compare import (
     COMPARE_SCHEMES,
     CONDITIONS,
     controller_for,
@@ -22,8 +24,6 @@ from gcs.compare import (
     observed_error,
     simulation_for,
 )
-from gcs.metrics import COLUMNS
-from gcs.trajectory import LemniscateMission
 
 
 def test_compare_tiny_run_writes_table_csv_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.reduced_model import (
+from gcs.control.reduced_model import (
     attitude_from_inputs,
     g_matrix,
     horizontal_accel,

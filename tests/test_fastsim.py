@@ -1,4 +1,4 @@
-"""The compiled closed loop (gcs.fastsim) against the reference scalar path (gcs.offline).
+"""The compiled closed loop (gcs.sim.fastsim) against the reference scalar path (gcs.sim.offline).
 
 Same configuration -> same trajectory: every column of the time series within
 1e-9 (positions in m; in practice the two paths agree bit for bit), same
@@ -16,13 +16,13 @@ import random
 import numpy as np
 import pytest
 
-from gcs import fastsim
-from gcs.backstepping import BacksteppingGains
-from gcs.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
 from gcs.cli import main
-from gcs.controller import ControllerConfig
-from gcs.offline import SimulationConfig, SimulationResult, simulate
-from gcs.stability import LEMMA3_LIMIT, paper_predictor_gain
+from gcs.control.backstepping import BacksteppingGains
+from gcs.control.controller import ControllerConfig
+from gcs.control.stability import LEMMA3_LIMIT, paper_predictor_gain
+from gcs.sim import fastsim
+from gcs.sim.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
+from gcs.sim.offline import SimulationConfig, SimulationResult, simulate
 
 #: Agreement asked of every column of the series (m, rad, m/s^2, deg).
 ATOL = 1e-9

@@ -132,7 +132,7 @@ def test_tau_contradicted_by_the_measured_round_trip(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------- exposure
 def test_loopback_by_default() -> None:
     from gcs.cli import build_parser
-    from gcs.mavlink_client import VehicleClient
+    from gcs.flight.mavlink_client import VehicleClient
     from link.cli import DEFAULT_GROUND, DEFAULT_VEHICLE
     from sitl_vehicle.cli import DEFAULT_URL
 

@@ -32,7 +32,7 @@ from faults_harness import (
 )
 from pymavlink import mavutil
 
-from gcs import signing as gcs_signing
+from gcs.protocol import signing as gcs_signing
 from sitl_vehicle import signing as sitl_signing
 
 PASSPHRASE = "correct horse battery staple"
@@ -236,7 +236,7 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
 
 
 def test_demo_key_file_is_private(tmp_path: Path) -> None:
-    from gcs.demo import write_key_file
+    from gcs.cli.demo import write_key_file
 
     path = write_key_file(tmp_path, KEY)
     assert path.read_text().strip() == KEY.hex()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs import figures
-from gcs.controller import ControllerConfig
-from gcs.offline import COLUMNS, SimulationConfig, simulate
-from gcs.trajectory import LemniscateMission
+from gcs.control.controller import ControllerConfig
+from gcs.control.trajectory import LemniscateMission
+from gcs.report import figures
+from gcs.sim.offline import COLUMNS, SimulationConfig, simulate
 
 MIN_BYTES = 20_000  # a blank 1200 x 960 PNG is a few kB
 

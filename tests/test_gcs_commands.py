@@ -14,7 +14,7 @@ import time
 from interop_support import deadline, free_udp_port
 from pymavlink import mavutil
 
-from gcs.mavlink_client import GCS_SYSTEM_ID, VehicleClient
+from gcs.flight.mavlink_client import GCS_SYSTEM_ID, VehicleClient
 
 mavlink = mavutil.mavlink
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

@@ -13,11 +13,11 @@ import math
 import numpy as np
 import pytest
 
-from gcs.controller import ControllerConfig
-from gcs.metrics import compute_metrics
-from gcs.offline import COLUMNS, SimulationConfig, simulate
-from gcs.stability import UnstablePredictorGains
-from gcs.trajectory import LemniscateMission
+from gcs.control.controller import ControllerConfig
+from gcs.control.stability import UnstablePredictorGains
+from gcs.control.trajectory import LemniscateMission
+from gcs.report.metrics import compute_metrics
+from gcs.sim.offline import COLUMNS, SimulationConfig, simulate
 
 TAU = 0.1
 SHORT = LemniscateMission(end_s=15.0)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from reference_plant import G, rk4
 
-import gcs.predictor as predictor_module
-from gcs.predictor import OpenLoopPredictor, StatePredictor
-from gcs.reduced_model import g_matrix
-from gcs.stability import UnstablePredictorGains, decay_rate, paper_predictor_gain, simulate_error_channel
+import gcs.control.predictor as predictor_module
+from gcs.control.predictor import OpenLoopPredictor, StatePredictor
+from gcs.control.reduced_model import g_matrix
+from gcs.control.stability import UnstablePredictorGains, decay_rate, paper_predictor_gain, simulate_error_channel
 
 HOVER = ((0.0, 0.0), (0.0, 0.0))
 

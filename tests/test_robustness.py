@@ -19,11 +19,8 @@ import math
 import numpy as np
 import pytest
 
-from gcs.compare import CONDITIONS, ground_clock_shift, observed_error, run_offline, simulation_for
-from gcs.controller import ControllerConfig
-from gcs.metrics import COLUMNS
-from gcs.offline import SimulationConfig, simulate
-from gcs.stability import (
+from gcs.control.controller import ControllerConfig
+from gcs.control.stability import (
     UnstablePredictorGains,
     bias_channel_roots,
     check_bias_gains,
@@ -33,6 +30,9 @@ from gcs.stability import (
     paper_predictor_gain,
     rightmost_root,
 )
+from gcs.report.metrics import COLUMNS
+from gcs.sim.compare import CONDITIONS, ground_clock_shift, observed_error, run_offline, simulation_for
+from gcs.sim.offline import SimulationConfig, simulate
 
 TAU = 0.1
 K = paper_predictor_gain(TAU)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 from collections import deque
 
-from gcs.mavlink_client import SampleClock
+from gcs.flight.mavlink_client import SampleClock
 
 
 def test_offset_is_the_minimum_transit_over_the_window_and_resets_on_reboot() -> None:

@@ -9,8 +9,8 @@ import re
 import numpy as np
 import pytest
 
-from gcs.controller import ControllerConfig
-from gcs.stability import (
+from gcs.control.controller import ControllerConfig
+from gcs.control.stability import (
     LEMMA3_LIMIT,
     UnstablePredictorGains,
     check_predictor_gains,
@@ -186,7 +186,7 @@ def test_controller_config_refuses_unstable_gains():
 
 def _sampled_predictor_error(tau: float, k: float, period: float, duration: float) -> float:
     """Run eq. (7) at a ground-loop period on a vehicle at rest, started 0.1 m off in z; |error| at the end."""
-    from gcs.predictor import StatePredictor
+    from gcs.control.predictor import StatePredictor
 
     predictor = StatePredictor(tau=tau, gains=[k] * 8)
     predictor.reset(0.0, [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -199,7 +199,7 @@ def _sampled_predictor_error(tau: float, k: float, period: float, duration: floa
 
 
 def test_sampled_predictor_condition_tends_to_lemma3_for_short_periods() -> None:
-    from gcs.stability import sampled_error_radius
+    from gcs.control.stability import sampled_error_radius
 
     tau = 0.1
     limit = math.pi / (2 * tau)
@@ -207,7 +207,7 @@ def test_sampled_predictor_condition_tends_to_lemma3_for_short_periods() -> None
 
 
 def test_sampled_predictor_diverges_where_the_condition_says_although_lemma3_holds() -> None:
-    from gcs.stability import UnstablePredictorGains, check_sampled_predictor, sampled_error_radius
+    from gcs.control.stability import UnstablePredictorGains, check_sampled_predictor, sampled_error_radius
 
     tau, period = 0.015, 0.01  # a delay of 1.5 loop periods; Lemma 3 allows k < 104.7 1/s
     stable_k, unstable_k = 80.0, 90.0
@@ -221,10 +221,10 @@ def test_sampled_predictor_diverges_where_the_condition_says_although_lemma3_hol
 
 
 def test_flight_and_simulation_refuse_a_sampled_predictor_that_diverges() -> None:
-    from gcs.controller import ControllerConfig
-    from gcs.flight import FlightConfig
-    from gcs.offline import SimulationConfig
-    from gcs.stability import UnstablePredictorGains
+    from gcs.control.controller import ControllerConfig
+    from gcs.control.stability import UnstablePredictorGains
+    from gcs.flight.mission import FlightConfig
+    from gcs.sim.offline import SimulationConfig
 
     tiny = ControllerConfig(tau=0.0001)  # k = e^-1 / tau = 3679 1/s: Lemma 3 holds, k T = 36.8 at 100 Hz
     with pytest.raises(UnstablePredictorGains):
@@ -240,7 +240,7 @@ def test_sampled_radius_for_long_delays_matches_all_the_roots() -> None:
     double-root gain e^-1/tau and gains on both sides of the limit included."""
     import numpy as np
 
-    from gcs.stability import sampled_error_radius
+    from gcs.control.stability import sampled_error_radius
 
     def all_roots_radius(tau: float, k: float, period: float) -> float:
         d = tau / period

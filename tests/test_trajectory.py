@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.trajectory import MAX_ORDER, LemniscateMission, smoothstep
+from gcs.control.trajectory import MAX_ORDER, LemniscateMission, smoothstep
 
 MISSION = LemniscateMission()
 

@@ -38,7 +38,7 @@ def stall_episodes(out: Path, rate: float, window_s: float = 0.1) -> int:
     """Distinct ``window_s`` windows in which any vehicle had a late (> half a period) or skipped tick."""
     import numpy as np
 
-    from gcs.flight import FLIGHT_COLUMNS
+    from gcs.flight.mission import FLIGHT_COLUMNS
 
     late_col = FLIGHT_COLUMNS.index("lateness_ms")
     period = 1.0 / rate

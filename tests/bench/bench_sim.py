@@ -10,14 +10,14 @@ Usage
     python tests/bench/bench_sim.py --skip-reference --reps 10
 
 (a) One 50 s paper mission (tau = 0.1 s, 1 ms RK4, controller at 1 kHz) on the
-compiled path (:mod:`gcs.fastsim`), ``--reps`` times: min/median/max of
+compiled path (:mod:`gcs.sim.fastsim`), ``--reps`` times: min/median/max of
 ``sim_wall_s`` and of the whole call (metrics included) and the multiple of
 real time; the same for the other schemes and the desired yaw mode; then the
 reference scalar path once, with the largest difference between the two
 trajectories.  The JIT compile (or cache load) time is reported separately.
 
-(b) ``--n`` randomised 50 s missions (:func:`gcs.batch.random_scenarios`)
-through :func:`gcs.batch.simulate_batch` on ``--workers`` processes: total
+(b) ``--n`` randomised 50 s missions (:func:`gcs.sim.batch.random_scenarios`)
+through :func:`gcs.sim.batch.simulate_batch` on ``--workers`` processes: total
 wall, wall per mission, and the peak resident set size of this process and
 of its (largest) worker (``ru_maxrss``).
 """
@@ -35,10 +35,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from gcs import fastsim  # noqa: E402
-from gcs.batch import ProgressBar, random_scenarios, simulate_batch  # noqa: E402
-from gcs.controller import ControllerConfig  # noqa: E402
-from gcs.offline import SimulationConfig, simulate  # noqa: E402
+from gcs.control.controller import ControllerConfig  # noqa: E402
+from gcs.sim import fastsim  # noqa: E402
+from gcs.sim.batch import ProgressBar, random_scenarios, simulate_batch  # noqa: E402
+from gcs.sim.offline import SimulationConfig, simulate  # noqa: E402
 
 
 def _spread(values: list[float]) -> str:

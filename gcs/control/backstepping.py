@@ -21,7 +21,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from gcs.reduced_model import GRAVITY_M_S2, g_times
+from gcs.control.reduced_model import GRAVITY_M_S2, g_times
 
 #: Smallest |nu_z - g| the law divides by (Assumption 5 guard) [m/s^2].
 ASSUMPTION5_MARGIN_M_S2 = 0.5

@@ -22,8 +22,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-from gcs.flight import (
+from gcs.flight.mavlink_client import ConnectionFailed, mavlink, readable_clients
+from gcs.flight.mission import (
     FLIGHT_COLUMNS,
     FlightAborted,
     FlightConfig,
@@ -31,8 +31,8 @@ from gcs.flight import (
     _StopRequest,
     frozen_heap,
 )
-from gcs.mavlink_client import ConnectionFailed, mavlink, readable_clients
-from gcs.results import write_json
+
+from gcs.report.results import write_json
 
 
 def fleet_configs(base: FlightConfig, connects: list[str], out: Path) -> list[FlightConfig]:

@@ -11,7 +11,6 @@ microsecond timestamp + frame, the format ``mavlogdump.py`` reads).
 from __future__ import annotations
 
 import errno
-import ipaddress
 import math
 import os
 import select
@@ -25,7 +24,8 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from gcs.attitude import euler_yaw_rate, unwrap_to  # noqa: E402
+from gcs.control.attitude import euler_yaw_rate, unwrap_to  # noqa: E402
+from gcs.protocol.endpoint import is_loopback  # noqa: E402
 
 mavlink = mavutil.mavlink
 GCS_SYSTEM_ID = 255
@@ -120,22 +120,13 @@ _POSITION_LIMITS = (MAX_POSITION_M,) * 3 + (MAX_SPEED_M_S,) * 3
 _ATTITUDE_LIMITS = (MAX_ANGLE_RAD,) * 3 + (MAX_RATE_RAD_S,) * 3
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def exposure_warning(url: str) -> str | None:
     """A warning when the connection leaves the loopback interface (None for 127.0.0.1)."""
     if not url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")):
         return None
     kind, rest = url.split(":", 1)
     host = rest.rpartition(":")[0]
-    if _is_loopback(host):
+    if is_loopback(host):
         return None
     if kind in ("udpin", "udp", "tcpin"):
         return f"{url} binds a non-loopback address: anyone on that network can send to the ground station"
@@ -182,7 +173,7 @@ class VehicleClient:
     connected; udpin: telemetry goes back only to senders of good frames),
     rejects corrupt and implausible telemetry (counted in ``telemetry.counts``
     under ``rejected_*``) and, with ``signing_key``, signs what it sends and
-    refuses unsigned or badly signed frames (see :mod:`gcs.signing`).
+    refuses unsigned or badly signed frames (see :mod:`gcs.protocol.signing`).
     """
 
     def __init__(
@@ -227,7 +218,7 @@ class VehicleClient:
         self.start = time.monotonic()
         self.signing = None
         if signing_key is not None:
-            from gcs.signing import install
+            from gcs.protocol.signing import install
 
             self.signing = install(self.conn, signing_key)
 

@@ -19,22 +19,22 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
-from gcs.backstepping import (
+from gcs.control.backstepping import (
     ASSUMPTION5_MARGIN_M_S2,
     BacksteppingGains,
     ControlOutput,
     backstepping_control,
 )
-from gcs.predictor import OpenLoopPredictor, StatePredictor
-from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
-from gcs.stability import (
+from gcs.control.predictor import OpenLoopPredictor, StatePredictor
+from gcs.control.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
+from gcs.control.stability import (
     check_bias_gains,
     check_innovation_filter,
     check_predictor_gains,
     default_bias_gain,
     paper_predictor_gain,
 )
-from gcs.trajectory import LemniscateMission
+from gcs.control.trajectory import LemniscateMission
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
 YAW_MODES = ("paper", "desired")
@@ -80,7 +80,7 @@ class ControllerConfig:
         Beyond the paper: estimate a constant acceleration bias per channel in
         the predictor and cancel it in the law (``paper`` scheme only).
     bias_gains : tuple of 4 floats or None
-        l for (z, psi, x, y); None means :func:`gcs.stability.default_bias_gain`.
+        l for (z, psi, x, y); None means :func:`gcs.control.stability.default_bias_gain`.
     attitude_lag_s : float
         Beyond the paper: the autopilot's first-order roll/pitch lag T [s]
         (ArduCopter: ATC_INPUT_TC = 0.15).  The predictor integrates the lag
@@ -89,7 +89,7 @@ class ControllerConfig:
     measurement_filter_hz : float
         Beyond the paper: cut-off [Hz] of a critically damped low-pass on the
         predictor's injected measurement error (noise robustness; ``paper``
-        scheme only; checked by :func:`gcs.stability.check_innovation_filter`).
+        scheme only; checked by :func:`gcs.control.stability.check_innovation_filter`).
         0 (default) is the paper's predictor.
     """
 

@@ -18,8 +18,8 @@ conditions
     see :data:`CONDITIONS` (``gcs compare --help`` lists them).
 
 Offline (default) every (condition, scheme) pair is one run of the offline
-closed loop, on the compiled twin :mod:`gcs.fastsim` when it models the
-configuration and on the reference :func:`gcs.offline.simulate` otherwise,
+closed loop, on the compiled twin :mod:`gcs.sim.fastsim` when it models the
+configuration and on the reference :func:`gcs.sim.offline.simulate` otherwise,
 over a pool of worker processes.  ``--realtime`` flies a subset through the
 three real processes (``gcs demo --no-offline``), one after the other.
 
@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from gcs.config import ConfigError
-from gcs.controller import ControllerConfig
+from gcs.control.controller import ControllerConfig
 
 #: Cut-off of the measurement filter in the ``extended`` scheme [Hz].
 EXTENDED_FILTER_HZ = 5.0
@@ -193,7 +193,7 @@ def controller_for(condition: Condition, scheme: str, yaw_mode: str = "paper") -
 
 def simulation_for(condition: Condition, scheme: str, duration_s: float):  # noqa: ANN201 - SimulationConfig
     """The offline configuration of one (condition, scheme) pair."""
-    from gcs.offline import SimulationConfig
+    from gcs.sim.offline import SimulationConfig
 
     return SimulationConfig(
         controller=controller_for(condition, scheme),
@@ -295,7 +295,7 @@ def _base_row(condition: Condition, scheme: str, duration_s: float, mode: str, c
 
 def run_offline(condition_name: str, scheme: str, duration_s: float, engine: str = "auto") -> dict[str, Any]:
     """One offline run; returns its table row (worker function: arguments are plain values)."""
-    from gcs.metrics import COLUMNS
+    from gcs.report.metrics import COLUMNS
 
     condition = CONDITIONS[condition_name]
     config = simulation_for(condition, scheme, duration_s)
@@ -346,7 +346,7 @@ def _engine(config, engine: str) -> tuple[Callable, str]:  # noqa: ANN001
     """The simulate function to use: the compiled twin when it models ``config`` (``auto``)."""
     if engine in ("auto", "fast"):
         try:
-            from gcs import fastsim
+            from gcs.sim import fastsim
 
             fastsim.check_modelled(config)
         except (ImportError, NotImplementedError):
@@ -354,7 +354,7 @@ def _engine(config, engine: str) -> tuple[Callable, str]:  # noqa: ANN001
                 raise
         else:
             return fastsim.simulate, "fast"
-    from gcs.offline import simulate
+    from gcs.sim.offline import simulate
 
     return simulate, "reference"
 
@@ -611,7 +611,7 @@ def plot(rows: Sequence[dict[str, Any]], path: Path, title: str) -> None:
 
 def write_outputs(rows: Sequence[dict[str, Any]], out: Path, mode: str, command: str) -> list[str]:
     """compare{,_realtime}.{md,csv,json,png} in ``out``; returns the file names."""
-    from gcs.results import write_json
+    from gcs.report.results import write_json
 
     stem = "compare" if mode == "offline" else "compare_realtime"
     out.mkdir(parents=True, exist_ok=True)

@@ -1,8 +1,4 @@
-"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,fly,demo}``.
-
-Every configuration problem ends in one line on stderr and exit code 2,
-never a traceback.
-"""
+"""Options and configuration shared by ``gcs simulate``, ``fly`` and ``demo``: controller, vehicle, simulation."""
 
 from __future__ import annotations
 
@@ -10,22 +6,16 @@ import argparse
 import math
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
-from gcs.backstepping import BacksteppingGains
 from gcs.config import (
     ConfigError,
     dataclass_overrides,
-    finite_float,
-    load_toml,
     nonnegative_float,
     pick,
     positive_float,
 )
-from gcs.controller import SCHEMES, YAW_MODES, ControllerConfig, SafetyLimits
-from gcs.stability import UnstablePredictorGains
-
-EXIT_CONFIG = 2
+from gcs.control.backstepping import BacksteppingGains
+from gcs.control.controller import SCHEMES, ControllerConfig, SafetyLimits
 
 
 class Progress:
@@ -148,7 +138,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
 
 def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     """Build the SimulationConfig (imports the offline simulator, which joins sitl_vehicle)."""
-    from gcs.offline import SimulationConfig
+    from gcs.sim.offline import SimulationConfig
     from sitl_vehicle.onboard import ATTITUDE_RESPONSES
     from sitl_vehicle.params import OnboardGains, VehicleParams, dataclass_from_mapping
 
@@ -212,160 +202,3 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
     )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser of ``gcs``."""
-    parser = argparse.ArgumentParser(
-        prog="gcs",
-        description="Delay-compensating ground station: eq. (7) predictor + eq. (15) backstepping.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    sim = sub.add_parser("simulate", help="offline closed-loop simulation of Section 5 (figures 3-5)")
-    add_controller_options(sim)
-    sim.add_argument(
-        "--yaw-mode",
-        choices=YAW_MODES,
-        default=None,
-        help="paper: nu_psi sent directly; desired: heading psi_d(t+tau) as on a real link (default paper)",
-    )
-    sim.add_argument("--dt", type=positive_float, default=None, help="RK4 step [s] (default 0.001)")
-    sim.add_argument("--control-rate", type=positive_float, default=None, help="ground loop rate [Hz] (default 1000)")
-    sim.add_argument(
-        "--actual-tau", type=nonnegative_float, default=None, help="the plant's true input delay [s] (default = --tau)"
-    )
-    sim.add_argument(
-        "--uplink-delay", type=nonnegative_float, default=None, help="true command delay [s] (= --actual-tau)"
-    )
-    sim.add_argument("--downlink-delay", type=nonnegative_float, default=None, help="telemetry age [s] (default 0)")
-    sim.add_argument("--mass-error", type=finite_float, default=None, help="true mass = nominal x (1 + F) (default 0)")
-    sim.add_argument("--noise-pos", type=nonnegative_float, default=None, help="position noise std [m] (default 0)")
-    sim.add_argument("--noise-vel", type=nonnegative_float, default=None, help="velocity noise std [m/s] (default 0)")
-    sim.add_argument("--seed", type=int, default=None, help="noise and jitter seed (default 0)")
-    sim.add_argument("--jitter", type=nonnegative_float, default=None,
-                     help="uplink delay jitter, uniform +-S, FIFO kept [s] (default 0)")
-    sim.add_argument("--attitude-response", choices=("paper", "ardupilot", "px4"), default=None,
-                     help="the plant's attitude response ahead of eq. (3): paper (none), ardupilot (first-order "
-                     "0.15 s, ATC_INPUT_TC), px4 (first-order 1/6.5 s) (default paper)")
-    sim.add_argument("--measure-delay", action="store_true", default=None,
-                     help="beyond the paper: horizon = measured round trip (uplink + downlink)")
-    sim.add_argument("--no-figures", action="store_true", help="skip fig3-5")
-    sim.add_argument("--quiet", action="store_true", help="no progress display")
-    sim.add_argument(
-        "--engine",
-        choices=("reference", "fast"),
-        default="reference",
-        help="reference: the scalar Python path; fast: the compiled twin (gcs.fastsim, same results) "
-        "(default reference)",
-    )
-    add_vehicle_options(sim)
-
-    sweep = sub.add_parser("sweep", help="tau sweep of all schemes: table (Markdown, CSV) and RMS-vs-tau plot")
-    sweep.add_argument("--taus", default="0.02,0.05,0.1,0.2,0.3,0.5,0.75,1.0", help="comma-separated delays [s]")
-    sweep.add_argument("--schemes", default="paper,fsa,none,ideal", help="comma-separated schemes")
-    sweep.add_argument("--duration", type=positive_float, default=50.0, help="mission length [s] (default 50)")
-    sweep.add_argument("--control-rate", type=positive_float, default=1000.0, help="ground loop rate [Hz]")
-    sweep.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
-    sweep.add_argument("--out", metavar="DIR", default="runs/sweep", help="output directory (default runs/sweep)")
-    sweep.add_argument(
-        "--batch",
-        type=int,
-        default=None,
-        metavar="N",
-        help="instead of the tau sweep: N randomised Monte-Carlo scenarios cycling through --schemes "
-        "(batch.csv, batch.md, batch.png)",
-    )
-    sweep.add_argument("--seed", type=int, default=0, help="seed of the --batch scenarios (default 0)")
-
-    from gcs import compare  # the robustness comparison (beyond the paper)
-
-    compare.add_parser(sub)
-
-    from gcs import flight_cli  # the MAVLink commands (fly, demo)
-
-    flight_cli.add_parsers(sub, add_controller_options)
-    return parser
-
-
-def identified_lag(series, columns, delay_s: float, window: tuple[float, float] = (5.0, 45.0)) -> dict | None:  # noqa: ANN001
-    """The first-order attitude lag identified from commanded vs flown roll/pitch (or None)."""
-
-    from gcs.identification import identify_attitude_lag
-
-    if series.size == 0:
-        return None
-    col = {n: i for i, n in enumerate(columns)}
-    t = series[:, col["t"]]
-    m = (t >= window[0]) & (t <= window[1])
-    est = identify_attitude_lag(
-        t[m], series[m][:, [col["roll_cmd"], col["pitch_cmd"]]], series[m][:, [col["roll"], col["pitch"]]], delay_s
-    )
-    return None if est is None else est.as_dict()
-
-
-def cmd_simulate(args: argparse.Namespace) -> int:
-    """``gcs simulate``: one offline run, results into --out."""
-    from gcs.offline import COLUMNS, config_summary
-
-    if args.engine == "fast":
-        from gcs.fastsim import simulate
-    else:
-        from gcs.offline import simulate
-    from gcs.results import write_figures, write_json, write_series
-
-    toml = load_toml(args.config)
-    config = simulation_config(args, toml)
-    out = Path(args.out or "runs/simulate")
-    out.mkdir(parents=True, exist_ok=True)
-    label = f"simulate {config.controller.scheme} tau={config.controller.tau:g}s"
-    result = simulate(config, Progress(label, enabled=not args.quiet))
-    summary = config_summary(config)
-    summary.update(result.metrics.as_dict())
-    summary["sim_wall_s"] = result.sim_wall_s
-    summary["identified_attitude_lag"] = identified_lag(result.series, COLUMNS, config.plant_delay_s)
-    summary["engine"] = args.engine
-    summary["realtime_factor"] = result.series[-1, 0] / result.sim_wall_s if result.series.size else None
-    summary.update(result.counters)
-    write_series(out / "timeseries.csv", result.series, COLUMNS)
-    figures = [] if args.no_figures else write_figures(out, result.series, COLUMNS, config.controller.horizon)
-    summary["files"] = ["summary.json", "timeseries.csv", *figures]
-    write_json(out / "summary.json", summary)
-    m = result.metrics
-    state = "bounded" if m.bounded else f"NOT bounded ({m.failure} at {m.diverged_at_s:.2f} s)"
-    print(
-        f"{config.controller.scheme}: tau={config.controller.tau:g} s, RMS position error "
-        f"{m.rms_position_error_m * 1000:.3f} mm, max {m.max_position_error_m * 1000:.3f} mm over 5-45 s, "
-        f"max tilt {m.max_tilt_deg:.1f} deg, {state}; sim {result.sim_wall_s:.2f} s wall -> {out}/"
-    )
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``gcs`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        if args.command == "simulate":
-            return cmd_simulate(args)
-        if args.command == "sweep":
-            from gcs.sweep import cmd_sweep
-
-            return cmd_sweep(args)
-        if args.command == "compare":
-            from gcs.compare import cmd_compare
-
-            return cmd_compare(args)
-        from gcs import flight_cli
-
-        return flight_cli.run(args)
-    except (UnstablePredictorGains, ConfigError, ValueError) as exc:
-        print(f"gcs: error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except KeyboardInterrupt:
-        print("gcs: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -5,7 +5,7 @@ HEARTBEAT or ``--autopilot``), request the telemetry streams, make thrust
 mean eq. (2) (ArduPilot: GUID_OPTIONS bit 3), read the hover thrust, switch
 to the attitude mode and arm (PX4: arm, stream idle setpoints for more than
 a second, then OFFBOARD, streaming while waiting for it), then run
-:class:`gcs.controller.GroundController` in a fixed-rate loop locked to the
+:class:`gcs.control.controller.GroundController` in a fixed-rate loop locked to the
 monotonic clock (late ticks are counted, missed slots skipped, the schedule
 never drifts), send SET_ATTITUDE_TARGET each tick, land, disarm, and write
 summary.json, timeseries.csv, flight.tlog and the figures.
@@ -25,16 +25,16 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
+from gcs.flight.autopilot import profile_for
+from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 
-from gcs.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
-from gcs.attitude import quaternion_from_euler
-from gcs.autopilot import profile_for
-from gcs.controller import ControllerConfig, GroundController
-from gcs.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
-from gcs.metrics import COLUMNS, compute_metrics
-from gcs.results import write_figures, write_json, write_series
-from gcs.stability import check_sampled_predictor
-from gcs.trajectory import LemniscateMission
+from gcs.control.attitude import quaternion_from_euler
+from gcs.control.controller import ControllerConfig, GroundController
+from gcs.control.stability import check_sampled_predictor
+from gcs.control.trajectory import LemniscateMission
+from gcs.report.metrics import COLUMNS, compute_metrics
+from gcs.report.results import write_figures, write_json, write_series
 
 FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
 #: Fast streams the controller does not read (switched off with ``stop_unused_streams``).
@@ -85,7 +85,7 @@ class FlightConfig:
     on_attach : str
         What to do when the vehicle is already armed in the attitude mode and
         airborne (a restarted ground station): ``hold`` the current position
-        or ``resume`` the lemniscate from it (:mod:`gcs.attach`); neither arms
+        or ``resume`` the lemniscate from it (:mod:`gcs.flight.attach`); neither arms
         nor takes off again.
     laps : int
         Lemniscate laps of the mission (``mission.end_s = 5 + 40 laps``).
@@ -315,7 +315,7 @@ def _loop_cpu_percent(start: tuple[float, float] | None, elapsed: float) -> floa
 
 def _identify(rows: list[tuple], window: tuple[float, float], delay_s: float) -> dict | None:
     """Fit the attitude lag on the rows whose time lies in ``window`` (None if not excited)."""
-    from gcs.identification import identify_attitude_lag
+    from gcs.control.identification import identify_attitude_lag
 
     if not rows:
         return None
@@ -481,7 +481,7 @@ class TickClock:
 class MissionFlight:
     """One vehicle flying the mission from a ground loop: prepare, tick, wind down, write the results.
 
-    :func:`run_flight` drives one of these; :mod:`gcs.fleet` drives many from one loop.
+    :func:`run_flight` drives one of these; :mod:`gcs.flight.fleet` drives many from one loop.
 
     Parameters
     ----------

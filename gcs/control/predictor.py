@@ -7,7 +7,7 @@
   style prediction (scheme ``fsa``): from the current measurement it
   integrates model (6) over the inputs sent during the last tau.
 
-State vectors use the ordering of :mod:`gcs.reduced_model`.
+State vectors use the ordering of :mod:`gcs.control.reduced_model`.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.reduced_model import GRAVITY_M_S2, attitude_from_inputs, horizontal_accel, inputs_from_attitude
-from gcs.stability import check_predictor_gains
+from gcs.control.reduced_model import GRAVITY_M_S2, attitude_from_inputs, horizontal_accel, inputs_from_attitude
+from gcs.control.stability import check_predictor_gains
 
 #: Oldest measurement (relative to the ground's clock) the open-loop predictor can use [s].
 MAX_MEASUREMENT_AGE_S = 1.0
@@ -68,7 +68,7 @@ class StatePredictor:
         e_p(t_m - tau) is low-passed by w^2 / (s + w)^2, w = 2 pi f, before it
         enters eq. (7) and the law's rate corrections, so that measurement
         noise is not differentiated into the commands; the stability
-        condition is :func:`gcs.stability.check_innovation_filter`.  0
+        condition is :func:`gcs.control.stability.check_innovation_filter`.  0
         (default) is the paper's predictor.
 
     Notes
@@ -104,12 +104,12 @@ class StatePredictor:
             raise ValueError(f"eq. (7) needs 8 predictor gains, got {len(self.gains)}")
         check_predictor_gains(self.tau, self.gains)
         if self.bias_gains is not None:
-            from gcs.stability import check_bias_gains
+            from gcs.control.stability import check_bias_gains
 
             self.bias_gains = tuple(float(v) for v in self.bias_gains)
             check_bias_gains(self.tau, (self.gains[2], self.gains[3], self.gains[6], self.gains[7]), self.bias_gains)
         if self.innovation_filter_hz > 0.0:
-            from gcs.stability import check_innovation_filter
+            from gcs.control.stability import check_innovation_filter
 
             check_innovation_filter(self.tau, self.gains, self.innovation_filter_hz, self.bias_gains)
 

@@ -1,13 +1,13 @@
 """``gcs sweep``: RMS tracking error against tau for every scheme, and Monte-Carlo batches (offline).
 
-Both run on the compiled closed loop (:mod:`gcs.fastsim`, identical to the
-reference scalar path :func:`gcs.offline.simulate`) through
-:func:`gcs.batch.simulate_batch`.
+Both run on the compiled closed loop (:mod:`gcs.sim.fastsim`, identical to the
+reference scalar path :func:`gcs.sim.offline.simulate`) through
+:func:`gcs.sim.batch.simulate_batch`.
 
 * ``gcs sweep --taus ... --schemes ...``: every (scheme, tau) pair with the
   paper's other settings -> ``sweep.csv``, ``sweep.md``, ``sweep.png``.
 * ``gcs sweep --batch N --seed S``: N randomised scenarios
-  (:func:`gcs.batch.random_scenarios`, cycling through ``--schemes``) ->
+  (:func:`gcs.sim.batch.random_scenarios`, cycling through ``--schemes``) ->
   ``batch.csv``, ``batch.md``, ``batch.png`` (RMS error against tau and its
   distribution).
 """
@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from gcs.config import ConfigError
-from gcs.controller import SCHEMES, ControllerConfig
-from gcs.stability import LEMMA3_LIMIT
+from gcs.control.controller import SCHEMES, ControllerConfig
+from gcs.control.stability import LEMMA3_LIMIT
 
 FIELDS = (
     "scheme",
@@ -38,7 +38,7 @@ FIELDS = (
 
 def sweep_config(scheme: str, tau: float, duration: float, control_rate: float):  # noqa: ANN201
     """The SimulationConfig of one (scheme, tau) pair with the paper's other settings."""
-    from gcs.offline import SimulationConfig
+    from gcs.sim.offline import SimulationConfig
 
     return SimulationConfig(
         controller=ControllerConfig(scheme=scheme, tau=tau), duration_s=duration, control_rate_hz=control_rate
@@ -51,13 +51,13 @@ def _sweep_row(row: dict) -> dict:
 
 def run_one(scheme: str, tau: float, duration: float, control_rate: float, engine: str = "fast") -> dict:
     """Simulate one (scheme, tau) pair; ``engine`` is ``fast`` (compiled) or ``reference`` (scalar path)."""
-    from gcs.batch import result_row
+    from gcs.sim.batch import result_row
 
     config = sweep_config(scheme, tau, duration, control_rate)
     if engine == "fast":
-        from gcs.fastsim import simulate
+        from gcs.sim.fastsim import simulate
     elif engine == "reference":
-        from gcs.offline import simulate
+        from gcs.sim.offline import simulate
     else:
         raise ValueError(f"unknown engine {engine!r} (fast or reference)")
     return _sweep_row(result_row(simulate(config)))
@@ -101,9 +101,9 @@ def markdown_table(rows: list[dict]) -> str:
 
 def _plot_sweep(rows: list[dict], path: Path) -> None:
     try:
-        from gcs.figures import plot_sweep
+        from gcs.report.figures import plot_sweep
     except ImportError:  # figures not available: the Monte-Carlo plot draws RMS against tau too
-        from gcs.batch import plot_monte_carlo
+        from gcs.sim.batch import plot_monte_carlo
 
         plot_monte_carlo(rows, path)
     else:
@@ -111,7 +111,14 @@ def _plot_sweep(rows: list[dict], path: Path) -> None:
 
 
 def _run_batch(args: argparse.Namespace, schemes: list[str], out: Path) -> int:
-    from gcs.batch import ProgressBar, markdown_summary, plot_monte_carlo, random_scenarios, simulate_batch, write_csv
+    from gcs.sim.batch import (
+        ProgressBar,
+        markdown_summary,
+        plot_monte_carlo,
+        random_scenarios,
+        simulate_batch,
+        write_csv,
+    )
 
     n = int(args.batch)
     if n < 1:
@@ -137,7 +144,7 @@ def _run_batch(args: argparse.Namespace, schemes: list[str], out: Path) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep (or ``--batch N`` random scenarios) and write the CSV, Markdown and PNG files."""
-    from gcs.batch import ProgressBar, simulate_batch
+    from gcs.sim.batch import ProgressBar, simulate_batch
 
     schemes = _parse_list(args.schemes, str, "schemes")
     for s in schemes:
@@ -159,7 +166,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for row in rows:
         if not row["bounded"]:
             sys.stderr.write(f"sweep: {row['scheme']} tau={row['tau_s']:g} diverged at {row['diverged_at_s']} s\n")
-    from gcs.batch import write_csv
+    from gcs.sim.batch import write_csv
 
     write_csv(rows, out / "sweep.csv", FIELDS)
     table = markdown_table(rows)

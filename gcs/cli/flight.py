@@ -194,10 +194,10 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
     """FlightConfig from the parsed options."""
     from dataclasses import replace
 
-    from gcs.cli import controller_config
-    from gcs.flight import FlightConfig
-    from gcs.signing import key_file_warning, load_key
-    from gcs.trajectory import LemniscateMission
+    from gcs.cli.options import controller_config
+    from gcs.control.trajectory import LemniscateMission
+    from gcs.flight.mission import FlightConfig
+    from gcs.protocol.signing import key_file_warning, load_key
 
     toml = load_toml(args.config)
     controller = controller_config(args, toml)
@@ -238,15 +238,15 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
 
 def run(args: argparse.Namespace) -> int:
     """Dispatch ``fly`` or ``demo``."""
-    from gcs.flight import FlightAborted, run_flight
-    from gcs.mavlink_client import ConnectionFailed
+    from gcs.flight.mavlink_client import ConnectionFailed
+    from gcs.flight.mission import FlightAborted, run_flight
 
     if args.command == "demo":
-        from gcs.demo import run_demo
+        from gcs.cli.demo import run_demo
 
         return run_demo(args, flight_config(args))
     config = flight_config(args)
-    from gcs.mavlink_client import exposure_warning
+    from gcs.flight.mavlink_client import exposure_warning
 
     connects = args.connect or [config.connect]
     for url in connects:
@@ -279,9 +279,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_fleet(config, connects: list[str]) -> int:  # noqa: ANN001 - FlightConfig
     """``gcs fly --connect A --connect B ...``: every vehicle from this one process."""
-    from gcs.fleet import fleet_configs, fleet_line, run_fleet
-    from gcs.flight import FlightAborted
-    from gcs.mavlink_client import ConnectionFailed
+    from gcs.flight.fleet import fleet_configs, fleet_line, run_fleet
+    from gcs.flight.mavlink_client import ConnectionFailed
+    from gcs.flight.mission import FlightAborted
 
     if len(set(connects)) < len(connects):
         print("gcs: error: the same --connect given twice", file=sys.stderr)

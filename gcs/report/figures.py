@@ -1,7 +1,7 @@
 """Figures of Section 5 (Figs. 3-5), run comparisons and the tau sweep (matplotlib, Agg).
 
 Every function takes the time series as a 2-D array and the names of its
-columns (``columns``), so that the offline simulator (:data:`gcs.offline.COLUMNS`)
+columns (``columns``), so that the offline simulator (:data:`gcs.sim.offline.COLUMNS`)
 and the real-time ground station, with its own series, share them.  The
 columns used are ``t``, ``x, y, z, psi`` (flown), ``x_d, y_d, z_d, psi_d``
 (desired at t) and ``x_p, y_p, z_p, psi_p`` (the prediction made at t for
@@ -22,7 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from gcs.metrics import METRICS_WINDOW_S  # noqa: E402
+from gcs.report.metrics import METRICS_WINDOW_S  # noqa: E402
 
 FIGSIZE = (10.0, 8.0)
 DPI = 120

@@ -9,7 +9,7 @@ which one died.  Afterwards it simulates the same settings offline and
 writes a side-by-side (comparison.png, keys ``offline_*`` in summary.json).
 
 With ``--vehicles N`` it is still three processes: ``sitl_vehicle --vehicles N`` (ports V..V+N-1),
-``link --links N`` (ground ports G..G+N-1) and one ``gcs fly`` with N ``--connect`` (:mod:`gcs.fleet`);
+``link --links N`` (ground ports G..G+N-1) and one ``gcs fly`` with N ``--connect`` (:mod:`gcs.flight.fleet`);
 no offline side-by-side then.
 """
 
@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gcs.flight import FlightConfig
+from gcs.flight.mission import FlightConfig
 
 
 def free_udp_port() -> int:
@@ -297,8 +297,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in children}
     summary["cpu_percent"] = {c.name: c.cpu_percent for c in children}
     if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
-        from gcs.fleet import fleet_line
-        from gcs.results import write_json
+        from gcs.flight.fleet import fleet_line
+        from gcs.report.results import write_json
 
         write_json(summary_path, summary)
         print(f"demo: {fleet_line(summary, out)}; exit codes {codes}")
@@ -318,7 +318,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
-    from gcs.results import write_json
+    from gcs.report.results import write_json
 
     write_json(summary_path, summary)
     rms = summary.get("rms_position_error_m")
@@ -336,10 +336,10 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     """Simulate the flight's settings offline; comparison.png and offline_* keys."""
     import numpy as np
 
-    from gcs.flight import FLIGHT_COLUMNS
-    from gcs.metrics import COLUMNS
-    from gcs.offline import SimulationConfig, config_summary, simulate
-    from gcs.results import write_json, write_series
+    from gcs.flight.mission import FLIGHT_COLUMNS
+    from gcs.report.metrics import COLUMNS
+    from gcs.report.results import write_json, write_series
+    from gcs.sim.offline import SimulationConfig, config_summary, simulate
     from sitl_vehicle.onboard import ATTITUDE_RESPONSES
 
     sim_config = SimulationConfig(
@@ -363,7 +363,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     off_summary.update(result.metrics.as_dict())
     write_json(offline_dir / "summary.json", off_summary)
     flown = np.genfromtxt(out / "timeseries.csv", delimiter=",", skip_header=1, ndmin=2)
-    from gcs import figures
+    from gcs.report import figures
 
     assert FLIGHT_COLUMNS[: len(COLUMNS)] == COLUMNS
     figures.plot_comparison(

@@ -1,13 +1,13 @@
-"""Batch studies on the compiled closed loop (:mod:`gcs.fastsim`).
+"""Batch studies on the compiled closed loop (:mod:`gcs.sim.fastsim`).
 
-* :func:`simulate_batch` runs many :class:`~gcs.offline.SimulationConfig`
+* :func:`simulate_batch` runs many :class:`~gcs.sim.offline.SimulationConfig`
   scenarios, one compiled run each, over a pool of worker processes;
 * :func:`random_scenarios` draws a Monte-Carlo set: tau, gains (kept
   Lemma 3-stable), mass error, delay mismatch, vehicle origin, noise;
 * :func:`markdown_summary`, :func:`write_csv` and :func:`plot_monte_carlo`
   turn the rows into a table, a CSV file and a figure.
 
-``gcs sweep --batch N`` is the command-line front end (:mod:`gcs.sweep`).
+``gcs sweep --batch N`` is the command-line front end (:mod:`gcs.sim.sweep`).
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from gcs.backstepping import BacksteppingGains
-from gcs.controller import SCHEMES, YAW_MODES, ControllerConfig
-from gcs.offline import SimulationConfig, SimulationResult
-from gcs.stability import LEMMA3_LIMIT, paper_predictor_gain
-from gcs.trajectory import LemniscateMission
+from gcs.control.backstepping import BacksteppingGains
+from gcs.control.controller import SCHEMES, YAW_MODES, ControllerConfig
+from gcs.control.stability import LEMMA3_LIMIT, paper_predictor_gain
+from gcs.control.trajectory import LemniscateMission
+from gcs.sim.offline import SimulationConfig, SimulationResult
 
 #: Columns of one batch row (CSV order).
 BATCH_FIELDS = (
@@ -159,7 +159,7 @@ def result_row(result: SimulationResult, index: int = 0) -> dict[str, Any]:
 
 def _run_chunk(chunk: list[tuple[int, SimulationConfig]], keep_series: bool) -> list[tuple[int, Any]]:
     """Worker: run a few configurations on the compiled path."""
-    from gcs import fastsim
+    from gcs.sim import fastsim
 
     out = []
     for index, config in chunk:
@@ -181,7 +181,7 @@ def simulate_batch(
     workers: int = 2,
     keep_series: bool = False,
 ) -> list[dict[str, Any]] | list[SimulationResult]:
-    """Run every configuration on the compiled path (:func:`gcs.fastsim.simulate`).
+    """Run every configuration on the compiled path (:func:`gcs.sim.fastsim.simulate`).
 
     Parameters
     ----------
@@ -193,7 +193,7 @@ def simulate_batch(
         compiled (or loaded from numba's cache) here first, so that forked
         workers start with it.
     keep_series : bool
-        Return full :class:`~gcs.offline.SimulationResult` objects (time series
+        Return full :class:`~gcs.sim.offline.SimulationResult` objects (time series
         included: 50 s at 1 kHz is 8 MB each) instead of metric rows.
 
     Returns
@@ -202,7 +202,7 @@ def simulate_batch(
         One entry per configuration, in order: a :func:`result_row` dict
         (``index`` = position in ``configs``), or a SimulationResult.
     """
-    from gcs import fastsim
+    from gcs.sim import fastsim
 
     fastsim.warm_up()
     items = list(enumerate(configs))

@@ -42,7 +42,7 @@ def write_figures(out: Path, series: np.ndarray, columns: Sequence[str], horizon
     """Render fig3.png, fig4.png and fig5.png (Section 5) into ``out``; return their names."""
     if series.size == 0:
         return []
-    from gcs import figures  # matplotlib is slow to import: only when needed
+    from gcs.report import figures  # matplotlib is slow to import: only when needed
 
     figures.plot_fig3(series, columns, out / "fig3.png")
     figures.plot_fig4(series, columns, horizon, out / "fig4.png")

@@ -23,7 +23,7 @@ Both start with the vehicle's measured velocity: a C^4 braking term brings
 the reference from that velocity to rest (peak deceleration
 :data:`BRAKE_ACCEL_M_S2`, at least :data:`MIN_BRAKE_S`), so the first
 command is the level attitude of an unaccelerated vehicle, not a full-tilt
-stop.  The rest is a :class:`~gcs.trajectory.LemniscateMission` whose take-off
+stop.  The rest is a :class:`~gcs.control.trajectory.LemniscateMission` whose take-off
 lies entirely in the past (the height is already the hover height), centred
 on the attach point.
 """
@@ -34,7 +34,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-from gcs.trajectory import MAX_ORDER, LemniscateMission, smoothstep
+from gcs.control.trajectory import MAX_ORDER, LemniscateMission, smoothstep
 
 #: Higher than this above the ground (NED z below it) counts as airborne [m].
 AIRBORNE_Z_M = -0.2
@@ -49,7 +49,7 @@ BRAKE_ACCEL_M_S2 = 1.2
 MIN_BRAKE_S = 2.0
 #: Largest slope of the degree-9 smoothstep (the braking's peak deceleration is v0 * this / duration).
 _SMOOTHSTEP9_MAX_SLOPE = 2.4609375
-#: Coefficients of the degree-9 smoothstep (gcs.trajectory) and of its integral.
+#: Coefficients of the degree-9 smoothstep (gcs.control.trajectory) and of its integral.
 _S9 = (0.0, 0.0, 0.0, 0.0, 0.0, 126.0, -420.0, 540.0, -315.0, 70.0)
 _S9_INTEGRAL = (0.0,) + tuple(c / (k + 1) for k, c in enumerate(_S9))
 #: Take-off blend placed in the past so that the reference starts at hover height.

@@ -1,7 +1,7 @@
-"""Compiled (numba) twin of the offline closed loop, :func:`gcs.offline.simulate`.
+"""Compiled (numba) twin of the offline closed loop, :func:`gcs.sim.offline.simulate`.
 
-The reference scalar path (:mod:`gcs.offline`, :mod:`gcs.controller`,
-:mod:`gcs.predictor`, :mod:`gcs.backstepping`, :mod:`gcs.trajectory`,
+The reference scalar path (:mod:`gcs.sim.offline`, :mod:`gcs.control.controller`,
+:mod:`gcs.control.predictor`, :mod:`gcs.control.backstepping`, :mod:`gcs.control.trajectory`,
 :mod:`sitl_vehicle.dynamics`, :mod:`sitl_vehicle.onboard`) stays the
 definition of the simulation; this module re-implements the same loop as
 array code in one ``@njit(cache=True)`` kernel, operation by operation and
@@ -71,11 +71,11 @@ from dataclasses import MISSING, fields, is_dataclass, replace
 import numpy as np
 from numba import njit
 
-from gcs.backstepping import ASSUMPTION5_MARGIN_M_S2
-from gcs.metrics import COLUMNS, compute_metrics
-from gcs.offline import CRASH_IMPACT_SPEED_M_S, CRASH_TILT_RAD, SimulationConfig, SimulationResult
-from gcs.predictor import MAX_MEASUREMENT_AGE_S
-from gcs.trajectory import _SMOOTHSTEP9
+from gcs.control.backstepping import ASSUMPTION5_MARGIN_M_S2
+from gcs.control.predictor import MAX_MEASUREMENT_AGE_S
+from gcs.control.trajectory import _SMOOTHSTEP9
+from gcs.report.metrics import COLUMNS, compute_metrics
+from gcs.sim.offline import CRASH_IMPACT_SPEED_M_S, CRASH_TILT_RAD, SimulationConfig, SimulationResult
 
 #: How the ground feeds the law (15).
 FED_PREDICTOR, FED_OPEN_LOOP, FED_MEASURED = 0, 1, 2
@@ -88,7 +88,7 @@ REASONS = {
 }
 _TWOPI = 2.0 * math.pi  # random.TWOPI
 _RAD_TO_DEG = 180.0 / math.pi  # CPython's math.degrees factor
-#: The series columns the kernel writes (checked against gcs.metrics.COLUMNS at run time).
+#: The series columns the kernel writes (checked against gcs.report.metrics.COLUMNS at run time).
 KERNEL_COLUMNS = (
     "t",
     "x",
@@ -116,7 +116,7 @@ JIT_SECONDS: float | None = None
 
 
 # ----------------------------------------------------------------------------------------------
-# mission, eq. (17) (gcs.trajectory.LemniscateMission.derivatives, orders 0..2)
+# mission, eq. (17) (gcs.control.trajectory.LemniscateMission.derivatives, orders 0..2)
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _horner(coeffs: np.ndarray, s: float) -> float:
@@ -406,7 +406,7 @@ def _open_loop_predict(
     sc: np.ndarray,
     out: np.ndarray,
 ) -> int:
-    """Scheme ``fsa`` (gcs.predictor.OpenLoopPredictor.predict): model (6) from s(t_m) to t + tau.
+    """Scheme ``fsa`` (gcs.control.predictor.OpenLoopPredictor.predict): model (6) from s(t_m) to t + tau.
 
     Integrates over the inputs sent during [t_m - tau, t); returns the new
     head of the input record (inputs replaced before t_m - tau are dropped).
@@ -490,7 +490,7 @@ def _backstepping(
 ) -> tuple:
     """The law (15) with the predicted errors (14); returns (nu_z, nu_psi, nu_x, nu_y, assumption5_violated).
 
-    With ``has_bias`` the estimated bias (beyond the paper, gcs.backstepping) is cancelled:
+    With ``has_bias`` the estimated bias (beyond the paper, gcs.control.backstepping) is cancelled:
     on z as a thrust-scale error, on psi, x, y subtracted from the acceleration commands.
     """
     # --- z, psi: a_d1 = (z_d, psi_d); d/dt a_p1 = a_p2 + K1 e_p1(t - tau), eq. (7), first row
@@ -568,7 +568,7 @@ def _kernel(
     jitter_u: np.ndarray,
     rows: np.ndarray,
 ) -> tuple:
-    """The closed loop of :func:`gcs.offline.simulate`; fills ``rows`` (one per control tick).
+    """The closed loop of :func:`gcs.sim.offline.simulate`; fills ``rows`` (one per control tick).
 
     Returns (rows written, diverged step or -1, reason code, impact speed,
     tilt-limited, thrust-limited and Assumption-5 counts).
@@ -924,7 +924,7 @@ def _kernel(
 # Python side
 # ----------------------------------------------------------------------------------------------
 def _poly_table() -> np.ndarray:
-    """Coefficients of the smoothstep and its first two derivatives, as gcs.trajectory builds them."""
+    """Coefficients of the smoothstep and its first two derivatives, as gcs.control.trajectory builds them."""
     table = np.zeros((3, len(_SMOOTHSTEP9)))
     c = list(_SMOOTHSTEP9)
     for k in range(3):
@@ -1028,8 +1028,8 @@ def check_modelled(config: SimulationConfig) -> None:
                 default = object()
             if value != default:
                 raise NotImplementedError(
-                    f"gcs.fastsim does not model {type(obj).__name__}.{f.name} = {value!r}; "
-                    "use the reference path (gcs.offline.simulate)"
+                    f"gcs.sim.fastsim does not model {type(obj).__name__}.{f.name} = {value!r}; "
+                    "use the reference path (gcs.sim.offline.simulate)"
                 )
 
 
@@ -1178,7 +1178,7 @@ def warm_up() -> float:
     global JIT_SECONDS
     if JIT_SECONDS is not None:
         return 0.0
-    from gcs.controller import ControllerConfig
+    from gcs.control.controller import ControllerConfig
 
     t0 = time.perf_counter()
     config = SimulationConfig(
@@ -1192,7 +1192,7 @@ def warm_up() -> float:
 
 
 def simulate(config: SimulationConfig, progress: Callable[[float], None] | None = None) -> SimulationResult:
-    """Run one closed-loop simulation on the compiled path; same result as :func:`gcs.offline.simulate`.
+    """Run one closed-loop simulation on the compiled path; same result as :func:`gcs.sim.offline.simulate`.
 
     Parameters
     ----------
@@ -1208,7 +1208,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         not the JIT compilation (see :func:`warm_up`).
     """
     if tuple(COLUMNS) != KERNEL_COLUMNS:
-        raise RuntimeError("gcs.metrics.COLUMNS changed: update the rows written by gcs.fastsim._kernel")
+        raise RuntimeError("gcs.report.metrics.COLUMNS changed: update the rows written by gcs.sim.fastsim._kernel")
     warm_up()
     if progress is not None:
         progress(0.0)

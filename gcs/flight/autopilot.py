@@ -30,21 +30,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from gcs.attitude import euler_rates_to_body_rates
-from gcs.reduced_model import GRAVITY_M_S2
+from gcs.control.attitude import euler_rates_to_body_rates
+from gcs.control.reduced_model import GRAVITY_M_S2
+from gcs.protocol.modes import (
+    MAV_AUTOPILOT_ARDUPILOTMEGA,
+    MAV_AUTOPILOT_PX4,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    px4_custom_mode,
+)
 
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 #: ATTITUDE_TARGET_TYPEMASK: roll and pitch body rates ignored.
 TYPEMASK_ROLL_PITCH_RATES_IGNORED = 1 | 2
 #: Cosine of the largest tilt the PX4 thrust division accepts (the ground's tilt guard stays far below).
 MIN_TILT_COSINE = 0.2
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """PX4 HEARTBEAT custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
-    return ((main_mode & 0xFF) << 16) | ((sub_mode & 0xFF) << 24)
 
 
 @dataclass(frozen=True)

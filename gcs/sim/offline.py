@@ -3,7 +3,7 @@
 Fig. 2 of the paper: full model (1) integrated by RK4 at 1 ms, the onboard
 loop (2)-(3) at the same rate, the ground law (15) whose outputs reach the
 vehicle tau seconds later, and the predictor (7) feeding the law.  The
-ground side is :class:`gcs.controller.GroundController`, the vehicle side
+ground side is :class:`gcs.control.controller.GroundController`, the vehicle side
 :mod:`sitl_vehicle.dynamics` and :mod:`sitl_vehicle.onboard`: the same
 objects the MAVLink processes use.
 
@@ -21,10 +21,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from gcs.controller import ControllerConfig, GroundController
-from gcs.metrics import COLUMNS, FlightMetrics, compute_metrics
-from gcs.stability import check_sampled_predictor
-from gcs.trajectory import LemniscateMission
+from gcs.control.controller import ControllerConfig, GroundController
+from gcs.control.stability import check_sampled_predictor
+from gcs.control.trajectory import LemniscateMission
+from gcs.report.metrics import COLUMNS, FlightMetrics, compute_metrics
 from sitl_vehicle.dynamics import (
     CRASH_IMPACT_SPEED_M_S,
     CRASH_TILT_RAD,
@@ -138,7 +138,7 @@ class SimulationResult:
         return self.series[:, COLUMNS.index(name)]
 
 
-def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.controller.AttitudeCommand
+def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.controller.AttitudeCommand
     """The vehicle-side view of a ground command (the wire, without MAVLink)."""
     return AttitudeTarget(
         roll=cmd.roll,

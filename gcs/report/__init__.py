@@ -1,0 +1,1 @@
+"""Outputs: tracking metrics, summary and time-series files, figures."""
