@@ -25,14 +25,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
-from gcs.flight.autopilot import profile_for
-from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import ControllerConfig, GroundController
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
+from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
+from gcs.flight.autopilot import profile_for
+from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
