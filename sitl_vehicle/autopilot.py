@@ -51,7 +51,7 @@ from sitl_vehicle.dynamics import (
     initial_state,
     rk4_step,
 )
-from sitl_vehicle.flavour import Flavour
+from sitl_vehicle.flavour import Flavour, LossAction
 from sitl_vehicle.onboard import (
     AttitudeReference,
     AttitudeTarget,
@@ -234,6 +234,9 @@ class Autopilot:
         self.stream_start = -math.inf
         self.stream_last = -math.inf
         self.last_setpoint: GuidedSetpoint | None = None
+        #: vehicle time of the ground's last HEARTBEAT (None: never seen) and whether its failsafe is on
+        self.gcs_last_seen: float | None = None
+        self.gcs_failsafe = False
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
@@ -496,6 +499,40 @@ class Autopilot:
             self._install(now, demand if demand is not None else self._mode_demand(now))
         self.say(SEV_INFO, f"Mode {self.mode_name}")
 
+    def gcs_heartbeat(self, now: float, sysid: int, mav_type: int) -> None:
+        """A HEARTBEAT arrived; the ground's one keeps (or ends) the ground-station failsafe."""
+        if not self.flavour.counts_as_gcs(sysid, mav_type, self.cfg):
+            return
+        self.gcs_last_seen = now
+        if self.gcs_failsafe:
+            self.gcs_failsafe = False
+            self.counters["gcs_failsafe_cleared"] += 1
+            self.say(SEV_WARNING, "GCS Failsafe Cleared")
+
+    def _check_gcs_link(self, now: float) -> None:
+        """The ground-station failsafe (ArduPilot FS_GCS_*, PX4 NAV_DLL_ACT / COM_DL_LOSS_T).
+
+        Heartbeat-based, as both autopilots: nothing before the ground's first
+        HEARTBEAT; once it has been silent for the timeout, the failsafe fires
+        once (disarm if landed, else the flavour's action) and stays on until
+        the ground's HEARTBEAT returns.  Coming back does not undo the action.
+        """
+        last = self.gcs_last_seen
+        if last is None or self.gcs_failsafe or now - last <= self.cfg.gcs_loss_timeout_s:
+            return
+        if self.cfg.gcs_loss_action == 0:
+            return
+        self.gcs_failsafe = True
+        self.counters["gcs_failsafe"] += 1
+        if not self.armed:
+            return
+        if self.landed:
+            self.disarm(now, force=True, reason="GCS Failsafe: disarming (landed)")
+            return
+        action = self.flavour.gcs_loss_action(self.cfg, self.mode)
+        if action is not None:
+            self._apply_loss_action(now, action)
+
     def _offboard_loss(self, now: float) -> None:
         """PX4: no setpoint for COM_OF_LOSS_T in OFFBOARD -> the COM_OBL_RC_ACT failsafe."""
         action = self.flavour.loss_action(self.cfg)
@@ -503,6 +540,10 @@ class Autopilot:
         self.timed_out = True
         if action is None:
             return
+        self._apply_loss_action(now, action)
+
+    def _apply_loss_action(self, now: float, action: LossAction) -> None:
+        """Carry out a failsafe: hold position, land, or motors off (with the flavour's mode)."""
         self.say(SEV_WARNING, action.text)
         if action.behaviour == "motors_off":
             if self.armed:
@@ -589,6 +630,7 @@ class Autopilot:
 
     def step(self, now: float) -> None:
         """Advance the airframe by one step ``dt`` starting at vehicle time ``now``."""
+        self._check_gcs_link(now)
         if self.flavour.timeout_changes_mode and self.in_guided \
                 and now - self.stream_last > self.cfg.setpoint_timeout_s:
             self._offboard_loss(now)

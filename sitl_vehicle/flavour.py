@@ -68,6 +68,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 # MAVLink enum values used here (common.xml)
 MAV_TYPE_QUADROTOR = 2
+MAV_TYPE_GCS = 6
+#: ArduCopter FS_OPTIONS bit 3: continue landing on any failsafe
+FS_OPTION_CONTINUE_IF_LANDING = 8
 MAV_MODE_FLAG_AUTO_ENABLED = 4
 MAV_MODE_FLAG_GUIDED_ENABLED = 8
 MAV_MODE_FLAG_STABILIZE_ENABLED = 16
@@ -117,6 +120,15 @@ class FlavourSettings:
     attitude_tc_s : float
         First-order attitude response ahead of eq. (3) (ATC_INPUT_TC, PX4
         flavour SIM_ATT_TC); 0 = the paper's loop.
+    gcs_loss_action : int
+        The ground-station (data-link) loss failsafe: ArduPilot FS_GCS_ENABLE,
+        PX4 NAV_DLL_ACT; 0 = off.
+    gcs_loss_timeout_s : float
+        After this long without the ground's HEARTBEAT (FS_GCS_TIMEOUT, COM_DL_LOSS_T) [s].
+    gcs_sysid : int
+        ArduPilot MAV_GCS_SYSID: only this system's HEARTBEAT counts (PX4: any MAV_TYPE_GCS).
+    failsafe_options : int
+        ArduPilot FS_OPTIONS bits.
     """
 
     thrust_as_thrust: bool
@@ -136,6 +148,10 @@ class FlavourSettings:
     accel_xy_m_s2: float = 3.0
     loss_action: int = 0
     attitude_tc_s: float = 0.0
+    gcs_loss_action: int = 0
+    gcs_loss_timeout_s: float = math.inf
+    gcs_sysid: int = 255
+    failsafe_options: int = 0
 
 
 @dataclass(frozen=True)
@@ -192,6 +208,8 @@ class Flavour:
     #: MAV_RESULT of a refused arm or mode change.
     refusal_result = MAV_RESULT_FAILED
     param_specs: tuple[ParamSpec, ...] = SPECS
+    #: Integer parameters travel bytewise in PARAM_VALUE's float (PX4), else cast (ArduPilot).
+    param_bytewise = False
     hover_param = "MOT_THST_HOVER"
     #: Fake home (lat deg, lon deg, alt m AMSL) for GLOBAL_POSITION_INT/HOME_POSITION (ArduPilot SITL's CMAC).
     home = (-35.363261, 149.165230, 584.0)
@@ -266,6 +284,10 @@ class Flavour:
             vel_z_kp=p.get("PSC_VELZ_P"),
             accel_z_m_s2=p.get("WPNAV_ACCEL_Z") / 100.0,
             attitude_tc_s=p.get("ATC_INPUT_TC") if "ATC_INPUT_TC" in p else 0.0,
+            gcs_loss_action=int(p.get("FS_GCS_ENABLE")),
+            gcs_loss_timeout_s=p.get("FS_GCS_TIMEOUT"),
+            gcs_sysid=int(p.get("MAV_GCS_SYSID")),
+            failsafe_options=int(p.get("FS_OPTIONS")),
         )
 
     # ------------------------------------------------------------------ commands
@@ -321,6 +343,28 @@ class Flavour:
         """What a setpoint loss does beyond ArduPilot's level-and-hold (None: nothing else)."""
         return None
 
+    def counts_as_gcs(self, sysid: int, mav_type: int, settings: FlavourSettings) -> bool:
+        """Whether a HEARTBEAT keeps the ground-station failsafe away.
+
+        ArduPilot (``GCS_MAVLINK::handle_heartbeat``): only one from system MAV_GCS_SYSID.
+        """
+        return sysid == settings.gcs_sysid
+
+    def gcs_loss_action(self, settings: FlavourSettings, mode: int) -> LossAction | None:
+        """FS_GCS_ENABLE when the ground's HEARTBEAT stopped for FS_GCS_TIMEOUT (``events.cpp``).
+
+        Called armed and airborne (on the ground ArduCopter disarms instead).
+        0: nothing.  5 Land; 7 Brake-or-Land and every RTL/SmartRTL choice (1-4,
+        6) land here: this vehicle has no position estimate to return with, as
+        ArduCopter in GUIDED_NOGPS without GPS, which then falls back to LAND.
+        FS_OPTIONS bit 3 (8) lets a landing in progress continue (no change).
+        """
+        if settings.gcs_loss_action == 0:
+            return None
+        if mode in self.land_modes and settings.failsafe_options & FS_OPTION_CONTINUE_IF_LANDING:
+            return None
+        return LossAction("land", self.land_mode, "GCS Failsafe: landing")
+
 
 class ArduPilotFlavour(Flavour):
     """ArduCopter: GUIDED / GUIDED_NOGPS take SET_ATTITUDE_TARGET (see :class:`Flavour`)."""
@@ -367,6 +411,7 @@ class Px4Flavour(Flavour):
     set_mode_ack_command = MAV_CMD_DO_SET_MODE  # PX4 turns SET_MODE into a DO_SET_MODE command
     refusal_result = MAV_RESULT_TEMPORARILY_REJECTED
     param_specs = PX4_SPECS
+    param_bytewise = True
     hover_param = "MPC_THR_HOVER"
     attitude_tc_param = "SIM_ATT_TC"
     home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
@@ -415,6 +460,8 @@ class Px4Flavour(Flavour):
             accel_xy_m_s2=p.get("MPC_ACC_HOR"),
             loss_action=int(p.get("COM_OBL_RC_ACT")),
             attitude_tc_s=p.get("SIM_ATT_TC"),
+            gcs_loss_action=int(p.get("NAV_DLL_ACT")),
+            gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
         )
 
     def long_name(self, mode: int) -> str:
@@ -466,6 +513,30 @@ class Px4Flavour(Flavour):
     ) -> GuidedSetpoint:
         """PX4's reading of SET_ATTITUDE_TARGET (see :func:`~sitl_vehicle.wire.decode_set_attitude_target_px4`)."""
         return decode_set_attitude_target_px4(type_mask, q, rates, thrust, thrust_body)
+
+    def counts_as_gcs(self, sysid: int, mav_type: int, settings: FlavourSettings) -> bool:
+        """PX4 (``Commander``, ``heartbeat_type_gcs``): any HEARTBEAT of MAV_TYPE_GCS."""
+        return mav_type == MAV_TYPE_GCS
+
+    def gcs_loss_action(self, settings: FlavourSettings, mode: int) -> LossAction | None:
+        """NAV_DLL_ACT after COM_DL_LOSS_T without a GCS HEARTBEAT (``failsafe.cpp``, ``fromNavDllOrRclActParam``).
+
+        0 Disabled; 1 Hold (hold position); 2 Return (descends where it is
+        here: no return flight); 3 Land; 5 Terminate, 6 Disarm: motors off.
+        Already landing: nothing changes.
+        """
+        action = settings.gcs_loss_action
+        if action == 0 or mode in self.land_modes:
+            return None
+        if action == 1:
+            return LossAction("hold_position", self.modes["LOITER"], "Failsafe: GCS connection lost, hold")
+        if action == 2:
+            return LossAction("land", self.modes["RTL"], "Failsafe: GCS connection lost, return")
+        if action == 3:
+            return LossAction("land", self.modes["LAND"], "Failsafe: GCS connection lost, landing")
+        if action in (5, 6):
+            return LossAction("motors_off", None, "Failsafe: GCS connection lost, disarming")
+        return None
 
     def loss_action(self, settings: FlavourSettings) -> LossAction:
         """COM_OBL_RC_ACT (``fromOffboardLossActParam``), without manual control.

@@ -74,11 +74,20 @@ SPECS: tuple[ParamSpec, ...] = (
               "lean angle limit on SET_ATTITUDE_TARGET [centideg]"),
     ParamSpec("DISARM_DELAY", 10, INT8, 0, 127,
               "auto-disarm after this long landed while armed [s], 0 = never"),
+    ParamSpec("FS_GCS_ENABLE", 0, INT8, 0, 7,
+              "ground-station failsafe: 0 off, 1-4 and 6 RTL/SmartRTL (land here: no return flight), "
+              "5 land, 7 brake or land"),
+    ParamSpec("FS_GCS_TIMEOUT", 5.0, REAL32, 2.0, 120.0,
+              "ground-station failsafe after this long without a MAV_GCS_SYSID HEARTBEAT [s]"),
+    ParamSpec("FS_OPTIONS", 16, INT32, 0, 2**31 - 1,
+              "failsafe options; bit 3 (8): continue landing; bit 4 (16): continue in pilot modes"),
     ParamSpec("GUID_OPTIONS", 0, INT32, 0, 2**31 - 1,
               "bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
     ParamSpec("GUID_TIMEOUT", 3.0, REAL32, 0.01, 3600.0,
               "setpoint timeout in guided modes [s]; then level and hold altitude"),
     ParamSpec("LAND_SPEED", 50, INT16, 10, 500, "descent speed in LAND [cm/s]"),
+    ParamSpec("MAV_GCS_SYSID", 255, INT16, 1, 255,
+              "system id whose HEARTBEAT keeps the ground-station failsafe away"),
     ParamSpec("MOT_THST_HOVER", _V.hover_thrust, REAL32, 0.0, 1.0,
               "hover thrust the vehicle believes (m g / f_max of the nominal "
               "airframe); informational, follows SIM_MASS/SIM_THRUST_MAX unless set"),
@@ -138,6 +147,11 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
     ParamSpec("COM_OBL_RC_ACT", 0, INT32, 0, 7,
               "offboard loss action: 0 position, 1 altitude, 2 manual, 3 return, 4 land, "
               "5 hold, 6 terminate, 7 disarm (0-2 and 5 hold here: no manual control)"),
+    ParamSpec("COM_DL_LOSS_T", 10, INT32, 5, 300,
+              "data-link loss after this long without a GCS HEARTBEAT [s]; then NAV_DLL_ACT"),
+    ParamSpec("NAV_DLL_ACT", 0, INT32, 0, 6,
+              "data-link loss action: 0 off, 1 hold, 2 return (lands where it is here), 3 land, "
+              "5 terminate, 6 disarm"),
     ParamSpec("COM_OF_LOSS_T", 1.0, REAL32, 0.0, 60.0,
               "offboard setpoint loss timeout [s]; then the COM_OBL_RC_ACT failsafe"),
     ParamSpec("MPC_ACC_HOR", 3.0, REAL32, 0.5, 15.0, "horizontal acceleration limit of hold [m/s^2]"),

@@ -40,6 +40,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set first)
 
 from gcs.protocol.endpoint import split_url  # noqa: E402
+from gcs.protocol.params import decode_param_value, encode_param_value  # noqa: E402
 from sitl_vehicle import ftp, globalpos  # noqa: E402
 from sitl_vehicle.autopilot import (  # noqa: E402
     FORCE_ARM_MAGIC,
@@ -478,6 +479,7 @@ class SitlServer:
     # ------------------------------------------------------------------ handlers
     def _on_heartbeat(self, msg: Any, recv_ns: int) -> None:
         self.ap.counters["gcs_heartbeat"] += 1
+        self.ap.gcs_heartbeat(self.vehicle_time(), msg.get_srcSystem(), msg.type)
 
     def _on_timesync(self, msg: Any, recv_ns: int) -> None:
         if msg.tc1 != 0:
@@ -602,8 +604,9 @@ class SitlServer:
     # -- parameters
     def _send_param(self, name: str) -> None:
         table = self.ap.params
-        self.mav.param_value_send(name.encode("ascii"), table.get(name), table.spec(name).ptype,
-                                  len(table), table.index(name))
+        ptype = table.spec(name).ptype
+        wire = encode_param_value(table.get(name), ptype, self.ap.flavour.param_bytewise)
+        self.mav.param_value_send(name.encode("ascii"), wire, ptype, len(table), table.index(name))
         self.tx_messages += 1
 
     def _on_param_request_list(self, msg: Any, recv_ns: int) -> None:
@@ -632,8 +635,18 @@ class SitlServer:
             return
         name = msg.param_id
         now = self.vehicle_time()
+        flavour = self.ap.flavour
+        value = msg.param_value
+        if name in self.ap.params and flavour.param_bytewise:
+            # PX4 (mavlink_parameters.cpp): the message's type must be the parameter's own, else
+            # "param types mismatch" and no answer; the four bytes are then the value
+            ptype = self.ap.params.spec(name).ptype
+            if int(msg.param_type) != ptype:
+                self.ap.count("param_type_mismatch", now, f"param types mismatch param: {name}")
+                return
+            value = decode_param_value(value, ptype, True)
         try:
-            self.ap.set_param(name, msg.param_value)
+            self.ap.set_param(name, value)
         except ParamError as exc:
             kind = "param_unknown" if name not in self.ap.params else "param_rejected"
             self.ap.count(kind, now, f"PARAM_SET refused: {exc}")

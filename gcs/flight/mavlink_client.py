@@ -26,6 +26,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from gcs.control.attitude import euler_yaw_rate, unwrap_to  # noqa: E402
 from gcs.protocol.endpoint import is_loopback  # noqa: E402
+from gcs.protocol.params import MAV_PARAM_TYPE_REAL32, decode_param_value, encode_param_value  # noqa: E402
 
 mavlink = mavutil.mavlink
 GCS_SYSTEM_ID = 255
@@ -213,6 +214,8 @@ class VehicleClient:
         self._timesync_sent: deque[int] = deque(maxlen=64)
         self.acks: deque = deque(maxlen=50)
         self.params: dict[str, float] = {}
+        #: MAV_PARAM_TYPE of every parameter the vehicle has reported
+        self.param_types: dict[str, int] = {}
         self.bad_messages = 0
         self.sent_counts: dict[str, int] = {}
         self.start = time.monotonic()
@@ -418,7 +421,10 @@ class VehicleClient:
             self.acks.append((msg.command, msg.result, now))
         elif mtype == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-            self.params[name.rstrip("\x00")] = msg.param_value
+            name = name.rstrip("\x00")
+            ptype = int(getattr(msg, "param_type", MAV_PARAM_TYPE_REAL32) or MAV_PARAM_TYPE_REAL32)
+            self.param_types[name] = ptype
+            self.params[name] = decode_param_value(msg.param_value, ptype, self.param_bytewise)
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             tel.statustexts.append((now, msg.severity, text))
@@ -513,13 +519,25 @@ class VehicleClient:
                 self.wait_readable(0.01)
         return None
 
+    @property
+    def param_bytewise(self) -> bool:
+        """Whether integer parameters travel bytewise (PX4) rather than cast to float (ArduPilot)."""
+        return self.telemetry.autopilot == mavlink.MAV_AUTOPILOT_PX4
+
     def set_param(self, name: str, value: float, timeout: float = 1.0, retries: int = 3) -> float | None:
         """PARAM_SET and wait for the PARAM_VALUE echo; the value the vehicle reports.
 
-        A PARAM_VALUE with another value may be a late or duplicated answer to an
+        The value is encoded for the parameter's own MAV_PARAM_TYPE (read first
+        if the vehicle has not reported it yet): PX4 takes integer parameters
+        bytewise, ArduPilot as a cast (:mod:`gcs.protocol.params`).  A
+        PARAM_VALUE with another value may be a late or duplicated answer to an
         earlier read (lossy, delaying links do that): it is not taken as the echo
         until the last try, when the vehicle's latest answer is returned.
         """
+        if name not in self.param_types and self.get_param(name, timeout=timeout, retries=retries) is None:
+            return None
+        ptype = self.param_types.get(name, MAV_PARAM_TYPE_REAL32)
+        wire = encode_param_value(value, ptype, self.param_bytewise)
         last = None
         for _ in range(retries + 2):
             self.params.pop(name, None)
@@ -528,8 +546,8 @@ class VehicleClient:
                     self.target_system or 1,
                     self.target_component,
                     name.encode(),
-                    float(value),
-                    mavlink.MAV_PARAM_TYPE_REAL32,
+                    wire,
+                    ptype,
                 )
             )
             end = time.monotonic() + timeout
