@@ -71,7 +71,7 @@ def derivative(state: Sequence[float], thrust_n: float, torque_nm: Sequence[floa
 
     Translational part: [x'', y''] = -(f/m) G(psi) [sin(theta)cos(phi), sin(phi)],
     z'' = g - (f/m) cos(theta) cos(phi).  Rotational part, with omega = H rho_dot
-    (NOTES item 2): I omega_dot = -omega x (I omega) + nu, hence
+    (docs/paper-notes.md P2): I omega_dot = -omega x (I omega) + nu, hence
     rho_ddot = H^-1 (omega_dot - H_dot rho_dot).
     """
     _, _, _, vx, vy, vz, phi, theta, psi, dphi, dtheta, dpsi = state

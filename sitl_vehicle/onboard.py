@@ -4,7 +4,7 @@ The ground sends attitude targets (the eq. 4 angles), Euler-rate
 feed-forward and a thrust acceleration nu_z.  Eq. (3) also needs the second
 derivatives of the targets, which no wire format carries: the vehicle gets
 them by differencing successive received rate feed-forwards (backward
-difference over the arrival times, NOTES item 12).  When a setpoint carries
+difference over the senders' stamps, docs/paper-notes.md C3).  When a setpoint carries
 no rates, the rates too come from differencing the angles.
 
 Yaw: the paper's reduced model takes nu_psi directly.  A real autopilot takes
@@ -158,13 +158,13 @@ def onboard_control(
     nu_theta = ddtheta_d + gains.kp_pitch * (theta_d - theta) + gains.kd_pitch * (dtheta_d - dtheta)
     if target.yaw_accel is not None:
         nu_psi = target.yaw_accel
-    else:  # heading loop of the same form (deviation: README, "how yaw travels")
+    else:  # heading loop of the same form (deviation: docs/paper-notes.md C7)
         nu_psi = ddpsi_d + gains.kp_yaw * wrap_angle(psi_d - psi) + gains.kd_yaw * (dpsi_d - dpsi)
     # eq. (2), thrust with tilt compensation
     ctilt = math.cos(theta) * math.cos(phi)
     thrust = params.mass_kg * (params.gravity_m_s2 - target.thrust_accel) / max(ctilt, 0.05)
     thrust = min(max(thrust, 0.0), params.max_thrust_n)
-    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (NOTES item 2)
+    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (docs/paper-notes.md P2)
     sphi, cphi = math.sin(phi), math.cos(phi)
     stheta, ctheta = math.sin(theta), math.cos(theta)
     p = dphi - stheta * dpsi
@@ -202,7 +202,7 @@ def attitude_from_reduced_inputs(nu_x: float, nu_y: float) -> tuple[float, float
 class FirstOrderShaping:
     """Attitude-response model of a real autopilot, ahead of the paper's eq. (3) loop.
 
-    Beyond the paper (issue: "real autopilots steer slower than eq. 3"):
+    Beyond the paper (docs/paper-notes.md B4: real autopilots steer slower than eq. 3):
     ArduCopter shapes the attitude target with its input time constant
     ATC_INPUT_TC (0.15 s by default) before its attitude controller; PX4's
     attitude P loop (MC_ROLL_P = 6.5) gives a first-order response with

@@ -1,7 +1,7 @@
 """Vehicle and onboard-loop parameters (frozen dataclasses).
 
 The paper gives neither the vehicle's mass and inertia nor the inner-loop
-gains (``../shared/paper/NOTES.md`` items 11 and 12); these are plausible
+gains (docs/paper-notes.md C2 and C3); these are plausible
 defaults for a 1 kg quadrotor, all of them user-settable.
 """
 
@@ -64,7 +64,7 @@ class OnboardGains:
 
     The defaults put each channel's error dynamics
     ``e'' + kd e' + kp e = 0`` at a critically damped double root at
-    -sqrt(kp) rad/s (NOTES item 12: fast and well damped).
+    -sqrt(kp) rad/s (docs/paper-notes.md C3: fast and well damped).
 
     Attributes
     ----------
@@ -72,7 +72,7 @@ class OnboardGains:
         k_p and k_d of eq. (3) for phi and theta [1/s^2, 1/s].
     kp_yaw, kd_yaw : float
         Gains of the yaw heading loop used when yaw travels as a heading
-        target (README, design: "how yaw travels") [1/s^2, 1/s].
+        target (docs/paper-notes.md C7) [1/s^2, 1/s].
     derivative_gap_s : float
         Setpoints further apart than this are not differentiated (the
         feed-forward derivatives reset to zero) [s].

@@ -1,4 +1,4 @@
-"""The autopilot's attitude response (issue: real autopilots steer slower than eq. 3).
+"""The autopilot's attitude response (docs/paper-notes.md B4: real autopilots steer slower than eq. 3).
 
 * :class:`sitl_vehicle.onboard.FirstOrderShaping` is the first-order lag it claims to be,
   offline and in the real SITL process (``--attitude-response ardupilot``, a pymavlink client);

@@ -1,4 +1,4 @@
-"""The smooth-bounded backstepping law (15), with the chain-rule terms of NOTES item 3."""
+"""The smooth-bounded backstepping law (15), with the chain-rule terms of docs/paper-notes.md P3."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def g_np(psi: float) -> np.ndarray:
 
 
 def law15(desired, ap, corrections, gains: BacksteppingGains):
-    """Eq. (15) written out from the paper with vectors and diagonal matrices (NOTES item 3)."""
+    """Eq. (15) written out from the paper with vectors and diagonal matrices (docs/paper-notes.md P3)."""
     d = np.asarray(desired)
     ap = np.asarray(ap)
     b, c = np.asarray(gains.b), np.asarray(gains.c)

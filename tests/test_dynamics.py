@@ -1,6 +1,6 @@
 """The full model (1), the onboard inputs (2) and (4), and the reduced model (5).
 
-Every check is against the printed equations (with the NOTES readings),
+Every check is against the printed equations (with the readings of docs/paper-notes.md),
 implemented independently here with numpy matrices, never against values
 copied from the project's own output.
 """
@@ -85,7 +85,7 @@ def rotation_body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
 
 
 def eq1_numpy(state, thrust, torque, params: VehicleParams) -> np.ndarray:
-    """Eq. (1) as printed (NOTES item 2 for the cross term), solved for rho''."""
+    """Eq. (1) as printed (docs/paper-notes.md P2 for the cross term), solved for rho''."""
     phi, theta, psi = state[6:9]
     rho = np.array(state[6:9])
     rho_dot = np.array(state[9:12])

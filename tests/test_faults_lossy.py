@@ -46,7 +46,7 @@ def test_lossy_link_short_mission_next_to_the_clean_one(tmp_path: Path) -> None:
     assert 0.03 < up["dropped"] / up["packets_in"] < 0.07 and up["duplicated"] > 0
     assert 0.03 < down["dropped"] / down["packets_in"] < 0.07
     assert lossy["rms_position_error_m"] < 0.05
-    # the jitter alone costs ~0.35 mm; a derivative spike on board (README design 2) cost 1-16 mm
+    # the jitter alone costs ~0.35 mm; a derivative spike on board (docs/paper-notes.md C3) cost 1-16 mm
     assert lossy["rms_position_error_m"] < 5 * clean["rms_position_error_m"] + 0.002
     assert lossy["max_tilt_deg"] < 20.0
 

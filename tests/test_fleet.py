@@ -1,4 +1,4 @@
-"""One ground-station process flying several vehicles, each through its own link (issue: many vehicles).
+"""One ground-station process flying several vehicles, each through its own link (docs/architecture.md, many vehicles).
 
 ``gcs demo --vehicles N`` starts one ``sitl_vehicle --vehicles N`` process (system ids 1..N, placed
 ``--spacing`` m apart east), one ``link --links N`` process and one ``gcs fly --connect ... --connect ...``; every
@@ -77,7 +77,7 @@ def test_the_same_vehicle_twice_is_refused(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_ten_vehicles_fly_the_whole_mission_on_time(tmp_path: Path) -> None:
-    """The issue's target: N >= 10 from one ground station at 100 Hz, all bounded, the ticks on time."""
+    """The performance target: N >= 10 from one ground station at 100 Hz, all bounded, the ticks on time."""
     out = tmp_path / "fleet10"
     proc = run_demo(out, "--vehicles", "10", "--no-offline", timeout=400)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -181,12 +181,12 @@ def test_alpha_identity_and_its_bound():
         np.testing.assert_allclose(alpha, 2 * math.sin(e_q2 / 2) * ups, atol=1e-14)
         assert np.linalg.norm(ups, 2) == pytest.approx(1.0, abs=1e-14)
         np.testing.assert_allclose(ups @ ups.T, np.eye(2), atol=1e-14)  # orthogonal
-        assert np.linalg.det(ups) == pytest.approx(-1.0, abs=1e-14)  # a reflection (NOTES item 8)
+        assert np.linalg.det(ups) == pytest.approx(-1.0, abs=1e-14)  # a reflection (docs/paper-notes.md P8)
         assert np.linalg.norm(alpha, 2) <= abs(e_q2) + 1e-14
 
 
 def test_horizontal_prediction_error_dynamics_match_eq8_perturbation():
-    """e_p4' = -K4 e_p4(t - tau) + alpha q with q = (nu_z - g) u2 (NOTES item 1): one step of (7)
+    """e_p4' = -K4 e_p4(t - tau) + alpha q with q = (nu_z - g) u2 (docs/paper-notes.md P1): one step of (7)
     against one exact step of (6), from states with a yaw prediction error."""
     rng = np.random.default_rng(12)
     dt = 1e-6

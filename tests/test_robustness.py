@@ -1,6 +1,6 @@
 """Beyond the paper: bias estimation, measured delay, up/down delay split, measurement noise.
 
-The claims of the robustness issue, each on a short offline mission (the
+The claims of docs/paper-notes.md B1-B3, each on a short offline mission (the
 lemniscate starts at 5 s; the metrics window is 5 s to the end of the run):
 
 * the bias estimator's stability condition, the analogue of Lemma 3, and the

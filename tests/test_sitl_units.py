@@ -393,7 +393,7 @@ def _bunched_stream(stamped: bool) -> tuple[list[float], list[float]]:
 
 
 def test_attitude_reference_differences_over_the_senders_stamps() -> None:
-    """NOTES item 12 (README design 2): theta_dd of eq. (3) from jittered, bunched arrivals.
+    """docs/paper-notes.md C3: theta_dd of eq. (3) from jittered, bunched arrivals.
 
     Over the senders' stamps the backward difference of a 1 Hz sine's rate
     stays within its truncation error of the true derivative (h/2 max|r''|

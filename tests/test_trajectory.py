@@ -1,4 +1,4 @@
-"""The mission: eq. (17) between 5 and 45 s, C^4 blends, take-off and landing (NOTES item 10)."""
+"""The mission: eq. (17) between 5 and 45 s, C^4 blends, take-off and landing (docs/paper-notes.md C1)."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ def euler_rates_to_body_rates(
 
 
 def euler_yaw_rate(roll: float, pitch: float, q: float, r: float) -> float:
-    """psi_dot = (q sin phi + r cos phi) / cos theta from body rates (autopilots.md item 4)."""
+    """psi_dot = (q sin phi + r cos phi) / cos theta from body rates (docs/paper-notes.md C4)."""
     return (q * math.sin(roll) + r * math.cos(roll)) / math.cos(pitch)
 
 

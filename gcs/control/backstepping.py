@@ -8,7 +8,7 @@ e_s3 = a_d3 - a_p3, e_s4 = u_b - a_p4 (componentwise, diagonal gains)::
     u_b = a_d3' + B3 tanh(C3 e_s3)
     u2  = (nu_z - g)^-1 G(psi_p1) (u_b' + B4 tanh(C4 e_s4))
 
-u_a' and u_b' come from the chain rule (NOTES item 3, signs corrected)::
+u_a' and u_b' come from the chain rule (docs/paper-notes.md P3, signs corrected)::
 
     u_a' = a_d1'' + B1 C1 (1 - tanh^2(C1 e_s1)) (a_d1' - a_p2 - K1 e_p1(t - tau))
 

@@ -42,7 +42,7 @@ YAW_MODES = ("paper", "desired")
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Explicit limits of the ground station (NOTES item 15), reported when they act.
+    """Explicit limits of the ground station (docs/paper-notes.md C6), reported when they act.
 
     Attributes
     ----------
@@ -73,7 +73,7 @@ class ControllerConfig:
     yaw_mode : str
         ``paper``: nu_psi travels as a yaw acceleration (offline only);
         ``desired``: the vehicle gets the heading psi_d(t + tau) and its rate
-        (README, "how yaw travels").
+        (docs/paper-notes.md C7).
     limits : SafetyLimits
     gravity : float
     estimate_bias : bool

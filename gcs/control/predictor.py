@@ -53,12 +53,12 @@ class StatePredictor:
     gravity : float
         g [m/s^2].
     bias_gains : sequence of 4 floats or None
-        Beyond the paper (README, "bias estimation"): gains l of a constant
+        Beyond the paper (docs/paper-notes.md B2): gains l of a constant
         acceleration-bias state per velocity channel (z, psi, x, y),
         d_hat' = l e_p(t - tau), added to the acceleration rows of eq. (7).
         None (default) is the paper's predictor.
     attitude_lag_s : float
-        Beyond the paper (README, "lag-aware prediction"): the vehicle's
+        Beyond the paper (docs/paper-notes.md B4): the vehicle's
         roll/pitch follow the commanded eq. (4) angles through a first-order
         lag with this time constant [s]; the predictor integrates that lag
         and uses the lagged angles in the a_p4 row of eq. (7).  0 (default)

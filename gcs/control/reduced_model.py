@@ -1,6 +1,6 @@
 """The reduced and time-advanced quadrotor models, eqs. (4)-(6).
 
-State ordering used throughout the ground station (paper order, NOTES item 9)::
+State ordering used throughout the ground station (paper order, docs/paper-notes.md P9)::
 
     index  0    1    2     3      4    5    6     7
     name   z    psi  dz    dpsi   x    y    dx    dy
@@ -21,7 +21,7 @@ REDUCED_STATE_NAMES = ("z", "psi", "dz", "dpsi", "x", "y", "dx", "dy")
 
 
 def g_matrix(psi: float) -> tuple[tuple[float, float], tuple[float, float]]:
-    """G(psi) of eq. (1): [[cos, sin], [sin, -cos]] (a reflection, G G = I; NOTES item 8)."""
+    """G(psi) of eq. (1): [[cos, sin], [sin, -cos]] (a reflection, G G = I; docs/paper-notes.md P8)."""
     c, s = math.cos(psi), math.sin(psi)
     return ((c, s), (s, -c))
 

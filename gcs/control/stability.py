@@ -3,7 +3,7 @@
 Each scalar channel of (9a) obeys e'(t) = -k e(t - tau) (the K0 coupling is
 nilpotent and does not move the spectrum), with characteristic function
 lambda + k exp(-tau lambda) = 0 and spectrum lambda = W(-tau k) / tau, eq.
-(10) (NOTES item 6).  The rightmost root is on the principal branch W0, and
+(10) (docs/paper-notes.md P6).  The rightmost root is on the principal branch W0, and
 Re W0(n) < 0 iff -pi/2 < n < 0: the predictor converges iff tau k < pi/2.
 """
 
@@ -97,7 +97,7 @@ def sampled_error_radius(tau: float, k: float, period: float) -> float:
     """Spectral radius of one error channel of eq. (7) as the ground loop runs it, sampled every ``period``.
 
     The loop holds the injected error over each period and reads a_p(t - tau) from the prediction history by
-    linear interpolation (README design item 7), so with d = tau / period = m + f (m whole, 0 <= f < 1) the
+    linear interpolation (docs/paper-notes.md C10), so with d = tau / period = m + f (m whole, 0 <= f < 1) the
     error x of a channel x' = -k x(t - tau) obeys, tick to tick,
     x[n+1] = x[n] - k T ((1 - f) x[n-m] + f x[n-m-1]): the sampled counterpart of Lemma 3's scalar
     equation.  It is stable iff the radius is < 1.  For a period much shorter than tau it tends to Lemma 3;
@@ -186,7 +186,7 @@ def bias_channel_roots(tau: float, k: float, l: float, n_seeds: int = 24) -> lis
     """Roots of lambda^2 + (k lambda + l) exp(-tau lambda) near the right half-plane.
 
     The characteristic function of one velocity channel of the predictor with
-    a bias state (README, "bias estimation"): e2' = e_d - k e2(t - tau),
+    a bias state (docs/stability.md): e2' = e_d - k e2(t - tau),
     e_d' = -l e2(t - tau).  Newton's method from a grid of seeds covering
     Re in [-6/tau, 2/tau], Im in [0, 40/tau] (roots of this retarded
     quasi-polynomial recede to Re -> -inf along the chains, so the rightmost

@@ -5,7 +5,7 @@ Eq. (17) (Section 5.2)::
     x_d = sin(pi t / 5) / 2,   y_d = sin(2 pi t / 5) / 2,
     z_d = -1 - sin(pi t / 10) / 2,   psi_d = sin(pi t / 20) / 2
 
-NOTES item 10: evaluated literally at t it does not start at a hover, so it
+docs/paper-notes.md C1: evaluated literally at t it does not start at a hover, so it
 is evaluated at t - start_s (whole periods between 5 and 45 s: hover to
 hover) and multiplied by a C^4 envelope that rises from 0 to 1 over
 ``blend_s`` after the start and falls back before the end.  Before the start
@@ -111,7 +111,7 @@ class LemniscateMission:
         for k in range(order + 1):
             out[k][2] = self.hover_z_m * up[k] + (self.landing_z_m - self.hover_z_m) * down[k]
         if self.start_s < t < self.end_s:
-            tau = t - self.start_s  # eq. (17) evaluated at t - start (NOTES item 10)
+            tau = t - self.start_s  # eq. (17) evaluated at t - start (docs/paper-notes.md C1)
             lem = (
                 _sine_derivs(0.5, math.pi / 5.0, tau, order),
                 _sine_derivs(0.5, 2.0 * math.pi / 5.0, tau, order),

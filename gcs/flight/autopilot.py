@@ -145,7 +145,7 @@ class ArduPilotProfile(AutopilotProfile):
     thrust and ArduCopter applies its angle boost (divides by cos tilt):
     exactly eq. (2)'s tilt compensation, so the ground sends the *level*
     thrust hover * (g - nu_z) / g.  Without the bit, thrust would mean a
-    climb rate (autopilots.md item 5): the ground sets the bit or refuses.
+    climb rate (docs/wire.md): the ground sets the bit or refuses.
     """
 
 

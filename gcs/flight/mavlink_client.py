@@ -102,7 +102,7 @@ class Telemetry:
     def reduced_state(self) -> list[float] | None:
         """(z, psi, dz, dpsi, x, y, dx, dy) from LOCAL_POSITION_NED and ATTITUDE, or None.
 
-        ATTITUDE's rates are body rates; psi_dot comes from H^-1 (issue 3 note).
+        ATTITUDE's rates are body rates; psi_dot comes from H^-1 (docs/paper-notes.md C4).
         """
         if self.position is None or self.attitude is None or self.yaw_unwrapped is None:
             return None

@@ -97,7 +97,7 @@ def _log_values(values: np.ndarray, floor: float) -> np.ndarray:
 
 
 def tracking_error_norm(series: np.ndarray, columns: Sequence[str]) -> np.ndarray:
-    """e_xi1 = ||[e_x1, e_y1, e_z1]|| (Fig. 5, NOTES item 7) per row [m]."""
+    """e_xi1 = ||[e_x1, e_y1, e_z1]|| (Fig. 5, docs/paper-notes.md P7) per row [m]."""
     return np.linalg.norm(
         np.column_stack([_need(series, columns, f"{a}_d") - _need(series, columns, a) for a in "xyz"]), axis=1
     )

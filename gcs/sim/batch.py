@@ -265,7 +265,7 @@ def random_scenarios(
         Scenario i uses ``schemes[i % len(schemes)]``.
     yaw_mode : str
     tau_range : (float, float)
-        The known delay tau [s] (the brief: 0.02 to 0.5 s).
+        The known delay tau [s] (the range the project targets: 0.02 to 0.5 s).
     gain_spread : float
         Each b_i, c_i of eq. (15) is the paper's value (2, 5) times U(1 - spread, 1 + spread)
         (positive, so Lemma 6 holds).

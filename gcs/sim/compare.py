@@ -32,7 +32,7 @@ the ground (the real-time flight's metric).  One-way delays cannot be
 observed without a common clock, and a link of 0.1 s up + 0.1 s down is,
 for the ground and for the vehicle, the same closed loop as 0.2 s + 0 s:
 the vehicle flies the same path, 0.1 s earlier on the ground's clock
-(README, "up- and downlink delays").
+(docs/measurements.md, "gcs compare").
 
 Outputs in ``--out``: ``compare.md``, ``compare.csv``, ``compare.json``,
 ``compare.png`` (``compare_realtime.*`` with ``--realtime``).

@@ -165,7 +165,7 @@ def _desired(
     out[1, 2] = hover_z * up1 + dz_land * dn1
     out[2, 2] = hover_z * up2 + dz_land * dn2
     if start < t < end:
-        tt = t - start  # eq. (17) evaluated at t - start (NOTES item 10)
+        tt = t - start  # eq. (17) evaluated at t - start (docs/paper-notes.md C1)
         r0, r1, r2 = _smoothstep(t, start, blend, dpow[2], poly)
         f0, f1, f2 = _smoothstep(t, fall_t0, blend, dpow[2], poly)
         e0, e1, e2 = r0 - f0, r1 - f1, r2 - f2
@@ -204,7 +204,7 @@ def _derivative(s: np.ndarray, f: float, t0: float, t1: float, t2: float, veh: n
     ax = -a * (cpsi * s1 + spsi * sphi)
     ay = -a * (spsi * s1 - cpsi * sphi)
     az = g - a * ctheta * cphi
-    # eq. (1), rotational: I w' = (I w) x w + nu, omega = H rho_dot (NOTES item 2)
+    # eq. (1), rotational: I w' = (I w) x w + nu, omega = H rho_dot (docs/paper-notes.md P2)
     p = dphi - stheta * dpsi
     q = cphi * dtheta + ctheta * sphi * dpsi
     r = -sphi * dtheta + ctheta * cphi * dpsi
@@ -287,7 +287,7 @@ def _onboard(s: np.ndarray, ref: np.ndarray, yaw_paper: bool, bel: np.ndarray, o
     thrust = m * (g - ref[9]) / den
     thrust = 0.0 if 0.0 > thrust else thrust
     thrust = max_thrust if max_thrust < thrust else thrust
-    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (NOTES item 2)
+    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (docs/paper-notes.md P2)
     sphi, cphi = math.sin(phi), math.cos(phi)
     stheta, ctheta = math.sin(theta), math.cos(theta)
     p = dphi - stheta * dpsi
@@ -501,7 +501,7 @@ def _backstepping(
         ap1_dot = ap[2 + i] + corr[i]
         th = math.tanh(c[i] * (ad1 - ap[i]))  # e_s1, eq. (14)
         u_a = ad1_dot + b[i] * th  # eq. (15)
-        u_a_dot = ad1_ddot + b[i] * c[i] * (1.0 - th * th) * (ad1_dot - ap1_dot)  # NOTES item 3
+        u_a_dot = ad1_ddot + b[i] * c[i] * (1.0 - th * th) * (ad1_dot - ap1_dot)  # docs/paper-notes.md P3
         e_s2 = u_a - ap[2 + i]  # eq. (14)
         u = u_a_dot + b[2 + i] * math.tanh(c[2 + i] * e_s2)  # eq. (15)
         if i == 0:
@@ -780,7 +780,7 @@ def _kernel(
             nu_z, nu_psi, nu_x, nu_y, violated = _backstepping(des, fed, corr, bg, cg, g_c, has_bias, bias)  # eq. (15)
             if violated:
                 a5_count += 1
-            # ---- command shaping (GroundController._shape): explicit limits, NOTES item 15
+            # ---- command shaping (GroundController._shape): explicit limits, docs/paper-notes.md C6
             nu_z_cmd = nu_z
             thrust_limited = False
             if nu_z_cmd < -max_up:

@@ -1,4 +1,4 @@
-"""Many vehicles from one ground station (issue: performance, "many vehicles").
+"""Many vehicles from one ground station (docs/measurements.md, performance, many vehicles).
 
 For each fleet size N runs ``gcs demo --vehicles N`` (one sitl_vehicle process holding N vehicles, N link
 processes with tau = 0.1 s uplink, one ``gcs fly`` process flying all N at 100 Hz, each vehicle on its own

@@ -1,4 +1,4 @@
-"""Real-time budget of the three processes during the paper's 50 s flight (issue: performance).
+"""Real-time budget of the three processes during the paper's 50 s flight (docs/measurements.md, performance).
 
 Runs ``gcs demo`` (sitl_vehicle + link + gcs fly as separate processes) several
 times at each ground-loop rate and prints, per run: the GCS loop's CPU share,
