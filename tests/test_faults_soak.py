@@ -3,7 +3,7 @@
 No late-tick storm (few late ticks overall and none bunched in any 10 s
 window), resident memory of every process grows by less than 10 % from the
 end of the first lap to the end, and the tracking error per lap does not
-drift.  The numbers are printed (``pytest -s``) and reported in the README.
+drift.  The numbers are printed (``pytest -s``) and reported in docs/measurements.md.
 """
 
 from __future__ import annotations

@@ -182,7 +182,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     tau = config.controller.tau
     uplink = tau if args.uplink_delay is None else args.uplink_delay
     vehicle_argv = [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}", "--seed", str(args.seed)]
-    if vehicles > 1:  # one process, one 1 kHz loop for all of them (see the README's Many vehicles)
+    if vehicles > 1:  # one process, one 1 kHz loop for all of them (docs/architecture.md, many vehicles)
         vehicle_argv += ["--vehicles", str(vehicles), "--spacing", str(args.spacing), "--status-interval", "0"]
     autopilot = getattr(args, "autopilot", "ardupilot")
     vehicle_argv += ["--autopilot", autopilot]
