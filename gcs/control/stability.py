@@ -212,7 +212,7 @@ def default_bias_gain(k: float) -> float:
     """l = 0.4 k^2: the fastest-decaying choice of l / k^2 (the roots scale with 1/tau when k = e^-1/tau).
 
     At k = e^-1/tau the rightmost root is about (-0.26 +- 0.17j) / tau; the pair
-    becomes unstable above l = 2.5 k^2 or so.
+    becomes unstable above l = 2.35 k^2 (docs/stability.md).
     """
     return 0.4 * k * k
 
