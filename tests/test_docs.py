@@ -9,6 +9,7 @@ docs/ instead.
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -165,6 +166,33 @@ def test_docs_index_lists_every_note():
     notes = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "README.md"]
     missing = [name for name in notes if f"({name})" not in index]
     assert not missing, f"docs/README.md does not link {missing}"
+
+
+def documented_layers() -> dict[str, set[str]]:
+    """layer -> may import, from the table under "## Layers" in docs/architecture.md."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    section = text.split("## Layers", 1)[1].split("\n## ", 1)[0]
+    layers: dict[str, set[str]] = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 3 or not cells[0].startswith("`"):
+            continue
+        layer = re.match(r"`([\w.]+)`", cells[0]).group(1)
+        layers[layer] = set(re.findall(r"`([\w.]+)`", cells[2]))
+    return layers
+
+
+def enforced_layers() -> dict[str, set[str]]:
+    """The ALLOWED table of the architecture test, read from its source."""
+    (path,) = list((ROOT / "tests").rglob("test_architecture.py"))
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", "") == "ALLOWED":
+            return {k: set(v) for k, v in ast.literal_eval(node.value).items()}
+    raise AssertionError(f"no ALLOWED table in {path}")
+
+
+def test_architecture_doc_matches_the_enforced_layers():
+    assert documented_layers() == enforced_layers()
 
 
 def test_checker_sees_planted_references():
