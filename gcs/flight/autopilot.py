@@ -36,6 +36,7 @@ from gcs.protocol.modes import (
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     MAV_AUTOPILOT_PX4,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_MAIN_OFFBOARD,
     px4_custom_mode,
 )
 
@@ -43,11 +44,111 @@ from gcs.protocol.modes import (
 TYPEMASK_ROLL_PITCH_RATES_IGNORED = 1 | 2
 #: Cosine of the largest tilt the PX4 thrust division accepts (the ground's tilt guard stays far below).
 MIN_TILT_COSINE = 0.2
+#: ``custom_mode`` bits that name a mode: all of them (ArduPilot), or PX4's main-mode byte (bits 16-23).
+ALL_MODE_BITS = 0xFFFFFFFF
+PX4_MAIN_MODE_BITS = 0xFF << 16
+#: MAV_CMD_DO_SET_MODE fields after param1 (base mode), as (shift, mask) of ``custom_mode``: ArduPilot puts the
+#: whole number in param2; PX4's commander reads param2 as the main mode and param3 as the sub mode.
+SET_MODE_WHOLE = ((0, ALL_MODE_BITS),)
+SET_MODE_PX4_MAIN_SUB = ((16, 0xFF), (24, 0xFF))
+
+
+def body_rate_feed_forward(roll: float, pitch: float, euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
+    """All three body rates omega = H(phi, theta) rho' [rad/s] from the Euler rates rho' [rad/s]."""
+    return euler_rates_to_body_rates(roll, pitch, euler_rates)
+
+
+def yaw_rate_feed_forward(roll: float, pitch: float, euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
+    """Zero roll and pitch rates and psi_d' as the body yaw rate [rad/s] (PX4's yaw_sp_move_rate)."""
+    return 0.0, 0.0, float(euler_rates[2])
+
+
+#: Rate feed-forward rules by name: how the Euler-rate feed-forward fills the body-rate fields.
+RATE_FEED_FORWARD = {"body_rates": body_rate_feed_forward, "yaw_rate": yaw_rate_feed_forward}
+
+
+@dataclass(frozen=True)
+class ParamRequirement:
+    """A parameter the vehicle must hold before take-off, and how the ground station may set it.
+
+    Exactly one of ``bits`` and ``value`` is given: the bits that must be set (the others are kept)
+    or the value the parameter must hold.
+
+    Attributes
+    ----------
+    name : str
+        Parameter name (at most 16 characters).
+    purpose : str
+        What holding it means, for the progress line (``"thrust as thrust"``).
+    otherwise : str
+        What flying without it would mean, for the refusal.
+    switch : str
+        Key of the permission to set it (:func:`gcs.flight.mission.preflight` looks it up in the
+        flight's settings; ``"thrust_option"`` is ``FlightConfig.set_thrust_option``).
+    forbidding_flag : str
+        Command-line flag that withholds that permission (named in the refusal).
+    bits : int or None
+        Bits that must be set.
+    value : float or None
+        Value the parameter must hold (in the parameter's own unit).
+    """
+
+    name: str
+    purpose: str
+    otherwise: str
+    switch: str
+    forbidding_flag: str
+    bits: int | None = None
+    value: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.bits is None) == (self.value is None):
+            raise ValueError(f"{self.name}: give exactly one of bits and value")
+
+    def satisfied(self, current: float) -> bool:
+        """True when the current value already meets the requirement."""
+        if self.bits is not None:
+            return int(current) & self.bits == self.bits
+        return math.isclose(float(current), self.value, rel_tol=1e-6, abs_tol=1e-6)
+
+    def wanted(self, current: float) -> float:
+        """The value to set: the current one with the bits added, or the required value."""
+        return int(current) | self.bits if self.bits is not None else float(self.value)
+
+    def echo_matches(self, echoed: float, wanted: float) -> bool:
+        """True when the PARAM_VALUE echoed after PARAM_SET is the value that was set."""
+        if self.bits is not None:
+            return int(echoed) == int(wanted)
+        return math.isclose(float(echoed), float(wanted), rel_tol=1e-6, abs_tol=1e-6)
+
+    def show(self, value: float) -> str:
+        """A value as the messages print it (bit fields as integers)."""
+        return str(int(value)) if self.bits is not None else f"{float(value):g}"
+
+    def refusal(self, current: float) -> str:
+        """Why the flight stops when the requirement is unmet and may not be set."""
+        how = f"set bit {self.bits}" if self.bits is not None else f"set it to {self.value:g}"
+        return f"{self.name}={self.show(current)}: {self.otherwise}; {how} or run without {self.forbidding_flag}"
+
+
+#: ArduPilot's GUID_OPTIONS bit 3: the ``thrust`` field is thrust, not a climb rate.
+GUID_OPTIONS_THRUST = ParamRequirement(
+    name="GUID_OPTIONS",
+    purpose="thrust as thrust",
+    otherwise="thrust would mean a climb rate, not eq. (2) thrust",
+    switch="thrust_option",
+    forbidding_flag="--no-set-thrust-option",
+    bits=8,
+)
 
 
 @dataclass(frozen=True)
 class AutopilotProfile:
-    """What every profile provides (the ArduPilot values are the defaults).
+    """What the ground station sends to one kind of autopilot, as data.
+
+    One class serves every autopilot: the methods read the fields below
+    and hold no per-autopilot branches.  :class:`ArduPilotProfile` and
+    :class:`Px4Profile` fill them in.
 
     Attributes
     ----------
@@ -60,42 +161,55 @@ class AutopilotProfile:
     land_mode_number : int
         custom_mode of the land mode (handed over to when the mission ends airborne).
     modes : tuple of (name, custom_mode)
-    thrust_option_param, thrust_option_bit : str or None, int
-        Parameter bit that makes ``thrust`` mean thrust (None: nothing to set).
+        Mode table: names and HEARTBEAT custom_mode numbers.
+    attitude_mode_numbers : tuple of int
+        custom_modes in which attitude targets are flown (compared under ``mode_bits``).
+    mode_bits : int
+        The custom_mode bits that name a mode (PX4: the main-mode byte, whatever the sub mode).
+    set_mode_fields : tuple of (shift, mask)
+        How DO_SET_MODE param2, param3, ... are cut out of a custom_mode (param1 is the base mode).
+    preflight_params : tuple of ParamRequirement
+        Parameters checked (and set if allowed) before take-off.
     hover_param : str
-        Parameter holding the hover thrust.
+        Parameter holding the hover thrust (normalised, 0..1).
     setpoint_timeout_param, default_setpoint_timeout_s : str, float
         Setpoint timeout of the autopilot and its default [s].
     tilt_compensated : bool
-        True if the autopilot divides normalised thrust by the tilt itself.
+        True if the autopilot divides normalised thrust by the tilt itself; False: the ground does.
+    typemask : int
+        ATTITUDE_TARGET_TYPEMASK sent with every setpoint.
+    rate_feed_forward : str
+        Key of :data:`RATE_FEED_FORWARD`: ``body_rates`` (all three, H rho') or ``yaw_rate`` (psi' only).
     stream_before_mode : bool
-        True if the attitude mode can only be entered while setpoints stream (PX4 offboard).
+        True if the attitude mode can only be entered while setpoints stream (PX4 offboard): arm first,
+        stream, then switch.
     stream_before_mode_s : float
         How long to stream before asking for the mode [s] (PX4 wants more than 1 s).
     """
 
-    name: str = "ardupilot"
-    autopilot_id: int = MAV_AUTOPILOT_ARDUPILOTMEGA
-    attitude_mode: str = "GUIDED_NOGPS"
-    attitude_mode_number: int = 20
-    land_mode_number: int = 9
-    modes: tuple[tuple[str, int], ...] = (
-        ("STABILIZE", 0),
-        ("ALT_HOLD", 2),
-        ("GUIDED", 4),
-        ("LOITER", 5),
-        ("RTL", 6),
-        ("LAND", 9),
-        ("GUIDED_NOGPS", 20),
-    )
-    thrust_option_param: str | None = "GUID_OPTIONS"
-    thrust_option_bit: int = 8
-    hover_param: str = "MOT_THST_HOVER"
-    setpoint_timeout_param: str = "GUID_TIMEOUT"
-    default_setpoint_timeout_s: float = 3.0
-    tilt_compensated: bool = True
-    stream_before_mode: bool = False
-    stream_before_mode_s: float = 0.0
+    name: str
+    autopilot_id: int
+    attitude_mode: str
+    attitude_mode_number: int
+    land_mode_number: int
+    modes: tuple[tuple[str, int], ...]
+    attitude_mode_numbers: tuple[int, ...]
+    mode_bits: int
+    set_mode_fields: tuple[tuple[int, int], ...]
+    preflight_params: tuple[ParamRequirement, ...]
+    hover_param: str
+    setpoint_timeout_param: str
+    default_setpoint_timeout_s: float
+    tilt_compensated: bool
+    typemask: int
+    rate_feed_forward: str
+    stream_before_mode: bool
+    stream_before_mode_s: float
+
+    def __post_init__(self) -> None:
+        if self.rate_feed_forward not in RATE_FEED_FORWARD:
+            raise ValueError(f"unknown rate feed-forward {self.rate_feed_forward!r}; known: "
+                             f"{', '.join(RATE_FEED_FORWARD)}")
 
     def mode_number(self, name: str) -> int:
         """Custom-mode number of a mode name."""
@@ -112,28 +226,50 @@ class AutopilotProfile:
         return f"MODE{number}"
 
     def in_attitude_mode(self, custom_mode: int) -> bool:
-        """True when a HEARTBEAT's custom_mode is the attitude-target mode."""
-        return custom_mode in (self.attitude_mode_number, 4)
+        """True when a HEARTBEAT's custom_mode is one of the attitude-target modes."""
+        bits = self.mode_bits
+        return custom_mode & bits in {m & bits for m in self.attitude_mode_numbers}
 
     def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
-        """MAV_CMD_DO_SET_MODE params for a custom mode (ArduPilot: param2 = the mode number)."""
-        return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom_mode))
+        """MAV_CMD_DO_SET_MODE params for a custom mode: the base mode, then the ``set_mode_fields``."""
+        fields = tuple(float((custom_mode >> shift) & mask) for shift, mask in self.set_mode_fields)
+        return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), *fields)
 
     def setpoint_fields(
         self, roll: float, pitch: float, euler_rates: tuple[float, float, float]
     ) -> tuple[int, tuple[float, float, float]]:
-        """(type_mask, body-rate fields) of SET_ATTITUDE_TARGET for the Euler-rate feed-forward.
+        """(type_mask, body-rate fields [rad/s]) of SET_ATTITUDE_TARGET for the Euler-rate feed-forward.
 
-        ArduPilot: all three body rates, omega = H(phi, theta) rho', as
-        feed-forward to the attitude target (type_mask 0).
+        Parameters
+        ----------
+        roll, pitch : float
+            Commanded roll and pitch [rad] (the body-rate map H depends on them).
+        euler_rates : tuple of float
+            Feed-forward (phi', theta', psi') [rad/s].
         """
-        return 0, euler_rates_to_body_rates(roll, pitch, euler_rates)
+        return self.typemask, RATE_FEED_FORWARD[self.rate_feed_forward](roll, pitch, euler_rates)
 
     def normalised_thrust(
         self, thrust_accel: float, roll: float, pitch: float, hover_thrust: float, gravity: float = GRAVITY_M_S2
     ) -> float:
-        """``thrust`` field for nu_z: level thrust hover (g - nu_z)/g, clamped to [0, 1]."""
-        value = hover_thrust * (gravity - thrust_accel) / gravity
+        """``thrust`` field for nu_z, clamped to [0, 1].
+
+        Level thrust hover (g - nu_z)/g; divided by cos(theta_d) cos(phi_d) (at least
+        :data:`MIN_TILT_COSINE`) when the autopilot does not compensate the tilt itself.
+
+        Parameters
+        ----------
+        thrust_accel : float
+            nu_z [m/s^2] (down positive, 0 at hover).
+        roll, pitch : float
+            Commanded roll and pitch [rad].
+        hover_thrust : float
+            Normalised hover thrust (0..1).
+        gravity : float
+            g [m/s^2].
+        """
+        tilt = 1.0 if self.tilt_compensated else max(math.cos(roll) * math.cos(pitch), MIN_TILT_COSINE)
+        value = hover_thrust * (gravity - thrust_accel) / (gravity * tilt)
         return min(max(value, 0.0), 1.0)
 
 
@@ -146,7 +282,35 @@ class ArduPilotProfile(AutopilotProfile):
     exactly eq. (2)'s tilt compensation, so the ground sends the *level*
     thrust hover * (g - nu_z) / g.  Without the bit, thrust would mean a
     climb rate (autopilots.md item 5): the ground sets the bit or refuses.
+    The attitude target also flies in GUIDED (4).
     """
+
+    name: str = "ardupilot"
+    autopilot_id: int = MAV_AUTOPILOT_ARDUPILOTMEGA
+    attitude_mode: str = "GUIDED_NOGPS"
+    attitude_mode_number: int = 20
+    land_mode_number: int = 9
+    modes: tuple[tuple[str, int], ...] = (
+        ("STABILIZE", 0),
+        ("ALT_HOLD", 2),
+        ("GUIDED", 4),
+        ("LOITER", 5),
+        ("RTL", 6),
+        ("LAND", 9),
+        ("GUIDED_NOGPS", 20),
+    )
+    attitude_mode_numbers: tuple[int, ...] = (20, 4)
+    mode_bits: int = ALL_MODE_BITS
+    set_mode_fields: tuple[tuple[int, int], ...] = SET_MODE_WHOLE
+    preflight_params: tuple[ParamRequirement, ...] = (GUID_OPTIONS_THRUST,)
+    hover_param: str = "MOT_THST_HOVER"
+    setpoint_timeout_param: str = "GUID_TIMEOUT"
+    default_setpoint_timeout_s: float = 3.0
+    tilt_compensated: bool = True
+    typemask: int = 0
+    rate_feed_forward: str = "body_rates"
+    stream_before_mode: bool = False
+    stream_before_mode_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -166,7 +330,7 @@ class Px4Profile(AutopilotProfile):
     name: str = "px4"
     autopilot_id: int = MAV_AUTOPILOT_PX4
     attitude_mode: str = "OFFBOARD"
-    attitude_mode_number: int = px4_custom_mode(6)
+    attitude_mode_number: int = px4_custom_mode(PX4_MAIN_OFFBOARD)
     land_mode_number: int = px4_custom_mode(4, 6)
     modes: tuple[tuple[str, int], ...] = (
         ("MANUAL", px4_custom_mode(1)),
@@ -178,36 +342,18 @@ class Px4Profile(AutopilotProfile):
         ("OFFBOARD", px4_custom_mode(6)),
         ("STABILIZED", px4_custom_mode(7)),
     )
-    thrust_option_param: str | None = None
+    attitude_mode_numbers: tuple[int, ...] = (px4_custom_mode(PX4_MAIN_OFFBOARD),)
+    mode_bits: int = PX4_MAIN_MODE_BITS
+    set_mode_fields: tuple[tuple[int, int], ...] = SET_MODE_PX4_MAIN_SUB
+    preflight_params: tuple[ParamRequirement, ...] = ()
     hover_param: str = "MPC_THR_HOVER"
     setpoint_timeout_param: str = "COM_OF_LOSS_T"
     default_setpoint_timeout_s: float = 1.0
     tilt_compensated: bool = False
+    typemask: int = TYPEMASK_ROLL_PITCH_RATES_IGNORED
+    rate_feed_forward: str = "yaw_rate"
     stream_before_mode: bool = True
     stream_before_mode_s: float = 1.5
-
-    def in_attitude_mode(self, custom_mode: int) -> bool:
-        """True in OFFBOARD (main mode 6, whatever the sub mode bits)."""
-        return (custom_mode >> 16) & 0xFF == 6
-
-    def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
-        """PX4 commander reads DO_SET_MODE as param1 base mode, param2 main mode, param3 sub mode."""
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub))
-
-    def setpoint_fields(
-        self, roll: float, pitch: float, euler_rates: tuple[float, float, float]
-    ) -> tuple[int, tuple[float, float, float]]:
-        """type_mask 3 (roll/pitch rates ignored, PX4 ignores them anyway) and psi_d' as the yaw rate."""
-        return TYPEMASK_ROLL_PITCH_RATES_IGNORED, (0.0, 0.0, float(euler_rates[2]))
-
-    def normalised_thrust(
-        self, thrust_accel: float, roll: float, pitch: float, hover_thrust: float, gravity: float = GRAVITY_M_S2
-    ) -> float:
-        """``thrust`` = hover (g - nu_z) / (g cos theta_d cos phi_d), clamped to [0, 1]."""
-        tilt = max(math.cos(roll) * math.cos(pitch), MIN_TILT_COSINE)
-        value = hover_thrust * (gravity - thrust_accel) / (gravity * tilt)
-        return min(max(value, 0.0), 1.0)
 
 
 PROFILES: dict[str, AutopilotProfile] = {"ardupilot": ArduPilotProfile(), "px4": Px4Profile()}

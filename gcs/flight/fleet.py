@@ -22,6 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
 from gcs.flight.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.flight.mission import (
     FLIGHT_COLUMNS,
@@ -31,7 +32,6 @@ from gcs.flight.mission import (
     _StopRequest,
     frozen_heap,
 )
-
 from gcs.report.results import write_json
 
 

@@ -25,14 +25,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
-from gcs.flight.autopilot import profile_for
-from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import ControllerConfig, GroundController
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
+from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
+from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
+from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
@@ -134,7 +134,51 @@ def _say(config: FlightConfig, text: str) -> None:
 
 
 def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - returns (profile, hover)
-    """Connect, identify, configure and check the vehicle before take-off."""
+    """Connect, identify, configure and check the vehicle before take-off.
+
+    Parameters
+    ----------
+    client : VehicleClient
+        The vehicle's connection (not yet waited on).
+    config : FlightConfig
+
+    Returns
+    -------
+    profile : AutopilotProfile
+        The autopilot's profile (from ``--autopilot`` or its HEARTBEAT).
+    hover : float
+        Normalised hover thrust (0..1).
+
+    Raises
+    ------
+    FlightAborted
+        A check failed; the message says which and why.
+    """
+    profile = identify_autopilot(client, config)
+    request_streams(client, config)
+    for requirement in profile.preflight_params:
+        ensure_param(client, requirement, param_permissions(config)[requirement.switch], config)
+    hover = hover_thrust(client, profile, config)
+    check_setpoint_timeout(client, profile, config)
+    wait_position_estimate(client)
+    refuse_flying_in_another_mode(client, profile)
+    measure_round_trip(client, config)
+    return profile, hover
+
+
+def identify_autopilot(client: VehicleClient, config: FlightConfig) -> AutopilotProfile:
+    """Wait for the first HEARTBEAT and pick the profile; refuse a profile the HEARTBEAT contradicts.
+
+    Parameters
+    ----------
+    client : VehicleClient
+    config : FlightConfig
+        ``autopilot`` and ``connect_timeout_s`` [s] are read.
+
+    Returns
+    -------
+    AutopilotProfile
+    """
     client.wait_vehicle(config.connect_timeout_s)
     tel = client.telemetry
     try:
@@ -151,6 +195,14 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
         f"vehicle sysid {client.target_system} autopilot {profile.name} mode "
         f"{profile.mode_name(tel.custom_mode or 0)} {'armed' if tel.armed else 'disarmed'}",
     )
+    return profile
+
+
+def request_streams(client: VehicleClient, config: FlightConfig) -> None:
+    """ATTITUDE and LOCAL_POSITION_NED at ``stream_rate_hz`` [Hz]; the unused fast streams off for a fleet.
+
+    A refusal is a warning, not an abort (the streams may already run at a usable rate).
+    """
     for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
         result = client.set_message_interval(msg_id, config.stream_rate_hz)
         if result != mavlink.MAV_RESULT_ACCEPTED:
@@ -160,58 +212,120 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
             result = client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}, off) answered {result}")
-    option = client.get_param(profile.thrust_option_param) if profile.thrust_option_param else None
-    if profile.thrust_option_param and option is None:
-        raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {profile.thrust_option_param}")
-    if profile.thrust_option_param and not int(option) & profile.thrust_option_bit:
-        if not config.set_thrust_option:
-            raise FlightAborted(
-                f"{profile.thrust_option_param}={int(option)}: thrust would mean a climb rate, not eq. (2) thrust; "
-                f"set bit {profile.thrust_option_bit} or run without --no-set-thrust-option"
-            )
-        new = int(option) | profile.thrust_option_bit
-        echoed = client.set_param(profile.thrust_option_param, new)
-        if echoed is None or int(echoed) != new:
-            raise FlightAborted(f"could not set {profile.thrust_option_param}={new} (vehicle answered {echoed})")
-        _say(config, f"set {profile.thrust_option_param} {int(option)} -> {new} (thrust as thrust)")
+
+
+def param_permissions(config: FlightConfig) -> dict[str, bool]:
+    """Which :class:`ParamRequirement` switches allow the ground station to set a parameter itself.
+
+    Parameters
+    ----------
+    config : FlightConfig
+
+    Returns
+    -------
+    dict of str to bool
+        ``ParamRequirement.switch`` -> may set it (``thrust_option``: ``set_thrust_option``).
+    """
+    return {"thrust_option": config.set_thrust_option}
+
+
+def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: bool, config: FlightConfig) -> None:
+    """Read one pre-flight parameter; set it if it misses the requirement and ``may_set``, else refuse.
+
+    Parameters
+    ----------
+    client : VehicleClient
+    requirement : ParamRequirement
+        One row of the profile's ``preflight_params``.
+    may_set : bool
+        The ground station may write the parameter.
+    config : FlightConfig
+        (progress lines only)
+
+    Raises
+    ------
+    FlightAborted
+        No answer to the read, the requirement unmet and not to be set, or the write not echoed.
+    """
+    name = requirement.name
+    current = client.get_param(name)
+    if current is None:
+        raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {name}")
+    if requirement.satisfied(current):
+        return
+    if not may_set:
+        raise FlightAborted(requirement.refusal(current))
+    new = requirement.wanted(current)
+    echoed = client.set_param(name, new)
+    if echoed is None or not requirement.echo_matches(echoed, new):
+        raise FlightAborted(f"could not set {name}={requirement.show(new)} (vehicle answered {echoed})")
+    _say(config, f"set {name} {requirement.show(current)} -> {requirement.show(new)} ({requirement.purpose})")
+
+
+def hover_thrust(client: VehicleClient, profile: AutopilotProfile, config: FlightConfig) -> float:
+    """The normalised hover thrust: ``config.hover_thrust``, else the autopilot's hover parameter.
+
+    Returns
+    -------
+    float
+        Hover thrust (0..1); a parameter outside (0.05, 0.95) or unanswered aborts the flight.
+    """
     hover = config.hover_thrust
     if hover is None:
         hover = client.get_param(profile.hover_param)
         if hover is None or not (0.05 < hover < 0.95):
             raise FlightAborted(f"no usable {profile.hover_param} from the vehicle (got {hover}); pass --hover-thrust")
+    return float(hover)
+
+
+def check_setpoint_timeout(client: VehicleClient, profile: AutopilotProfile, config: FlightConfig) -> None:
+    """Refuse a loop period longer than half the autopilot's setpoint timeout [s] (its default if unanswered)."""
     timeout_s = client.get_param(profile.setpoint_timeout_param) or profile.default_setpoint_timeout_s
     if 1.0 / config.rate_hz > 0.5 * timeout_s:
         raise FlightAborted(
             f"loop rate {config.rate_hz} Hz is too slow for the vehicle's setpoint timeout {timeout_s} s"
         )
-    end = time.monotonic() + 5.0
+
+
+def wait_position_estimate(client: VehicleClient, timeout_s: float = 5.0) -> None:
+    """Read telemetry until ATTITUDE and LOCAL_POSITION_NED give a reduced state, at most ``timeout_s`` [s]."""
+    tel = client.telemetry
+    end = time.monotonic() + timeout_s
     while time.monotonic() < end and tel.reduced_state() is None:
         client.pump(0.05)
     if tel.reduced_state() is None:
         raise FlightAborted("no ATTITUDE and LOCAL_POSITION_NED telemetry within 5 s: no position estimate")
+
+
+def refuse_flying_in_another_mode(client: VehicleClient, profile: AutopilotProfile) -> None:
+    """Refuse a vehicle armed and airborne in a mode other than the attitude mode (someone else flies it)."""
+    tel = client.telemetry
     if tel.armed and not profile.in_attitude_mode(tel.custom_mode or 0) and is_airborne(tel.position):
         raise FlightAborted(
             f"wrong mode: the vehicle is flying in {profile.mode_name(tel.custom_mode or 0)}; the ground station "
             f"takes over only in {profile.attitude_mode} (switch it there or land it first)"
         )
+
+
+def measure_round_trip(client: VehicleClient, config: FlightConfig) -> None:
+    """Ten TIMESYNCs through the link; say the round trip and warn if it is not the configured tau [s]."""
     for _ in range(10):  # round trip through the link before flying
         client.send_timesync()
         client.pump(0.1)
     rtt = client.measured_rtt()
     if rtt is None:
         _say(config, "warning: no TIMESYNC answers: the round trip is not measured")
+        return
+    tau = config.controller.tau
+    if abs(rtt - tau) > max(0.005, 0.1 * tau):
+        _say(
+            config,
+            f"warning: configured tau {tau * 1000:.1f} ms but the measured round trip is "
+            f"{rtt * 1000:.1f} ms"
+            + ("; using the measurement" if config.measure_delay else " (--measure-delay uses it)"),
+        )
     else:
-        tau = config.controller.tau
-        if abs(rtt - tau) > max(0.005, 0.1 * tau):
-            _say(
-                config,
-                f"warning: configured tau {tau * 1000:.1f} ms but the measured round trip is "
-                f"{rtt * 1000:.1f} ms"
-                + ("; using the measurement" if config.measure_delay else " (--measure-delay uses it)"),
-            )
-        else:
-            _say(config, f"round trip {rtt * 1000:.1f} ms (tau {tau * 1000:.1f} ms)")
-    return profile, float(hover)
+        _say(config, f"round trip {rtt * 1000:.1f} ms (tau {tau * 1000:.1f} ms)")
 
 
 def _last_text(client: VehicleClient) -> str:
