@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.control.attitude import quaternion_from_euler
-from gcs.control.controller import ControllerConfig, GroundController
+from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
@@ -713,54 +713,133 @@ class MissionFlight:
         _idle_setpoint(self.client, self.profile)
 
     def tick(self, now: float, scheduled: float) -> bool:
-        """Compute and send this tick's setpoint for the time ``now``; False once the mission has ended here."""
-        config, client, controller, mission = self.config, self.client, self.controller, self.mission
-        profile, tel = self.profile, client.telemetry
-        late = now - scheduled
-        if late > 0.5 / config.rate_hz:
-            self.late_ticks += 1
+        """Compute and send this tick's setpoint for the time ``now``; False once the mission has ended here.
+
+        Parameters
+        ----------
+        now : float
+            Monotonic time of this tick [s].
+        scheduled : float
+            Monotonic time it was due [s].
+
+        Returns
+        -------
+        bool
+            True to go on; False when the mission ended at this tick (``failure`` / ``summary`` say why).
+        """
+        late = self._count_late(now, scheduled)
         t = now - self.t0  # the actual time of this tick: a late tick is computed for when it runs
+        tel = self.client.telemetry
         measured = tel.reduced_state()
         age = now - tel.position_time
-        if age > config.telemetry_timeout_s:
-            self.failure = f"telemetry lost: nothing for {age:.1f} s"
-            self.diverged_at = t
-            self.summary.update(link_lost=True, setpoints_stopped_at_s=t,
-                                setpoints_sent_at_loss=client.sent_counts.get("SET_ATTITUDE_TARGET", 0))
-            if not config.quiet:
-                sys.stderr.write("\n")
-            self.say(f"{self.failure} (timeout {config.telemetry_timeout_s:g} s): no more setpoints; "
-                     "the vehicle's failsafe takes over")
-            return False
-        if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
-            self.failure = f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}"
-            self.diverged_at = t
-            return False
-        if not tel.armed and t > 1.0 and t >= mission.end_s and tel.position is not None \
-                and tel.position[2] > -0.05:
-            self.summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
-            return False
-        if not tel.armed and t > 1.0:
-            self.failure = "vehicle disarmed during the mission"
-            self.diverged_at = t
+        if self._on_telemetry_loss(t, age) or self._vehicle_ended_mission(t):
             return False
         t_meas = tel.position_time - self.t0
-        step = controller.update(t, measured, measured_time=t_meas)
+        step = self._control_step(t, measured, t_meas)
+        if step is None:
+            return False
+        thrust = self._send_setpoint(step.command)
+        tilt, desired_meas = self._record(t, measured, step, late, age, thrust, t_meas)
+        if self._tilted_over(t, tilt):
+            return False
+        self._identify_in_flight(t)
+        self._keep_link_alive(t)
+        self._report_progress(t, measured, desired_meas, tilt)
+        return True
+
+    def _end(self, t: float, failure: str) -> None:
+        """Record why the mission ended at mission time ``t`` [s]."""
+        self.failure = failure
+        self.diverged_at = t
+
+    def _count_late(self, now: float, scheduled: float) -> float:
+        """Lateness of this tick [s]; more than half a period counts as a late tick."""
+        late = now - scheduled
+        if late > 0.5 / self.config.rate_hz:
+            self.late_ticks += 1
+        return late
+
+    def _on_telemetry_loss(self, t: float, age: float) -> bool:
+        """The link-loss step: True (mission over) when the newest telemetry is older than the timeout.
+
+        Today's policy: stop sending setpoints and leave the vehicle to its own failsafe (the
+        setpoint timeout); :func:`finish` then asks for LAND without waiting.
+
+        Parameters
+        ----------
+        t : float
+            Mission time [s].
+        age : float
+            Age of the newest LOCAL_POSITION_NED [s].
+        """
+        config = self.config
+        if age <= config.telemetry_timeout_s:
+            return False
+        self._end(t, f"telemetry lost: nothing for {age:.1f} s")
+        self.summary.update(link_lost=True, setpoints_stopped_at_s=t,
+                            setpoints_sent_at_loss=self.client.sent_counts.get("SET_ATTITUDE_TARGET", 0))
+        if not config.quiet:
+            sys.stderr.write("\n")
+        self.say(f"{self.failure} (timeout {config.telemetry_timeout_s:g} s): no more setpoints; "
+                 "the vehicle's failsafe takes over")
+        return True
+
+    def _vehicle_ended_mission(self, t: float) -> bool:
+        """True when the vehicle ended it: a crash report, CRITICAL status, or disarmed (landed or not)."""
+        tel = self.client.telemetry
+        if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
+            self._end(t, f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}")
+            return True
+        if not tel.armed and t > 1.0 and t >= self.mission.end_s and tel.position is not None \
+                and tel.position[2] > -0.05:
+            self.summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
+            return True
+        if not tel.armed and t > 1.0:
+            self._end(t, "vehicle disarmed during the mission")
+            return True
+        return False
+
+    def _control_step(self, t: float, measured: list[float], t_meas: float) -> ControllerStep | None:
+        """The controller's step at mission time ``t`` [s] from the state measured at ``t_meas`` [s].
+
+        Returns
+        -------
+        ControllerStep or None
+            None (and the mission over, nothing sent) when the command is not finite.
+        """
+        step = self.controller.update(t, measured, measured_time=t_meas)
         cmd = step.command
         if not all(math.isfinite(v) for v in (cmd.roll, cmd.pitch, cmd.yaw, cmd.thrust_accel)):
-            self.failure = "controller output not finite (predictor or law diverged)"  # nothing sent
-            self.diverged_at = t
-            return False
+            self._end(t, "controller output not finite (predictor or law diverged)")  # nothing sent
+            return None
+        return step
+
+    def _send_setpoint(self, cmd: AttitudeCommand) -> float:
+        """SET_ATTITUDE_TARGET for a command, as the profile encodes it; returns the normalised thrust sent."""
+        profile = self.profile
         q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
         # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
         type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
         thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, self.hover)
-        client.send_attitude_target(q, rates, thrust, type_mask)
+        self.client.send_attitude_target(q, rates, thrust, type_mask)
+        return thrust
+
+    def _record(self, t: float, measured: list[float], step: ControllerStep, late: float, age: float,
+                thrust: float, t_meas: float) -> tuple[float, list[float]]:
+        """Write this tick's FLIGHT_COLUMNS row (kept in memory too while it may serve the identification).
+
+        Returns
+        -------
+        tilt : float
+            Measured tilt [deg].
+        desired_meas : list of float
+            Desired [x, y, z, psi] [m, rad] at the time the measurement was taken.
+        """
+        tel, cmd, fed = self.client.telemetry, step.command, step.fed_state
         roll, pitch = tel.attitude[0], tel.attitude[1]
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
-        fed = step.fed_state
         # tracking error is measured against the desired state at the moment the sample was taken
-        desired_meas = mission.derivatives(t_meas, order=0)[0]
+        desired_meas = self.mission.derivatives(t_meas, order=0)[0]
         row = (
             t,
             measured[4],
@@ -784,21 +863,34 @@ class MissionFlight:
             thrust,
             t_meas,
         )
-        if t <= config.identify_window_s[1] + 1.0:
+        if t <= self.config.identify_window_s[1] + 1.0:
             self.rows.append(row)
         self.series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
+        return tilt, desired_meas
+
+    def _tilted_over(self, t: float, tilt: float) -> bool:
+        """True (mission over) past :data:`CRASH_TILT_DEG` of measured tilt [deg]."""
         if tilt > CRASH_TILT_DEG:
-            self.failure = "tilt past 80 deg"
-            self.diverged_at = t
-            return False
+            self._end(t, "tilt past 80 deg")
+            return True
+        return False
+
+    def _identify_in_flight(self, t: float) -> None:
+        """Once past the identification window: fit the attitude lag, and lead it if asked to."""
+        config, controller = self.config, self.controller
         if self.identified is None and t >= config.identify_window_s[1]:
-            identified = _identify(self.rows, config.identify_window_s, client.measured_rtt() or config.controller.tau)
+            identified = _identify(self.rows, config.identify_window_s,
+                                   self.client.measured_rtt() or config.controller.tau)
             self.summary["identified_attitude_lag_in_flight"] = identified
             if identified and config.identify_attitude_lag and config.controller.uses_predictor:
                 controller.set_attitude_lag(identified["time_constant_s"])
                 self.say(f"\nidentified attitude lag {identified['time_constant_s'] * 1000:.0f} ms "
                          f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
             self.identified = identified or {}
+
+    def _keep_link_alive(self, t: float) -> None:
+        """Once a second: follow the measured round trip (``measure_delay``), TIMESYNC, HEARTBEAT, flush."""
+        config, client, controller = self.config, self.client, self.controller
         if t >= self.next_sync:
             rtt_now = client.measured_rtt()
             if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
@@ -808,9 +900,14 @@ class MissionFlight:
             client.send_heartbeat()
             self.series_file.flush()
             self.next_sync += 1.0
+
+    def _report_progress(self, t: float, measured: list[float], desired_meas: list[float],
+                         tilt: float) -> None:
+        """Once a second, one vehicle, not quiet: the live line (error [cm], tilt [deg], late ticks, rtt [ms])."""
+        config = self.config
         if t >= self.next_report and not config.quiet and not self.label:
             err = math.dist((measured[4], measured[5], measured[0]), desired_meas[:3])
-            rtt = client.measured_rtt()
+            rtt = self.client.measured_rtt()
             sys.stderr.write(
                 f"\rgcs: t={t:5.1f}/{self.duration:g} s  error {err * 100:6.2f} cm  "
                 f"tilt {tilt:4.1f} deg  late {self.late_ticks}  rtt "
@@ -818,7 +915,6 @@ class MissionFlight:
             )
             sys.stderr.flush()
             self.next_report += 1.0
-        return True
 
     def stop(self, reason: str, t: float) -> None:
         """End the mission here for an outside reason (signal)."""
