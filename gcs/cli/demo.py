@@ -169,22 +169,74 @@ def write_key_file(out: Path, key: bytes) -> Path:
 
 
 def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
-    """Launch the three processes, fly, shut down, compare with the offline simulation."""
+    """Launch the three processes, fly, shut down, compare with the offline simulation.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``gcs demo``'s options (plant, link and the ones passed on to ``gcs fly``).
+    config : FlightConfig
+        The flight's settings (controller, duration, rate, out, signing key).
+
+    Returns
+    -------
+    int
+        130 interrupted; 4 a process died, no summary, or a child other than the ground station exited
+        unclean; else the ground station's exit code.
+    """
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
     vehicles = getattr(args, "vehicles", 1)
+    vehicle_port, ground_ports = allocate_ports(vehicles)
+    uplink = config.controller.tau if args.uplink_delay is None else args.uplink_delay
+    autopilot = getattr(args, "autopilot", "ardupilot")
+    vehicle = _vehicle_child(args, out, vehicle_port, vehicles, autopilot, key_file)
+    # one link process, one link per vehicle (``link --links N``: ports + k, stats link_stats-K.json)
+    links = [_link_child(args, out, uplink, ground_ports[0], vehicle_port, vehicles)]
+    ground = _ground_child(args, config, ground_ports, autopilot, key_file)
+    where = _where_line(vehicle_port, ground_ports, uplink, args.downlink_delay)
+    run = run_processes(vehicle, links, ground, where, echo=not args.quiet)
+    if run.interrupted:
+        return 130
+    if run.died:
+        return 4
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        print(f"demo: the ground station wrote no summary: {_why(ground)} (exit codes {run.codes})", file=sys.stderr)
+        return 4
+    summary = json.loads(summary_path.read_text())
+    summary["exit_codes"] = run.codes
+    summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in run.children}
+    summary["cpu_percent"] = {c.name: c.cpu_percent for c in run.children}
+    if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
+        return _finish_fleet(summary, out, run.codes)
+    return _finish_single(args, config, summary, uplink, run.codes)
+
+
+def allocate_ports(vehicles: int) -> tuple[int, list[int]]:
+    """Free UDP ports on 127.0.0.1: the vehicles' first port and the ground ports (blocks of ``vehicles``).
+
+    Returns
+    -------
+    vehicle_port : int
+        Vehicle k listens on ``vehicle_port + k``.
+    ground_ports : list of int
+        The link's ground side of vehicle k (outside the vehicles' block).
+    """
     vehicle_port = free_udp_port_block(vehicles) if vehicles > 1 else free_udp_port()
     ground_port = free_udp_port_block(vehicles, range(vehicle_port, vehicle_port + vehicles)) if vehicles > 1 \
         else free_udp_port()
-    ground_ports = [ground_port + k for k in range(vehicles)]
-    py = sys.executable
-    tau = config.controller.tau
-    uplink = tau if args.uplink_delay is None else args.uplink_delay
-    vehicle_argv = [py, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}", "--seed", str(args.seed)]
+    return vehicle_port, [ground_port + k for k in range(vehicles)]
+
+
+def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehicles: int, autopilot: str,
+                   key_file: Path | None) -> Child:
+    """The ``sitl_vehicle`` process: ``vehicles`` vehicles from ``vehicle_port`` on, with the plant options."""
+    vehicle_argv = [sys.executable, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{vehicle_port}",
+                    "--seed", str(args.seed)]
     if vehicles > 1:  # one process, one 1 kHz loop for all of them (see the README's Many vehicles)
         vehicle_argv += ["--vehicles", str(vehicles), "--spacing", str(args.spacing), "--status-interval", "0"]
-    autopilot = getattr(args, "autopilot", "ardupilot")
     vehicle_argv += ["--autopilot", autopilot]
     if key_file is not None:
         vehicle_argv += ["--signing-key-file", str(key_file)]
@@ -196,16 +248,14 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         vehicle_argv += ["--attitude-response", args.attitude_response]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
-    vehicle = Child(
-        "sitl_vehicle",
-        vehicle_argv,
-        "sitl_vehicle:",
-        out / "sitl_vehicle.log",
-    )
-    # one link process, one link per vehicle (``link --links N``: ports + k, stats link_stats-K.json)
-    links = [_link_child(args, out, uplink, ground_port, vehicle_port, vehicles)]
+    return Child("sitl_vehicle", vehicle_argv, "sitl_vehicle:", out / "sitl_vehicle.log")
+
+
+def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: list[int], autopilot: str,
+                  key_file: Path | None) -> Child:
+    """The ``gcs fly`` process: one ``--connect`` per ground port, the flight's settings passed on."""
     gcs_argv = [
-        py,
+        sys.executable,
         "-m",
         "gcs",
         "fly",
@@ -215,13 +265,13 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         "--scheme",
         config.controller.scheme,
         "--tau",
-        str(tau),
+        str(config.controller.tau),
         "--duration",
         str(config.duration_s),
         "--rate",
         str(config.rate_hz),
         "--out",
-        str(out),
+        str(config.out),
     ]
     for flag, value in (
         ("--k", args.k),
@@ -246,35 +296,77 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     ):
         if on:
             gcs_argv.append(flag)
-    ground = Child("gcs", gcs_argv, None, out / "gcs.log")
+    return Child("gcs", gcs_argv, None, config.out / "gcs.log")
+
+
+def _where_line(vehicle_port: int, ground_ports: list[int], uplink: float, downlink: float) -> str:
+    """The line saying where the vehicles and the link listen, and the delays [s] (printed in ms)."""
+    vehicles = len(ground_ports)
+    ports = f"{vehicle_port}" if vehicles == 1 else f"{vehicle_port}-{vehicle_port + vehicles - 1}"
+    grounds = ", ".join(f"udpin:127.0.0.1:{port}" for port in ground_ports)
+    return (f"demo: sitl_vehicle on udpin:127.0.0.1:{ports}, link ground {grounds} "
+            f"(uplink {uplink * 1000:.0f} ms, downlink {downlink * 1000:.0f} ms)")
+
+
+@dataclass
+class ProcessRun:
+    """How the processes ended.
+
+    Attributes
+    ----------
+    died : str or None
+        Which process died (or did not become ready) and why; None if none did.
+    interrupted : bool
+        Ctrl-C stopped the demo.
+    codes : dict of str to int or None
+        Exit code of every process started (by name).
+    children : list of Child
+        The processes started (the ground station last, if it was started).
+    """
+
+    died: str | None
+    interrupted: bool
+    codes: dict[str, int | None]
+    children: list[Child]
+
+
+def start_when_ready(child: Child, echo: bool, timeout_s: float = 20.0) -> None:
+    """Start a child and wait for its ready line; RuntimeError if it dies or takes longer than ``timeout_s`` [s]."""
+    child.start(echo=echo)
+    deadline = time.monotonic() + timeout_s
+    while not child.ready.wait(0.1):
+        if not child.alive():
+            raise RuntimeError(_why(child))
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{child.name} did not become ready within {timeout_s:g} s")
+
+
+def watch_until_exit(ground: Child, others: list[Child]) -> None:
+    """Wait while the ground station runs; RuntimeError as soon as one of the ``others`` dies."""
+    while ground.alive():
+        for child in others:
+            if not child.alive():
+                raise RuntimeError(_why(child))
+        time.sleep(0.1)
+    time.sleep(0.2)  # let the echo thread drain
+
+
+def run_processes(vehicle: Child, links: list[Child], ground: Child, where: str, echo: bool) -> ProcessRun:
+    """Start the vehicle and the links, then the ground station; watch them; stop all of them.
+
+    The ground station is stopped first, with 15 s to hand over to LAND and write its records;
+    the others get 5 s each (SIGTERM, then SIGKILL).
+    """
     children = [vehicle, *links]
     died = None
     interrupted = False
     try:
         for child in (vehicle, *links):
-            child.start(echo=not args.quiet)
-            deadline = time.monotonic() + 20.0
-            while not child.ready.wait(0.1):
-                if not child.alive():
-                    raise RuntimeError(_why(child))
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"{child.name} did not become ready within 20 s")
-        ports = f"{vehicle_port}" if vehicles == 1 else f"{vehicle_port}-{vehicle_port + vehicles - 1}"
-        grounds = ", ".join(f"udpin:127.0.0.1:{port}" for port in ground_ports)
-        print(
-            f"demo: sitl_vehicle on udpin:127.0.0.1:{ports}, link ground {grounds} "
-            f"(uplink {uplink * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)",
-            file=sys.stderr,
-        )
+            start_when_ready(child, echo)
+        print(where, file=sys.stderr)
         ground.start(echo=True)
         children.append(ground)
-        while ground.alive():
-            for child in (vehicle, *links):
-                if not child.alive():
-                    died = _why(child)
-                    raise RuntimeError(died)
-            time.sleep(0.1)
-        time.sleep(0.2)  # let the echo thread drain
+        watch_until_exit(ground, [vehicle, *links])
     except KeyboardInterrupt:
         interrupted = True
         print("demo: interrupted, stopping the processes", file=sys.stderr)
@@ -284,26 +376,29 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     finally:
         # the ground station first, with time to hand over to LAND and write its records
         codes = {c.name: c.stop(15.0 if c is ground else 5.0) for c in reversed(children)}
-    if interrupted:
-        return 130
-    if died:
-        return 4
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
-        print(f"demo: the ground station wrote no summary: {_why(ground)} (exit codes {codes})", file=sys.stderr)
-        return 4
-    summary = json.loads(summary_path.read_text())
-    summary["exit_codes"] = codes
-    summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in children}
-    summary["cpu_percent"] = {c.name: c.cpu_percent for c in children}
-    if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
-        from gcs.flight.fleet import fleet_line
-        from gcs.report.results import write_json
+    return ProcessRun(died, interrupted, codes, children)
 
-        write_json(summary_path, summary)
-        print(f"demo: {fleet_line(summary, out)}; exit codes {codes}")
-        clean = all(code == 0 for name, code in codes.items() if name != "gcs")
-        return codes.get("gcs", 1) if clean else 4
+
+def _exit_code(codes: dict[str, int | None]) -> int:
+    """The ground station's exit code if every other process exited 0, else 4."""
+    clean = all(code == 0 for name, code in codes.items() if name != "gcs")
+    return codes.get("gcs", 1) if clean else 4
+
+
+def _finish_fleet(summary: dict, out: Path, codes: dict[str, int | None]) -> int:
+    """A fleet: write the summary with the process figures, print the fleet line; the exit code."""
+    from gcs.flight.fleet import fleet_line
+    from gcs.report.results import write_json
+
+    write_json(out / "summary.json", summary)
+    print(f"demo: {fleet_line(summary, out)}; exit codes {codes}")
+    return _exit_code(codes)
+
+
+def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict, uplink: float,
+                   codes: dict[str, int | None]) -> int:
+    """One vehicle: add the link statistics and the offline side-by-side, write, print the RMS line; the exit code."""
+    out = config.out
     link_stats = out / "link_stats.json"
     if link_stats.exists():
         summary["link_stats"] = json.loads(link_stats.read_text())
@@ -320,7 +415,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         summary["plant"] = plant
     from gcs.report.results import write_json
 
-    write_json(summary_path, summary)
+    write_json(out / "summary.json", summary)
     rms = summary.get("rms_position_error_m")
     off = summary.get("offline_rms_position_error_m")
     line = f"demo: real-time RMS {rms * 1000:.2f} mm" if rms is not None else "demo: real-time RMS n/a"
@@ -328,8 +423,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         line += f", offline RMS {off * 1000:.2f} mm, ratio {summary['rms_ratio_realtime_to_offline']:.2f}"
     line += f"; exit codes {codes}; results in {out}/"
     print(line)
-    clean = all(code == 0 for name, code in codes.items() if name != "gcs")
-    return codes.get("gcs", 1) if clean else 4
+    return _exit_code(codes)
 
 
 def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
