@@ -156,8 +156,9 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
     """
     profile = identify_autopilot(client, config)
     request_streams(client, config)
+    may_set = param_permissions(config)
     for requirement in profile.preflight_params:
-        ensure_param(client, requirement, param_permissions(config)[requirement.switch], config)
+        ensure_param(client, requirement, may_set[requirement.switch], config)
     hover = hover_thrust(client, profile, config)
     check_setpoint_timeout(client, profile, config)
     wait_position_estimate(client)
