@@ -24,7 +24,7 @@ from gcs.flight.autopilot import (
     Px4Profile,
     profile_for,
 )
-from gcs.flight.mission import FlightAborted, FlightConfig, ensure_param, param_permissions
+from gcs.flight.mission import FlightAborted, FlightConfig, ensure_param, param_permissions, preflight_requirements
 from gcs.protocol.modes import px4_custom_mode
 
 pytestmark = pytest.mark.unit
@@ -101,9 +101,11 @@ def test_parameter_names_and_profile_choice() -> None:
 
 
 def test_every_preflight_switch_has_a_permission() -> None:
-    known = param_permissions(FlightConfig())
+    config = FlightConfig()
+    known = param_permissions(config)
     for profile in PROFILES.values():
-        for requirement in profile.preflight_params:
+        assert preflight_requirements(profile, config) == profile.preflight_params
+        for requirement in preflight_requirements(profile, config):
             assert requirement.switch in known, (profile.name, requirement.name)
     assert param_permissions(FlightConfig(set_thrust_option=False)) == {"thrust_option": False}
 

@@ -157,7 +157,7 @@ def preflight(client: VehicleClient, config: FlightConfig):  # noqa: ANN201 - re
     profile = identify_autopilot(client, config)
     request_streams(client, config)
     may_set = param_permissions(config)
-    for requirement in profile.preflight_params:
+    for requirement in preflight_requirements(profile, config):
         ensure_param(client, requirement, may_set[requirement.switch], config)
     hover = hover_thrust(client, profile, config)
     check_setpoint_timeout(client, profile, config)
@@ -213,6 +213,24 @@ def request_streams(client: VehicleClient, config: FlightConfig) -> None:
             result = client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}, off) answered {result}")
+
+
+def preflight_requirements(profile: AutopilotProfile, config: FlightConfig) -> tuple[ParamRequirement, ...]:
+    """The parameter rows checked (and set if allowed) before arming.
+
+    Today the profile's ``preflight_params`` table; rows whose value depends on the flight's settings
+    (a failsafe timeout, say) are derived from the profile's rows here, e.g. with ``dataclasses.replace``.
+
+    Parameters
+    ----------
+    profile : AutopilotProfile
+    config : FlightConfig
+
+    Returns
+    -------
+    tuple of ParamRequirement
+    """
+    return profile.preflight_params
 
 
 def param_permissions(config: FlightConfig) -> dict[str, bool]:
