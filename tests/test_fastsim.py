@@ -20,6 +20,7 @@ from gcs.cli import main
 from gcs.control.backstepping import BacksteppingGains
 from gcs.control.controller import ControllerConfig
 from gcs.control.stability import LEMMA3_LIMIT, paper_predictor_gain
+from gcs.control.trajectory import LemniscateMission
 from gcs.sim import fastsim
 from gcs.sim.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
 from gcs.sim.offline import SimulationConfig, SimulationResult, simulate
@@ -249,3 +250,66 @@ def test_simulate_cli_engine_fast(tmp_path, capsys):
     ref = json.loads((out / "summary.json").read_text())
     assert ref["engine"] == "reference"
     assert math.isclose(fast["max_tilt_deg"], ref["max_tilt_deg"], rel_tol=1e-12)
+
+
+# ------------------------------------------------------------------------------------- the full mission
+#: Every option the compiled path accepts, over the whole 50 s mission (take-off, eq. 17 with its
+#: blends, fade-out, landing and touchdown): (id, controller settings, simulation settings).
+FULL_MISSION_CASES = [
+    ("paper", {"scheme": "paper"}, {}),
+    ("fsa", {"scheme": "fsa"}, {}),
+    ("none", {"scheme": "none", "tau": 0.05}, {}),
+    ("ideal", {"scheme": "ideal"}, {}),
+    ("paper-bias-mass", {"scheme": "paper", "estimate_bias": True}, {"mass_error": 0.15}),
+    ("paper-lag-shaping", {"scheme": "paper", "attitude_lag_s": 0.15}, {"attitude_tc_s": 0.15}),
+    ("paper-px4-shaping", {"scheme": "paper"}, {"attitude_tc_s": 1.0 / 6.5}),
+    (
+        "paper-noise-jitter-measured-delay",
+        {"scheme": "paper", "yaw_mode": "desired"},
+        {"noise_pos_m": 1e-4, "noise_vel_m_s": 2e-4, "jitter_s": 0.005, "downlink_delay_s": 0.02,
+         "uplink_delay_s": 0.11, "measure_delay": True, "seed": 5},
+    ),
+    (
+        "fsa-delays-noise-250hz",
+        {"scheme": "fsa", "tau": 0.2, "yaw_mode": "desired"},
+        {"control_rate_hz": 250.0, "downlink_delay_s": 0.03, "uplink_delay_s": 0.17, "noise_pos_m": 5e-5,
+         "mass_error": 0.1, "jitter_s": 0.004, "seed": 2},
+    ),
+    ("none-mass-noise", {"scheme": "none", "tau": 0.05}, {"mass_error": 0.1, "noise_pos_m": 1e-4, "seed": 3}),
+    ("ideal-shaping-desired-yaw", {"scheme": "ideal", "yaw_mode": "desired"}, {"attitude_tc_s": 0.15}),
+]
+
+
+def max_deviation(ref: SimulationResult, fast: SimulationResult) -> float:
+    """Largest |fast - ref| over every column and row of the series; a NaN or inf on either side fails."""
+    assert fast.series.shape == ref.series.shape
+    assert np.isfinite(ref.series).all(), "reference series is not finite"
+    assert np.isfinite(fast.series).all(), "fast series is not finite"
+    return float(np.max(np.abs(fast.series - ref.series))) if ref.series.size else 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("controller", "simulation"), [c[1:] for c in FULL_MISSION_CASES],
+                         ids=[c[0] for c in FULL_MISSION_CASES])
+def test_the_full_mission_matches_the_reference(controller, simulation):
+    config = SimulationConfig(controller=ControllerConfig(**controller), **simulation)
+    assert config.duration_s >= config.mission.duration_s  # every phase, touchdown included
+    ref, fast = assert_same_run(config)
+    deviation = max_deviation(ref, fast)
+    print(f"max |fast - reference| = {deviation:.3g}")
+    assert deviation <= ATOL
+    assert ref.metrics.bounded and fast.metrics.bounded
+    landing = ref.column("t") >= config.mission.end_s + config.mission.landing_delay_s
+    assert (ref.column("z")[landing] == 0.0).any()  # touchdown is part of the comparison
+
+
+def test_a_compressed_mission_with_its_landing_matches_the_reference():
+    """The quick version of the full-mission check: every phase of a compressed mission, touchdown included."""
+    mission = LemniscateMission(start_s=2.5, end_s=7.5, blend_s=1.5, takeoff_start_s=0.2, takeoff_s=2.0,
+                                landing_delay_s=0.3, landing_s=2.5)
+    for scheme in ("paper", "fsa", "none", "ideal"):
+        config = SimulationConfig(controller=ControllerConfig(scheme=scheme), mission=mission,
+                                  duration_s=mission.duration_s + 1.0)
+        ref, fast = assert_same_run(config)
+        assert max_deviation(ref, fast) <= ATOL
+        assert ref.column("z")[-1] == 0.0
