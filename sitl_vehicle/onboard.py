@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from sitl_vehicle.dynamics import h_dot_times_rates
 from sitl_vehicle.params import OnboardGains, VehicleParams
@@ -118,13 +119,140 @@ class AttitudeReference:
         self.accels = accels  # type: ignore[assignment]
 
 
+class OnboardBody(NamedTuple):
+    """What the vehicle believes of itself for eq. (2) (a plain record the compiled engine can take).
+
+    Attributes
+    ----------
+    mass_kg : float
+    ixx, iyy, izz : float
+        [kg m^2], body frame.
+    gravity_m_s2 : float
+    max_thrust_n : float
+    max_torque_x, max_torque_y, max_torque_z : float
+        Torque limits about the body axes [N m].
+    """
+
+    mass_kg: float
+    ixx: float
+    iyy: float
+    izz: float
+    gravity_m_s2: float
+    max_thrust_n: float
+    max_torque_x: float
+    max_torque_y: float
+    max_torque_z: float
+
+
+class AttitudeGains(NamedTuple):
+    """k_p, k_d of eq. (3) per axis (and of the heading loop) [1/s^2, 1/s]."""
+
+    kp_roll: float
+    kd_roll: float
+    kp_pitch: float
+    kd_pitch: float
+    kp_yaw: float
+    kd_yaw: float
+
+
+def onboard_body(params: VehicleParams) -> OnboardBody:
+    """The eq. (2) constants of a :class:`~sitl_vehicle.params.VehicleParams`."""
+    lim = params.max_torque_nm
+    return OnboardBody(params.mass_kg, params.ixx, params.iyy, params.izz, params.gravity_m_s2,
+                       params.max_thrust_n, lim[0], lim[1], lim[2])
+
+
+def attitude_gains(gains: OnboardGains) -> AttitudeGains:
+    """The eq. (3) gains of an :class:`~sitl_vehicle.params.OnboardGains`."""
+    return AttitudeGains(gains.kp_roll, gains.kd_roll, gains.kp_pitch, gains.kd_pitch, gains.kp_yaw, gains.kd_yaw)
+
+
+def attitude_law(s, angles, rates, accels, thrust_accel: float, yaw_accel: float, use_yaw_accel: bool,
+                 body: OnboardBody, gains: AttitudeGains) -> tuple:
+    """Thrust and torque of eqs. (2)-(3) (leaf function: plain Python, numba-compilable).
+
+    Parameters
+    ----------
+    s : indexable of 12 floats
+        Full state (see :mod:`sitl_vehicle.dynamics`).
+    angles, rates, accels : indexable of 3 floats
+        Target (phi_d, theta_d, psi_d) [rad] and its first two time derivatives [rad/s, rad/s^2].
+    thrust_accel : float
+        nu_z of eq. (2) [m/s^2, NED].
+    yaw_accel : float
+        nu_psi [rad/s^2], used as is when ``use_yaw_accel`` (the paper's reduced model);
+        otherwise yaw follows psi_d through the heading loop.
+    body : OnboardBody
+        The parameters the vehicle *believes*.
+    gains : AttitudeGains
+
+    Returns
+    -------
+    tuple
+        (f [N] clamped to [0, max thrust], nu_x, nu_y, nu_z [N m] each clamped to its limit).
+    """
+    phi, theta, psi = s[6], s[7], s[8]
+    dphi, dtheta, dpsi = s[9], s[10], s[11]
+    # eq. (3): nu_theta = theta_d'' + kp e + kd e'
+    nu_phi = accels[0] + gains.kp_roll * (angles[0] - phi) + gains.kd_roll * (rates[0] - dphi)
+    nu_theta = accels[1] + gains.kp_pitch * (angles[1] - theta) + gains.kd_pitch * (rates[1] - dtheta)
+    if use_yaw_accel:
+        nu_psi = yaw_accel
+    else:  # heading loop of the same form (deviation: README, "how yaw travels")
+        nu_psi = accels[2] + gains.kp_yaw * wrap_angle(angles[2] - psi) + gains.kd_yaw * (rates[2] - dpsi)
+    # eq. (2), thrust with tilt compensation
+    ctilt = math.cos(theta) * math.cos(phi)
+    thrust = body.mass_kg * (body.gravity_m_s2 - thrust_accel) / (0.05 if 0.05 > ctilt else ctilt)
+    thrust = 0.0 if 0.0 > thrust else thrust
+    thrust = body.max_thrust_n if body.max_thrust_n < thrust else thrust
+    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde
+    sphi, cphi = math.sin(phi), math.cos(phi)
+    stheta, ctheta = math.sin(theta), math.cos(theta)
+    p = dphi - stheta * dpsi
+    q = cphi * dtheta + ctheta * sphi * dpsi
+    r = -sphi * dtheta + ctheta * cphi * dpsi
+    ixx, iyy, izz = body.ixx, body.iyy, body.izz
+    hd0, hd1, hd2 = h_dot_times_rates(phi, theta, dphi, dtheta, dpsi)
+    hn0 = nu_phi - stheta * nu_psi
+    hn1 = cphi * nu_theta + ctheta * sphi * nu_psi
+    hn2 = -sphi * nu_theta + ctheta * cphi * nu_psi
+    # omega x (I omega) = (q r (Izz - Iyy), p r (Ixx - Izz), p q (Iyy - Ixx))
+    tau0 = (izz - iyy) * q * r + ixx * (hd0 + hn0)
+    tau1 = (ixx - izz) * p * r + iyy * (hd1 + hn1)
+    tau2 = (iyy - ixx) * p * q + izz * (hd2 + hn2)
+    return thrust, _clamp(tau0, body.max_torque_x), _clamp(tau1, body.max_torque_y), _clamp(tau2, body.max_torque_z)
+
+
+def _clamp(value: float, limit: float) -> float:
+    """min(max(value, -limit), limit), NaN kept."""
+    value = -limit if -limit > value else value
+    return limit if limit < value else value
+
+
+def first_order_lag(angle_roll: float, angle_pitch: float, target_roll: float, target_pitch: float,
+                    target_roll_rate: float, target_pitch_rate: float, tc: float, dt: float) -> tuple:
+    """One step ``dt`` [s] of the first-order attitude response theta_f' = (theta_d - theta_f) / T (leaf).
+
+    Returns the shaped (roll, pitch) [rad], their rates [rad/s] and accelerations [rad/s^2] (the
+    eq. (3) feed-forward): (roll_f, pitch_f, roll_rate, pitch_rate, roll_accel, pitch_accel).
+    """
+    decay = math.exp(-dt / tc)
+    roll = target_roll + (angle_roll - target_roll) * decay
+    pitch = target_pitch + (angle_pitch - target_pitch) * decay
+    roll_rate = (target_roll - roll) / tc
+    pitch_rate = (target_pitch - pitch) / tc
+    roll_accel = (target_roll_rate - roll_rate) / tc
+    pitch_accel = (target_pitch_rate - pitch_rate) / tc
+    return roll, pitch, roll_rate, pitch_rate, roll_accel, pitch_accel
+
+
 def onboard_control(
     state: Sequence[float],
     reference: AttitudeReference,
     params: VehicleParams,
     gains: OnboardGains,
 ) -> tuple[float, tuple[float, float, float]]:
-    """Thrust and torque from eqs. (2)-(3).
+    """Thrust and torque from eqs. (2)-(3) (:func:`attitude_law` for a reference and dataclasses).
 
     Parameters
     ----------
@@ -146,46 +274,12 @@ def onboard_control(
     """
     target = reference.target
     assert target is not None, "onboard_control needs a target"
-    phi, theta, psi = state[6], state[7], state[8]
-    dphi, dtheta, dpsi = state[9], state[10], state[11]
-    (phi_d, theta_d, psi_d), (dphi_d, dtheta_d, dpsi_d), (ddphi_d, ddtheta_d, ddpsi_d) = (
-        reference.angles,
-        reference.rates,
-        reference.accels,
+    yaw_accel = target.yaw_accel
+    thrust, t0, t1, t2 = attitude_law(
+        state, reference.angles, reference.rates, reference.accels, target.thrust_accel,
+        0.0 if yaw_accel is None else yaw_accel, yaw_accel is not None, onboard_body(params), attitude_gains(gains),
     )
-    # eq. (3): nu_theta = theta_d'' + kp e + kd e'
-    nu_phi = ddphi_d + gains.kp_roll * (phi_d - phi) + gains.kd_roll * (dphi_d - dphi)
-    nu_theta = ddtheta_d + gains.kp_pitch * (theta_d - theta) + gains.kd_pitch * (dtheta_d - dtheta)
-    if target.yaw_accel is not None:
-        nu_psi = target.yaw_accel
-    else:  # heading loop of the same form (deviation: README, "how yaw travels")
-        nu_psi = ddpsi_d + gains.kp_yaw * wrap_angle(psi_d - psi) + gains.kd_yaw * (dpsi_d - dpsi)
-    # eq. (2), thrust with tilt compensation
-    ctilt = math.cos(theta) * math.cos(phi)
-    thrust = params.mass_kg * (params.gravity_m_s2 - target.thrust_accel) / max(ctilt, 0.05)
-    thrust = min(max(thrust, 0.0), params.max_thrust_n)
-    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (NOTES item 2)
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    stheta, ctheta = math.sin(theta), math.cos(theta)
-    p = dphi - stheta * dpsi
-    q = cphi * dtheta + ctheta * sphi * dpsi
-    r = -sphi * dtheta + ctheta * cphi * dpsi
-    ixx, iyy, izz = params.ixx, params.iyy, params.izz
-    hd0, hd1, hd2 = h_dot_times_rates(phi, theta, dphi, dtheta, dpsi)
-    hn0 = nu_phi - stheta * nu_psi
-    hn1 = cphi * nu_theta + ctheta * sphi * nu_psi
-    hn2 = -sphi * nu_theta + ctheta * cphi * nu_psi
-    # omega x (I omega) = (q r (Izz - Iyy), p r (Ixx - Izz), p q (Iyy - Ixx))
-    tau0 = (izz - iyy) * q * r + ixx * (hd0 + hn0)
-    tau1 = (ixx - izz) * p * r + iyy * (hd1 + hn1)
-    tau2 = (iyy - ixx) * p * q + izz * (hd2 + hn2)
-    lim = params.max_torque_nm
-    torque = (
-        min(max(tau0, -lim[0]), lim[0]),
-        min(max(tau1, -lim[1]), lim[1]),
-        min(max(tau2, -lim[2]), lim[2]),
-    )
-    return thrust, torque
+    return thrust, (t0, t1, t2)
 
 
 def reduced_inputs_from_attitude(roll: float, pitch: float) -> tuple[float, float]:
@@ -230,21 +324,22 @@ class FirstOrderShaping:
         tc = self.time_constant_s
         if tc <= 0.0 or reference.target is None:
             return reference
-        decay = math.exp(-dt / tc)
-        targets = reference.angles[:2]
-        new = tuple(t + (f - t) * decay for f, t in zip(self.angles, targets))
-        rates = tuple((t - f) / tc for f, t in zip(new, targets))
-        accels = tuple((tr - r) / tc for r, tr in zip(rates, reference.rates[:2]))
-        self.angles, self.rates = new, rates  # type: ignore[assignment]
+        roll, pitch, roll_rate, pitch_rate, roll_acc, pitch_acc = first_order_lag(
+            self.angles[0], self.angles[1], reference.angles[0], reference.angles[1],
+            reference.rates[0], reference.rates[1], tc, dt)
+        self.angles, self.rates = (roll, pitch), (roll_rate, pitch_rate)
         return AttitudeReference(
             gap_s=reference.gap_s,
             target=reference.target,
             received_at=reference.received_at,
-            angles=(new[0], new[1], reference.angles[2]),
-            rates=(rates[0], rates[1], reference.rates[2]),
-            accels=(accels[0], accels[1], reference.accels[2]),
+            angles=(roll, pitch, reference.angles[2]),
+            rates=(roll_rate, pitch_rate, reference.rates[2]),
+            accels=(roll_acc, pitch_acc, reference.accels[2]),
         )
 
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (wrap_angle, attitude_law, _clamp, first_order_lag)
 
 #: Attitude-response presets: ``--attitude-response NAME`` -> first-order time constant [s].
 ATTITUDE_RESPONSES = {"paper": 0.0, "ardupilot": 0.15, "px4": 1.0 / 6.5}

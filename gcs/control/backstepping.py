@@ -77,6 +77,73 @@ class ControlOutput:
     assumption5_violated: bool
 
 
+def smooth_backstepping(d0, d1, d2, ap, k1e_z: float, k1e_psi: float, k3e_x: float, k3e_y: float,
+                        b, c, gravity: float, has_bias: bool, bias) -> tuple:
+    """The law (15) on plain numbers (leaf function: plain Python, numba-compilable).
+
+    Parameters
+    ----------
+    d0, d1, d2 : indexable of 4 floats
+        [x_d, y_d, z_d, psi_d] at t + tau and its first two time derivatives [m, rad, per s^k].
+    ap : indexable of 8 floats
+        a_p = (z, psi, dz, dpsi, x, y, dx, dy) predicted for t + tau (NED).
+    k1e_z, k1e_psi, k3e_x, k3e_y : float
+        K1 e_p1(t - tau) and K3 e_p3(t - tau) (the eq. (7) rate corrections; 0 without a predictor).
+    b, c : indexable of 8 floats
+        b_i, c_i of eq. (15).
+    gravity : float
+        g [m/s^2].
+    has_bias : bool
+        Cancel the estimated acceleration bias ``bias`` (z, psi, x, y) (beyond the paper).
+    bias : indexable of 4 floats
+
+    Returns
+    -------
+    tuple
+        (nu_z, nu_psi, nu_x, nu_y, u_a_z, u_a_psi, u_b_x, u_b_y, u_a_dot_z, u_a_dot_psi,
+        u_b_dot_x, u_b_dot_y, assumption5_violated).
+    """
+    # --- z, psi: a_d1 = (z_d, psi_d); d/dt a_p1 = a_p2 + K1 e_p1(t - tau), eq. (7), first row
+    th = math.tanh(c[0] * (d0[2] - ap[0]))  # e_s1, eq. (14)
+    u_a0 = d1[2] + b[0] * th  # eq. (15)
+    u_a_dot0 = d2[2] + b[0] * c[0] * (1.0 - th * th) * (d1[2] - (ap[2] + k1e_z))
+    nu_z = u_a_dot0 + b[2] * math.tanh(c[2] * (u_a0 - ap[2]))  # e_s2 = u_a - a_p2, eq. (14); eq. (15)
+    th = math.tanh(c[1] * (d0[3] - ap[1]))
+    u_a1 = d1[3] + b[1] * th
+    u_a_dot1 = d2[3] + b[1] * c[1] * (1.0 - th * th) * (d1[3] - (ap[3] + k1e_psi))
+    nu_psi = u_a_dot1 + b[3] * math.tanh(c[3] * (u_a1 - ap[3]))
+    if has_bias:
+        nu_z = (nu_z - bias[0]) / (1.0 - bias[0] / gravity)
+        nu_psi = nu_psi - bias[1]
+    # --- x, y: a_d3 = (x_d, y_d); eq. (7), third row
+    th = math.tanh(c[4] * (d0[0] - ap[4]))  # e_s3
+    u_b0 = d1[0] + b[4] * th
+    u_b_dot0 = d2[0] + b[4] * c[4] * (1.0 - th * th) * (d1[0] - (ap[6] + k3e_x))
+    v0 = u_b_dot0 + b[6] * math.tanh(c[6] * (u_b0 - ap[6]))  # e_s4 = u_b - a_p4
+    th = math.tanh(c[5] * (d0[1] - ap[5]))
+    u_b1 = d1[1] + b[5] * th
+    u_b_dot1 = d2[1] + b[5] * c[5] * (1.0 - th * th) * (d1[1] - (ap[7] + k3e_y))
+    v1 = u_b_dot1 + b[7] * math.tanh(c[7] * (u_b1 - ap[7]))
+    if has_bias:
+        v0 = v0 - bias[2]
+        v1 = v1 - bias[3]
+    # Assumption 5: nu_z < g
+    violated = False
+    if nu_z > gravity - ASSUMPTION5_MARGIN_M_S2:
+        nu_z = gravity - ASSUMPTION5_MARGIN_M_S2
+        violated = True
+    gx, gy = g_times(ap[1], (v0, v1))  # G(psi_p1)
+    scale = 1.0 - bias[0] / gravity if has_bias else 1.0
+    den = (nu_z - gravity) * scale
+    inv = 1.0 / (-ASSUMPTION5_MARGIN_M_S2 if -ASSUMPTION5_MARGIN_M_S2 < den else den)  # min(den, -margin)
+    return (nu_z, nu_psi, inv * gx, inv * gy, u_a0, u_a1, u_b0, u_b1, u_a_dot0, u_a_dot1, u_b_dot0, u_b_dot1,
+            violated)  # eq. (15), last row: u2 = (nu_z - g)^-1 G(psi_p1) v
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (smooth_backstepping,)
+
+
 def backstepping_control(
     desired: Sequence[Sequence[float]],
     predicted_state: Sequence[float],
@@ -85,7 +152,7 @@ def backstepping_control(
     gravity: float = GRAVITY_M_S2,
     bias: Sequence[float] | None = None,
 ) -> ControlOutput:
-    """Evaluate the control law (15).
+    """Evaluate the control law (15) (:func:`smooth_backstepping` with dataclasses).
 
     Parameters
     ----------
@@ -111,58 +178,18 @@ def backstepping_control(
     -------
     ControlOutput
     """
-    d0, d1, d2 = desired[0], desired[1], desired[2]
-    ap = predicted_state
-    b, c = gains.b, gains.c
     (k1e_z, k1e_psi), (k3e_x, k3e_y) = rate_corrections
-    # --- z, psi: a_d1 = (z_d, psi_d)
-    ad1 = (d0[2], d0[3])
-    ad1_dot = (d1[2], d1[3])
-    ad1_ddot = (d2[2], d2[3])
-    ap1_dot = (ap[2] + k1e_z, ap[3] + k1e_psi)  # eq. (7), first row
-    u_a, u_a_dot, u1 = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
-    for i in range(2):
-        th = math.tanh(c[i] * (ad1[i] - ap[i]))  # e_s1, eq. (14)
-        u_a[i] = ad1_dot[i] + b[i] * th  # eq. (15)
-        u_a_dot[i] = ad1_ddot[i] + b[i] * c[i] * (1.0 - th * th) * (ad1_dot[i] - ap1_dot[i])
-        e_s2 = u_a[i] - ap[2 + i]  # eq. (14)
-        u1[i] = u_a_dot[i] + b[2 + i] * math.tanh(c[2 + i] * e_s2)  # eq. (15)
-        if bias is not None:
-            if i == 0:
-                u1[0] = (u1[0] - bias[0]) / (1.0 - bias[0] / gravity)
-            else:
-                u1[1] -= bias[1]
-    # --- x, y: a_d3 = (x_d, y_d)
-    ad3 = (d0[0], d0[1])
-    ad3_dot = (d1[0], d1[1])
-    ad3_ddot = (d2[0], d2[1])
-    ap3_dot = (ap[6] + k3e_x, ap[7] + k3e_y)  # eq. (7), third row
-    u_b, u_b_dot, v = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
-    for i in range(2):
-        th = math.tanh(c[4 + i] * (ad3[i] - ap[4 + i]))  # e_s3
-        u_b[i] = ad3_dot[i] + b[4 + i] * th
-        u_b_dot[i] = ad3_ddot[i] + b[4 + i] * c[4 + i] * (1.0 - th * th) * (ad3_dot[i] - ap3_dot[i])
-        e_s4 = u_b[i] - ap[6 + i]
-        v[i] = u_b_dot[i] + b[6 + i] * math.tanh(c[6 + i] * e_s4)
-        if bias is not None:
-            v[i] -= bias[2 + i]
-    # Assumption 5: nu_z < g
-    violated = False
-    nu_z = u1[0]
-    if nu_z > gravity - ASSUMPTION5_MARGIN_M_S2:
-        nu_z = gravity - ASSUMPTION5_MARGIN_M_S2
-        u1[0] = nu_z
-        violated = True
-    gx, gy = g_times(ap[1], v)  # G(psi_p1)
-    scale = 1.0 - bias[0] / gravity if bias is not None else 1.0
-    inv = 1.0 / min((nu_z - gravity) * scale, -ASSUMPTION5_MARGIN_M_S2)
-    u2 = (inv * gx, inv * gy)  # eq. (15), last row
+    out = smooth_backstepping(desired[0], desired[1], desired[2], predicted_state, k1e_z, k1e_psi, k3e_x, k3e_y,
+                              gains.b, gains.c, gravity, bias is not None, _NO_BIAS if bias is None else bias)
     return ControlOutput(
-        u1=(u1[0], u1[1]),
-        u2=u2,
-        u_a=(u_a[0], u_a[1]),
-        u_b=(u_b[0], u_b[1]),
-        u_a_dot=(u_a_dot[0], u_a_dot[1]),
-        u_b_dot=(u_b_dot[0], u_b_dot[1]),
-        assumption5_violated=violated,
+        u1=(out[0], out[1]),
+        u2=(out[2], out[3]),
+        u_a=(out[4], out[5]),
+        u_b=(out[6], out[7]),
+        u_a_dot=(out[8], out[9]),
+        u_b_dot=(out[10], out[11]),
+        assumption5_violated=out[12],
     )
+
+
+_NO_BIAS = (0.0, 0.0, 0.0, 0.0)

@@ -322,41 +322,94 @@ class GroundController:
 
     def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         cfg, lim = self.config, self.config.limits
-        nu_z, nu_psi = control.u1
-        thrust_limited = False
-        if nu_z < -lim.max_up_accel_m_s2:
-            nu_z = -lim.max_up_accel_m_s2
-            thrust_limited = True
-        nu_z = min(nu_z, cfg.gravity - ASSUMPTION5_MARGIN_M_S2)
-        roll, pitch = attitude_from_inputs(*control.u2)  # eq. (4)
-        if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor:
-            # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
-            if self._last_law_angles is not None and dt > 0.0:
-                lead_roll = cfg.attitude_lag_s * (roll - self._last_law_angles[0]) / dt
-                lead_pitch = cfg.attitude_lag_s * (pitch - self._last_law_angles[1]) / dt
-            else:
-                lead_roll = lead_pitch = 0.0
-            self._last_law_angles = (roll, pitch)
-            roll, pitch = roll + lead_roll, pitch + lead_pitch
-        tilt_limited = False
-        if abs(roll) > lim.max_tilt_rad or abs(pitch) > lim.max_tilt_rad:
-            roll = max(-lim.max_tilt_rad, min(lim.max_tilt_rad, roll))
-            pitch = max(-lim.max_tilt_rad, min(lim.max_tilt_rad, pitch))
-            tilt_limited = True
+        lead_s = cfg.attitude_lag_s if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor else 0.0
+        law, last = self._last_law_angles, self._last_angles
+        nu_psi = control.u1[1]
+        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
+         law_pitch) = shape_command(
+            control.u1[0], control.u2[0], control.u2[1], dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
+            lead_s, law is not None, *(law or (0.0, 0.0)), last is not None, *(last or (0.0, 0.0)))
+        if lead_s > 0.0:
+            self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
             self.tilt_limit_count += 1
         if thrust_limited:
             self.thrust_limit_count += 1
-        if self._last_angles is not None and dt > 0.0:
-            roll_rate = (roll - self._last_angles[0]) / dt
-            pitch_rate = (pitch - self._last_angles[1]) / dt
-        else:
-            roll_rate = pitch_rate = 0.0
         self._last_angles = (roll, pitch)
         if cfg.yaw_mode == "paper":
             yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
         else:
             yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
         command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
-        u2 = inputs_from_attitude(roll, pitch)
-        return command, (nu_z, nu_psi), u2, tilt_limited, thrust_limited
+        return command, (nu_z, nu_psi), (u2x, u2y), tilt_limited, thrust_limited
+
+
+def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float, max_up_accel: float, max_tilt: float,
+                  gravity: float, lead_s: float, has_law_angles: bool, law_roll: float, law_pitch: float,
+                  has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
+    """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
+
+    Thrust limits (the explicit safety limits, NOTES item 15, and Assumption 5), eq. (4) angles, the
+    lead that cancels a modelled first-order attitude lag (beyond the paper), the tilt limit, and the
+    Euler-rate feed-forward by backward difference.
+
+    Parameters
+    ----------
+    nu_z : float
+        nu_z of eq. (15) [m/s^2, NED].
+    nu_x, nu_y : float
+        u2 of eq. (15) [-].
+    dt : float
+        Time since the last command [s] (0 on the first).
+    max_up_accel, max_tilt : float
+        SafetyLimits [m/s^2, rad].
+    gravity : float
+    lead_s : float
+        Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d'.
+    has_law_angles, law_roll, law_pitch :
+        The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
+    has_angles, last_roll, last_pitch :
+        The angles commanded last tick [rad] (for the rate feed-forward).
+
+    Returns
+    -------
+    tuple
+        (nu_z, roll, pitch, roll_rate, pitch_rate, nu_x, nu_y of the commanded angles, tilt_limited,
+        thrust_limited, law_roll, law_pitch) [m/s^2, rad, rad/s, -].
+    """
+    thrust_limited = False
+    if nu_z < -max_up_accel:
+        nu_z = -max_up_accel
+        thrust_limited = True
+    cap = gravity - ASSUMPTION5_MARGIN_M_S2
+    nu_z = cap if cap < nu_z else nu_z  # min(nu_z, g - margin)
+    roll, pitch = attitude_from_inputs(nu_x, nu_y)  # eq. (4)
+    if lead_s > 0.0:
+        # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
+        if has_law_angles and dt > 0.0:
+            lead_roll = lead_s * (roll - law_roll) / dt
+            lead_pitch = lead_s * (pitch - law_pitch) / dt
+        else:
+            lead_roll = 0.0
+            lead_pitch = 0.0
+        law_roll, law_pitch = roll, pitch
+        roll, pitch = roll + lead_roll, pitch + lead_pitch
+    tilt_limited = False
+    if abs(roll) > max_tilt or abs(pitch) > max_tilt:
+        roll = roll if roll < max_tilt else max_tilt  # max(-m, min(m, roll))
+        roll = roll if roll > -max_tilt else -max_tilt
+        pitch = pitch if pitch < max_tilt else max_tilt
+        pitch = pitch if pitch > -max_tilt else -max_tilt
+        tilt_limited = True
+    if has_angles and dt > 0.0:
+        roll_rate = (roll - last_roll) / dt
+        pitch_rate = (pitch - last_pitch) / dt
+    else:
+        roll_rate = 0.0
+        pitch_rate = 0.0
+    u2x, u2y = inputs_from_attitude(roll, pitch)  # inverse of eq. (4)
+    return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll, law_pitch
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (shape_command,)

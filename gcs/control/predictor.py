@@ -40,6 +40,84 @@ def _interpolate(times: deque[float], states: deque[list[float]], t: float) -> l
     return [a + w * (b - a) for a, b in zip(s0, s1)]
 
 
+def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float,
+                   attitude_roll: float, attitude_pitch: float, k, attitude_lag_s: float, gravity: float,
+                   dt: float, has_bias: bool, bias_gains) -> tuple:
+    """One step ``dt`` [s] of the predictor (7), inputs and injected error held (leaf function).
+
+    Plain Python on floats and tuples, numba-compilable: :class:`StatePredictor` and the compiled
+    engine (gcs.sim.fastsim) both run it.  The double-integrator blocks are integrated exactly.
+
+    Parameters
+    ----------
+    a : indexable of 8 floats
+        a_p = (z, psi, dz, dpsi, x, y, dx, dy) now (NED [m, rad, m/s, rad/s]).
+    e : indexable of 8 floats
+        The injected error e_p(t - tau).
+    d : indexable of 4 floats
+        Estimated acceleration bias (z, psi, x, y) (beyond the paper; zeros otherwise).
+    u1_z, u1_psi : float
+        u1 = (nu_z [m/s^2], nu_psi [rad/s^2]) held over the step.
+    u2_x, u2_y : float
+        u2 = (nu_x, nu_y) [-] held over the step (the commanded eq. (4) inputs).
+    attitude_roll, attitude_pitch : float
+        Predicted attitude of a vehicle lagging its target (used when ``attitude_lag_s`` > 0) [rad].
+    k : indexable of 8 floats
+        k_1..k_8 [1/s].
+    attitude_lag_s : float
+        The vehicle's first-order roll/pitch lag T [s] (0: the paper's theta = theta_d).
+    gravity : float
+    dt : float
+    has_bias : bool
+        Integrate the bias states d' = l e_p(t - tau).
+    bias_gains : indexable of 4 floats
+        l for (z, psi, x, y).
+
+    Returns
+    -------
+    tuple
+        (a_p(t + dt) as an 8-tuple, the new bias as a 4-tuple, the new (roll, pitch) as a 2-tuple).
+    """
+    half_dt2 = 0.5 * dt * dt
+    g = gravity
+    # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
+    # (+ the bias: on z it is a thrust-scale error, d_z at hover, scaling with g - nu_z)
+    thrust_scale = 1.0 - d[0] / g
+    acc_z = u1_z + k[2] * e[2] + d[0] * (g - u1_z) / g
+    acc_psi = u1_psi + k[3] * e[3] + d[1]
+    u2 = (u2_x, u2_y)
+    attitude = (attitude_roll, attitude_pitch)
+    if attitude_lag_s > 0.0:  # the autopilot's first-order attitude lag (beyond the paper)
+        u2 = inputs_from_attitude(attitude_roll, attitude_pitch)
+        roll_cmd, pitch_cmd = attitude_from_inputs(u2_x, u2_y)  # eq. (4) of the command
+        decay = math.exp(-dt / attitude_lag_s)
+        attitude = (roll_cmd + (attitude_roll - roll_cmd) * decay, pitch_cmd + (attitude_pitch - pitch_cmd) * decay)
+    # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
+    hx, hy = horizontal_accel(g + (u1_z - g) * thrust_scale, a[1], u2, g)
+    acc_x = hx + k[6] * e[6] + d[2]
+    acc_y = hy + k[7] * e[7] + d[3]
+    bias = (d[0], d[1], d[2], d[3])
+    if has_bias:
+        bias = (d[0] + bias_gains[0] * e[2] * dt, d[1] + bias_gains[1] * e[3] * dt,
+                d[2] + bias_gains[2] * e[6] * dt, d[3] + bias_gains[3] * e[7] * dt)
+    new = (
+        a[0] + (a[2] + k[0] * e[0]) * dt + acc_z * half_dt2,
+        a[1] + (a[3] + k[1] * e[1]) * dt + acc_psi * half_dt2,
+        a[2] + acc_z * dt,
+        a[3] + acc_psi * dt,
+        a[4] + (a[6] + k[4] * e[4]) * dt + acc_x * half_dt2,
+        a[5] + (a[7] + k[5] * e[5]) * dt + acc_y * half_dt2,
+        a[6] + acc_x * dt,
+        a[7] + acc_y * dt,
+    )
+    return new, bias, attitude
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (predictor_step,)
+_NO_BIAS = (0.0, 0.0, 0.0, 0.0)
+
+
 @dataclass
 class StatePredictor:
     """Luenberger-type state predictor, eq. (7).
@@ -165,40 +243,14 @@ class StatePredictor:
         return (k[0] * e[0], k[1] * e[1]), (k[4] * e[4], k[5] * e[5])
 
     def step(self, dt: float, u1: Sequence[float], u2: Sequence[float]) -> list[float]:
-        """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt)."""
-        u2_command = u2
-        k, e, a = self.gains, self.injection, self.predicted_state
-        d = self.bias
-        half_dt2 = 0.5 * dt * dt
-        g = self.gravity
-        # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
-        # (+ the bias: on z it is a thrust-scale error, d_z at hover, scaling with g - nu_z)
-        thrust_scale = 1.0 - d[0] / g
-        acc_z = u1[0] + k[2] * e[2] + d[0] * (g - u1[0]) / g
-        acc_psi = u1[1] + k[3] * e[3] + d[1]
-        if self.attitude_lag_s > 0.0:  # the autopilot's first-order attitude lag (beyond the paper)
-            u2 = inputs_from_attitude(*self.attitude)
-            roll_cmd, pitch_cmd = attitude_from_inputs(*u2_command)
-            decay = math.exp(-dt / self.attitude_lag_s)
-            self.attitude = [roll_cmd + (self.attitude[0] - roll_cmd) * decay,
-                             pitch_cmd + (self.attitude[1] - pitch_cmd) * decay]
-        # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
-        hx, hy = horizontal_accel(g + (u1[0] - g) * thrust_scale, a[1], u2, g)
-        acc_x = hx + k[6] * e[6] + d[2]
-        acc_y = hy + k[7] * e[7] + d[3]
-        if self.bias_gains is not None:
-            lz, lpsi, lx, ly = self.bias_gains
-            self.bias = [d[0] + lz * e[2] * dt, d[1] + lpsi * e[3] * dt, d[2] + lx * e[6] * dt, d[3] + ly * e[7] * dt]
-        new = [
-            a[0] + (a[2] + k[0] * e[0]) * dt + acc_z * half_dt2,
-            a[1] + (a[3] + k[1] * e[1]) * dt + acc_psi * half_dt2,
-            a[2] + acc_z * dt,
-            a[3] + acc_psi * dt,
-            a[4] + (a[6] + k[4] * e[4]) * dt + acc_x * half_dt2,
-            a[5] + (a[7] + k[5] * e[5]) * dt + acc_y * half_dt2,
-            a[6] + acc_x * dt,
-            a[7] + acc_y * dt,
-        ]
+        """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt) (see :func:`predictor_step`)."""
+        has_bias = self.bias_gains is not None
+        new, self.bias, self.attitude = predictor_step(
+            self.predicted_state, self.injection, self.bias, u1[0], u1[1], u2[0], u2[1],
+            self.attitude[0], self.attitude[1], self.gains, self.attitude_lag_s, self.gravity, dt,
+            has_bias, self.bias_gains if has_bias else _NO_BIAS,
+        )
+        new = list(new)
         if self.innovation_filter_hz > 0.0:
             self._filter_injection(dt)
         self.time += dt

@@ -63,3 +63,7 @@ def attitude_from_inputs(nu_x: float, nu_y: float) -> tuple[float, float]:
 def inputs_from_attitude(roll: float, pitch: float) -> tuple[float, float]:
     """Inverse of eq. (4): nu_x = tan(theta), nu_y = tan(phi) / cos(theta)."""
     return math.tan(pitch), math.tan(roll) / math.cos(pitch)
+
+
+#: The leaf functions of this module (plain Python, numba-compilable; gcs.sim.fastsim compiles them).
+LEAVES = (g_times, horizontal_accel, attitude_from_inputs, inputs_from_attitude)

@@ -1,40 +1,37 @@
-"""Compiled (numba) twin of the offline closed loop, :func:`gcs.sim.offline.simulate`.
+"""Compiled (numba) engine of the offline closed loop, :func:`gcs.sim.offline.simulate`.
 
-The reference scalar path (:mod:`gcs.sim.offline`, :mod:`gcs.control.controller`,
-:mod:`gcs.control.predictor`, :mod:`gcs.control.backstepping`, :mod:`gcs.control.trajectory`,
-:mod:`sitl_vehicle.dynamics`, :mod:`sitl_vehicle.onboard`) stays the
-definition of the simulation; this module re-implements the same loop as
-array code in one ``@njit(cache=True)`` kernel, operation by operation and
-in the same floating-point order, so that it gives the same trajectory:
+One source
+----------
+The equations are not written here.  The engine compiles the very leaf
+functions the reference path runs as Python (plain functions on floats and
+tuples, listed in each module's ``LEAVES``):
 
-* full model (1) integrated by RK4 at ``dt``, ground contact and the crash
-  checks of the reference;
-* the onboard loop (2)-(3) with the setpoint differencing of
-  :class:`sitl_vehicle.onboard.AttitudeReference`;
-* the uplink and downlink delay queues;
-* the ground controller: predictor (7) (``paper``), the open-loop FSA
-  prediction (``fsa``), or the measured state (``none``, ``ideal``), the
-  law (15), the command shaping with the safety limits, both yaw modes;
-* mission (17) with its take-off, blends and landing;
-* mass error, Gaussian measurement noise, uplink jitter;
-* beyond the paper, as in the reference: the measured-delay horizon
-  (``SimulationConfig.measure_delay``) and the bias-estimating predictor
-  (``ControllerConfig.estimate_bias``).
+* eq. (1), RK4, ground contact and crash checks: :func:`sitl_vehicle.dynamics.plant_step`;
+* eqs. (2)-(3) and the attitude-response shaping: :func:`sitl_vehicle.onboard.attitude_law`,
+  :func:`sitl_vehicle.onboard.first_order_lag`;
+* the predictor (7): :func:`gcs.control.predictor.predictor_step`;
+* the law (15): :func:`gcs.control.backstepping.smooth_backstepping`;
+* command shaping with eq. (4) and the safety limits: :func:`gcs.control.controller.shape_command`;
+* mission (17): :func:`gcs.control.trajectory.lemniscate_setpoint`;
+* the time-series row (columns: :data:`gcs.report.metrics.COLUMNS`): :func:`gcs.sim.offline.series_row`.
+
+What stays here is the loop's bookkeeping, on arrays: the link queues, the
+predictor's history and its interpolation, the onboard setpoint
+differencing (the subset of :class:`sitl_vehicle.onboard.AttitudeReference`
+the offline loop uses: rates always given, no sender stamps), Python's
+Gaussian noise, and the open-loop (``fsa``) prediction, which the reference
+evaluates with numpy (:class:`gcs.control.predictor.OpenLoopPredictor`) and
+this module as a loop with numpy's pairwise summation, bit for bit.
 
 Agreement
 ---------
-The kernel evaluates every expression in the reference's order, calls the
-same C math library (``sin``, ``cos``, ``tanh``, ``atan``, ...), gets every
-constant that the reference computes with Python's ``**`` from Python, and
-replicates numpy's pairwise summation where the reference uses ``np.sum``
-(scheme ``fsa``), so it reproduces the reference bit for bit on the
-development machine (x86-64, numpy 2.4, numba 0.68): every column of the
-series, the metrics and the counters, for every scheme, both yaw modes, mass
-error, noise, and uplink/downlink delays.  The one place where the two could
-part on another platform is ``fsa``'s ``np.cos``/``np.sin``, which numpy may
-evaluate with its own SIMD code instead of the C library (last-bit
-differences); ``tests/test_fastsim.py`` therefore asks for 1e-9 on every
-column rather than bit equality.
+Same functions, same floating-point operations: the engine reproduces the
+reference bit for bit on the development machine (x86-64, numpy 2.4, numba
+0.68), every column of the series, the metrics and the counters, over the
+whole mission (``tests/test_fastsim.py``).  The one place where the two
+could part on another platform is ``fsa``'s ``np.cos``/``np.sin``, which
+numpy may evaluate with its own SIMD code (last-bit differences); the tests
+therefore ask for 1e-9 on every column rather than bit equality.
 
 Noise
 -----
@@ -47,273 +44,110 @@ the Box-Muller transform of :meth:`random.Random.gauss`, pairs and caching
 included, so the noise sequence is identical (the jitter uses the same
 bulk stream and ``random.uniform``'s formula).
 
-Keeping in step
----------------
-Any change of behaviour in the reference modules has to be mirrored in
-:func:`_kernel`; ``tests/test_fastsim.py`` runs both paths on short missions
-for every scheme and fails on any drift.
+Arguments
+---------
+The kernel takes named records (``typing.NamedTuple``, which numba compiles
+as typed tuples): :class:`RunPlan`, :class:`LinkPlan`, :class:`GroundPlan`,
+:class:`gcs.control.trajectory.MissionTimes`, :class:`sitl_vehicle.dynamics.RigidBody`,
+:class:`sitl_vehicle.onboard.OnboardBody`, :class:`sitl_vehicle.onboard.AttitudeGains`,
+plus the random streams and the output array.
 
 Compilation
 -----------
 The first call compiles the kernel (or loads it from numba's on-disk cache);
 :func:`warm_up` does it explicitly and returns the time it took, which is
-never part of ``sim_wall_s``.
+never part of ``sim_wall_s``.  numba's cache checks only the file of the
+cached function, not the modules of the leaves it inlined; this module
+therefore keeps a digest of those modules next to the cache and drops the
+cached kernel when it changes (:func:`_drop_stale_cache`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import random
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import MISSING, fields, is_dataclass, replace
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
-from gcs.control.backstepping import ASSUMPTION5_MARGIN_M_S2
-from gcs.control.predictor import MAX_MEASUREMENT_AGE_S
-from gcs.control.trajectory import _SMOOTHSTEP9
+from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
+from gcs.control.backstepping import smooth_backstepping
+from gcs.control.controller import shape_command
+from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, predictor_step
+from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS, compute_metrics
-from gcs.sim.offline import CRASH_IMPACT_SPEED_M_S, CRASH_TILT_RAD, SimulationConfig, SimulationResult
+from gcs.sim import offline
+from gcs.sim.offline import SimulationConfig, SimulationResult, series_row
+from sitl_vehicle import dynamics, onboard
+from sitl_vehicle.dynamics import CRASH_NONE, RigidBody, crash_reason, plant_step, rigid_body
+from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_gains, attitude_law, first_order_lag, onboard_body
+
+#: The modules whose leaf functions the kernel compiles.
+LEAF_MODULES = (reduced_model, trajectory, predictor, backstepping, controller, dynamics, onboard, offline)
+for _module in LEAF_MODULES:
+    for _leaf in _module.LEAVES:
+        register_jitable(_leaf)
 
 #: How the ground feeds the law (15).
 FED_PREDICTOR, FED_OPEN_LOOP, FED_MEASURED = 0, 1, 2
-#: Why a run stopped early (0: it did not); the messages of the reference.
-REASONS = {
-    1: "ground impact at {impact:.1f} m/s",
-    2: "state is not finite",
-    3: "tilt past 80 deg",
-    4: "Assumption 5 violated (nu_z >= g)",
-}
+#: The kernel's reason code for a stop by the ground (after the dynamics.CRASH_* codes 1-3).
+STOP_ASSUMPTION5 = 4
 _TWOPI = 2.0 * math.pi  # random.TWOPI
-_RAD_TO_DEG = 180.0 / math.pi  # CPython's math.degrees factor
-#: The series columns the kernel writes (checked against gcs.report.metrics.COLUMNS at run time).
-KERNEL_COLUMNS = (
-    "t",
-    "x",
-    "y",
-    "z",
-    "psi",
-    "x_d",
-    "y_d",
-    "z_d",
-    "psi_d",
-    "x_p",
-    "y_p",
-    "z_p",
-    "psi_p",
-    "roll",
-    "pitch",
-    "roll_cmd",
-    "pitch_cmd",
-    "nu_z",
-    "nu_psi",
-    "tilt_deg",
-)
 #: Seconds the last :func:`warm_up` took (compile or cache load), None before.
 JIT_SECONDS: float | None = None
 
 
-# ----------------------------------------------------------------------------------------------
-# mission, eq. (17) (gcs.control.trajectory.LemniscateMission.derivatives, orders 0..2)
-# ----------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _horner(coeffs: np.ndarray, s: float) -> float:
-    value = 0.0
-    for j in range(coeffs.shape[0] - 1, -1, -1):
-        value = value * s + coeffs[j]
-    return value
+class RunPlan(NamedTuple):
+    """Shape of one run: steps, ground-loop decimation and the switches that pick code paths."""
+
+    steps: int  # integration steps of dt
+    every: int  # steps per control tick
+    fed_mode: int  # FED_PREDICTOR, FED_OPEN_LOOP or FED_MEASURED
+    yaw_paper: bool  # nu_psi travels as a yaw acceleration (yaw_mode "paper")
+    noisy: bool  # Gaussian measurement noise on
+    has_bias: bool  # the bias-estimating predictor (beyond the paper)
 
 
-@njit(cache=True)
-def _smoothstep(t: float, t0: float, duration: float, dpow: np.ndarray, poly: np.ndarray) -> tuple:
-    """C^4 degree-9 smoothstep and its first two time derivatives (dpow[k] = duration**k)."""
-    if t <= t0:
-        return 0.0, 0.0, 0.0
-    if t >= t0 + duration:
-        return 1.0, 0.0, 0.0
-    s = (t - t0) / duration
-    return (
-        _horner(poly[0], s) / dpow[0],
-        _horner(poly[1], s) / dpow[1],
-        _horner(poly[2], s) / dpow[2],
-    )
+class LinkPlan(NamedTuple):
+    """The plant side of the loop: step, link delays, noise, jitter, attitude response."""
+
+    dt: float  # integration step [s]
+    up_delay_s: float  # true uplink delay [s]
+    down_delay_s: float  # downlink delay [s]
+    noise_pos_m: float  # sigma of the position noise [m]
+    noise_vel_m_s: float  # sigma of the velocity noise [m/s]
+    stamp_offset_s: float  # measured_time = arrival - stamp_offset [s]
+    jitter_s: float  # uplink jitter half-width [s]
+    attitude_tc_s: float  # first-order attitude response T ahead of eq. (3) [s] (0: none)
+    derivative_gap_s: float  # AttitudeReference.gap_s [s]
 
 
-@njit(cache=True)
-def _desired(
-    t: float,
-    mis: np.ndarray,
-    amp: np.ndarray,
-    omg: np.ndarray,
-    phase: np.ndarray,
-    poly: np.ndarray,
-    dpow: np.ndarray,
-    out: np.ndarray,
-) -> None:
-    """out[k, i]: k-th derivative of [x_d, y_d, z_d, psi_d] at t, k = 0..2 (eq. 17 with blends)."""
-    start, end, blend, to_start, to_s = mis[0], mis[1], mis[2], mis[3], mis[4]
-    land_t0, land_s, hover_z, dz_land, fall_t0 = mis[5], mis[6], mis[7], mis[8], mis[9]
-    for k in range(3):
-        for i in range(4):
-            out[k, i] = 0.0
-    # take-off and landing (z only)
-    up0, up1, up2 = _smoothstep(t, to_start, to_s, dpow[0], poly)
-    dn0, dn1, dn2 = _smoothstep(t, land_t0, land_s, dpow[1], poly)
-    out[0, 2] = hover_z * up0 + dz_land * dn0
-    out[1, 2] = hover_z * up1 + dz_land * dn1
-    out[2, 2] = hover_z * up2 + dz_land * dn2
-    if start < t < end:
-        tt = t - start  # eq. (17) evaluated at t - start (NOTES item 10)
-        r0, r1, r2 = _smoothstep(t, start, blend, dpow[2], poly)
-        f0, f1, f2 = _smoothstep(t, fall_t0, blend, dpow[2], poly)
-        e0, e1, e2 = r0 - f0, r1 - f1, r2 - f2
-        for i in range(4):
-            # eq. (17): A w^k sin(w t + k pi/2); z_d = -1 - sin(pi t / 10) / 2
-            arg = omg[i] * tt
-            l0 = amp[i, 0] * math.sin(arg + phase[0])
-            l1 = amp[i, 1] * math.sin(arg + phase[1])
-            l2 = amp[i, 2] * math.sin(arg + phase[2])
-            if i == 2:
-                l0, l1, l2 = -l0, -l1, -l2
-            # Leibniz rule for envelope * eq. (17), summed as Python's sum() does
-            out[0, i] = out[0, i] + (0.0 + e0 * l0)
-            out[1, i] = out[1, i] + ((0.0 + e0 * l1) + e1 * l0)
-            out[2, i] = out[2, i] + (((0.0 + e0 * l2) + (2.0 * e1) * l1) + e2 * l0)
-    out[0, 0] += mis[10]
-    out[0, 1] += mis[11]
-    out[0, 3] += mis[12]
+class GroundPlan(NamedTuple):
+    """The ground controller's settings in force (after ``measure_delay``)."""
+
+    tau: float  # horizon of the predictor [s]
+    horizon: float  # look-ahead of the mission, ControllerConfig.horizon [s]
+    gravity: float  # g of the ground [m/s^2]
+    max_tilt_rad: float
+    max_up_accel_m_s2: float
+    predictor_lag_s: float  # attitude lag modelled by the predictor [s] (0: none)
+    lead_s: float  # lead in the command shaping [s] (0: none)
+    k: tuple  # predictor gains k_1..k_8 [1/s]
+    b: tuple  # b_1..b_8 of eq. (15)
+    c: tuple  # c_1..c_8 of eq. (15)
+    bias_gains: tuple  # l for (z, psi, x, y) (zeros without bias estimation)
 
 
 # ----------------------------------------------------------------------------------------------
-# full model, eq. (1) (sitl_vehicle.dynamics)
-# ----------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _derivative(s: np.ndarray, f: float, t0: float, t1: float, t2: float, veh: np.ndarray, out: np.ndarray) -> None:
-    """Right-hand side of eq. (1) into out."""
-    m, ixx, iyy, izz, g = veh[0], veh[1], veh[2], veh[3], veh[4]
-    phi, theta, psi = s[6], s[7], s[8]
-    dphi, dtheta, dpsi = s[9], s[10], s[11]
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    stheta, ctheta = math.sin(theta), math.cos(theta)
-    spsi, cpsi = math.sin(psi), math.cos(psi)
-    a = f / m
-    # eq. (1), translational, with G(psi) = [[cos, sin], [sin, -cos]]
-    s1 = stheta * cphi
-    ax = -a * (cpsi * s1 + spsi * sphi)
-    ay = -a * (spsi * s1 - cpsi * sphi)
-    az = g - a * ctheta * cphi
-    # eq. (1), rotational: I w' = (I w) x w + nu, omega = H rho_dot (NOTES item 2)
-    p = dphi - stheta * dpsi
-    q = cphi * dtheta + ctheta * sphi * dpsi
-    r = -sphi * dtheta + ctheta * cphi * dpsi
-    dp = ((iyy - izz) * q * r + t0) / ixx
-    dq = ((izz - ixx) * p * r + t1) / iyy
-    dr = ((ixx - iyy) * p * q + t2) / izz
-    # H_dot rho_dot
-    hd0 = -ctheta * dtheta * dpsi
-    hd1 = -sphi * dphi * dtheta + (-stheta * sphi * dtheta + ctheta * cphi * dphi) * dpsi
-    hd2 = -cphi * dphi * dtheta + (-stheta * cphi * dtheta - ctheta * sphi * dphi) * dpsi
-    w0, w1, w2 = dp - hd0, dq - hd1, dr - hd2
-    # rho_ddot = H^-1 (omega_dot - H_dot rho_dot)
-    ttheta = stheta / ctheta
-    out[0] = s[3]
-    out[1] = s[4]
-    out[2] = s[5]
-    out[3] = ax
-    out[4] = ay
-    out[5] = az
-    out[6] = dphi
-    out[7] = dtheta
-    out[8] = dpsi
-    out[9] = w0 + sphi * ttheta * w1 + cphi * ttheta * w2
-    out[10] = cphi * w1 - sphi * w2
-    out[11] = (sphi * w1 + cphi * w2) / ctheta
-
-
-@njit(cache=True)
-def _rk4_step(
-    s: np.ndarray, f: float, t0: float, t1: float, t2: float, veh: np.ndarray, dt: float, work: np.ndarray
-) -> None:
-    """One classical RK4 step of eq. (1), in place (work: 5 x 12 scratch)."""
-    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
-    _derivative(s, f, t0, t1, t2, veh, k1)
-    for j in range(12):
-        tmp[j] = s[j] + 0.5 * dt * k1[j]
-    _derivative(tmp, f, t0, t1, t2, veh, k2)
-    for j in range(12):
-        tmp[j] = s[j] + 0.5 * dt * k2[j]
-    _derivative(tmp, f, t0, t1, t2, veh, k3)
-    for j in range(12):
-        tmp[j] = s[j] + dt * k3[j]
-    _derivative(tmp, f, t0, t1, t2, veh, k4)
-    h6 = dt / 6.0
-    for j in range(12):
-        s[j] = s[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-
-
-@njit(cache=True)
-def _tilt(s: np.ndarray) -> float:
-    c = math.cos(s[6]) * math.cos(s[7])
-    c = c if c < 1.0 else 1.0  # min(1.0, c)
-    c = c if c > -1.0 else -1.0  # max(-1.0, c)
-    return math.acos(c)
-
-
-# ----------------------------------------------------------------------------------------------
-# onboard loop, eqs. (2)-(3) (sitl_vehicle.onboard.onboard_control)
-# ----------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _onboard(s: np.ndarray, ref: np.ndarray, yaw_paper: bool, bel: np.ndarray, onb: np.ndarray) -> tuple:
-    """Thrust f and torque nu of eq. (2) with the attitude law (3).
-
-    ref = [angles(3), rates(3), accels(3), thrust_accel, yaw_accel, received_at].
-    """
-    phi, theta, psi = s[6], s[7], s[8]
-    dphi, dtheta, dpsi = s[9], s[10], s[11]
-    # eq. (3): nu_theta = theta_d'' + kp e + kd e'
-    nu_phi = ref[6] + onb[0] * (ref[0] - phi) + onb[1] * (ref[3] - dphi)
-    nu_theta = ref[7] + onb[2] * (ref[1] - theta) + onb[3] * (ref[4] - dtheta)
-    if yaw_paper:
-        nu_psi = ref[10]
-    else:  # heading loop of the same form
-        e = ref[2] - psi
-        nu_psi = ref[8] + onb[4] * math.atan2(math.sin(e), math.cos(e)) + onb[5] * (ref[5] - dpsi)
-    # eq. (2), thrust with tilt compensation
-    m, ixx, iyy, izz, g, max_thrust = bel[0], bel[1], bel[2], bel[3], bel[4], bel[5]
-    ctilt = math.cos(theta) * math.cos(phi)
-    den = 0.05 if 0.05 > ctilt else ctilt  # max(ctilt, 0.05)
-    thrust = m * (g - ref[9]) / den
-    thrust = 0.0 if 0.0 > thrust else thrust
-    thrust = max_thrust if max_thrust < thrust else thrust
-    # eq. (2), torque: nu = omega x (I omega) + I H_dot rho_dot + I H nu_tilde (NOTES item 2)
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    stheta, ctheta = math.sin(theta), math.cos(theta)
-    p = dphi - stheta * dpsi
-    q = cphi * dtheta + ctheta * sphi * dpsi
-    r = -sphi * dtheta + ctheta * cphi * dpsi
-    hd0 = -ctheta * dtheta * dpsi
-    hd1 = -sphi * dphi * dtheta + (-stheta * sphi * dtheta + ctheta * cphi * dphi) * dpsi
-    hd2 = -cphi * dphi * dtheta + (-stheta * cphi * dtheta - ctheta * sphi * dphi) * dpsi
-    hn0 = nu_phi - stheta * nu_psi
-    hn1 = cphi * nu_theta + ctheta * sphi * nu_psi
-    hn2 = -sphi * nu_theta + ctheta * cphi * nu_psi
-    tau0 = (izz - iyy) * q * r + ixx * (hd0 + hn0)
-    tau1 = (ixx - izz) * p * r + iyy * (hd1 + hn1)
-    tau2 = (iyy - ixx) * p * q + izz * (hd2 + hn2)
-    lim0, lim1, lim2 = bel[6], bel[7], bel[8]
-    tau0 = tau0 if tau0 > -lim0 else -lim0
-    tau0 = lim0 if lim0 < tau0 else tau0
-    tau1 = tau1 if tau1 > -lim1 else -lim1
-    tau1 = lim1 if lim1 < tau1 else tau1
-    tau2 = tau2 if tau2 > -lim2 else -lim2
-    tau2 = lim2 if lim2 < tau2 else tau2
-    return thrust, tau0, tau1, tau2
-
-
-# ----------------------------------------------------------------------------------------------
-# ground side: predictors (7) / FSA and the law (15)
+# scheme fsa: numpy's pairwise summation, bit for bit (the reference sums with np.sum)
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _block_sum(a: np.ndarray, lo: int, n: int) -> float:
@@ -478,112 +312,21 @@ def _open_loop_predict(
 
 
 @njit(cache=True)
-def _backstepping(
-    des: np.ndarray,
-    ap: np.ndarray,
-    corr: np.ndarray,
-    b: np.ndarray,
-    c: np.ndarray,
-    g: float,
-    has_bias: bool,
-    bias: np.ndarray,
-) -> tuple:
-    """The law (15) with the predicted errors (14); returns (nu_z, nu_psi, nu_x, nu_y, assumption5_violated).
-
-    With ``has_bias`` the estimated bias (beyond the paper, gcs.control.backstepping) is cancelled:
-    on z as a thrust-scale error, on psi, x, y subtracted from the acceleration commands.
-    """
-    # --- z, psi: a_d1 = (z_d, psi_d); d/dt a_p1 = a_p2 + K1 e_p1(t - tau), eq. (7), first row
-    u1_0 = 0.0
-    u1_1 = 0.0
-    for i in range(2):
-        ad1, ad1_dot, ad1_ddot = des[0, 2 + i], des[1, 2 + i], des[2, 2 + i]
-        ap1_dot = ap[2 + i] + corr[i]
-        th = math.tanh(c[i] * (ad1 - ap[i]))  # e_s1, eq. (14)
-        u_a = ad1_dot + b[i] * th  # eq. (15)
-        u_a_dot = ad1_ddot + b[i] * c[i] * (1.0 - th * th) * (ad1_dot - ap1_dot)  # NOTES item 3
-        e_s2 = u_a - ap[2 + i]  # eq. (14)
-        u = u_a_dot + b[2 + i] * math.tanh(c[2 + i] * e_s2)  # eq. (15)
-        if i == 0:
-            u1_0 = (u - bias[0]) / (1.0 - bias[0] / g) if has_bias else u
-        else:
-            u1_1 = u - bias[1] if has_bias else u
-    # --- x, y: a_d3 = (x_d, y_d); eq. (7), third row
-    v0 = 0.0
-    v1 = 0.0
-    for i in range(2):
-        ad3, ad3_dot, ad3_ddot = des[0, i], des[1, i], des[2, i]
-        ap3_dot = ap[6 + i] + corr[2 + i]
-        th = math.tanh(c[4 + i] * (ad3 - ap[4 + i]))  # e_s3, eq. (14)
-        u_b = ad3_dot + b[4 + i] * th  # eq. (15)
-        u_b_dot = ad3_ddot + b[4 + i] * c[4 + i] * (1.0 - th * th) * (ad3_dot - ap3_dot)
-        e_s4 = u_b - ap[6 + i]  # eq. (14)
-        v = u_b_dot + b[6 + i] * math.tanh(c[6 + i] * e_s4)  # eq. (15)
-        if has_bias:
-            v -= bias[2 + i]
-        if i == 0:
-            v0 = v
-        else:
-            v1 = v
-    # Assumption 5: nu_z < g
-    violated = False
-    nu_z = u1_0
-    if nu_z > g - ASSUMPTION5_MARGIN_M_S2:
-        nu_z = g - ASSUMPTION5_MARGIN_M_S2
-        violated = True
-    cp, sp = math.cos(ap[1]), math.sin(ap[1])  # G(psi_p1)
-    gx = cp * v0 + sp * v1
-    gy = sp * v0 - cp * v1
-    scale = 1.0 - bias[0] / g if has_bias else 1.0
-    den = (nu_z - g) * scale
-    den = -ASSUMPTION5_MARGIN_M_S2 if -ASSUMPTION5_MARGIN_M_S2 < den else den  # min(den, -margin)
-    inv = 1.0 / den
-    return nu_z, u1_1, inv * gx, inv * gy, violated  # eq. (15), last row
-
-
-@njit(cache=True)
-def _kernel(
-    steps: int,
-    every: int,
-    fed_mode: int,
-    yaw_paper: bool,
-    noisy: bool,
-    has_bias: bool,
-    sim: np.ndarray,
-    ctl: np.ndarray,
-    kg: np.ndarray,
-    bg: np.ndarray,
-    cg: np.ndarray,
-    lg: np.ndarray,
-    mis: np.ndarray,
-    amp: np.ndarray,
-    omg: np.ndarray,
-    phase: np.ndarray,
-    poly: np.ndarray,
-    dpow: np.ndarray,
-    veh: np.ndarray,
-    bel: np.ndarray,
-    onb: np.ndarray,
-    uniforms: np.ndarray,
-    jitter_u: np.ndarray,
-    rows: np.ndarray,
-) -> tuple:
+def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTimes, plant: RigidBody,
+            believed: OnboardBody, gains: AttitudeGains, uniforms: np.ndarray, jitter_u: np.ndarray,
+            rows: np.ndarray) -> tuple:
     """The closed loop of :func:`gcs.sim.offline.simulate`; fills ``rows`` (one per control tick).
 
-    Returns (rows written, diverged step or -1, reason code, impact speed,
+    Returns (rows written, diverged step or -1, reason code, impact speed [m/s],
     tilt-limited, thrust-limited and Assumption-5 counts).
     """
-    dt, up_delay, down_delay, noise_pos, noise_vel = sim[0], sim[1], sim[2], sim[3], sim[4]
-    stamp_offset, jitter, att_tc = sim[5], sim[6], sim[7]
-    att_lag, lead_on = ctl[5], ctl[6] > 0.0  # predictor's attitude lag; lead in the command shaping
-    tau, horizon, g_c, max_tilt, max_up = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4]
-    gap = onb[6]
+    dt = link.dt
+    tau, g_c = ground.tau, ground.gravity
+    fed_mode = run.fed_mode
     n_ticks = rows.shape[0]
     # vehicle: initial_state(origin x, origin y, 0, origin psi)
-    x = np.zeros(12)
-    x[0], x[1], x[8] = mis[10], mis[11], mis[12]
-    tilt_x = _tilt(x)  # tilt of the current state (the crash check's value is reused by the next row)
-    work = np.empty((5, 12))
+    x = (mission.origin_x_m, mission.origin_y_m, 0.0, 0.0, 0.0, 0.0,
+         0.0, 0.0, mission.origin_psi_rad, 0.0, 0.0, 0.0)
     # link queues (FIFO: arrival times never decrease)
     dl_t = np.empty(n_ticks)
     dl_s = np.empty((n_ticks, 8))
@@ -598,9 +341,8 @@ def _kernel(
     ci_s = np.empty(8)
     ci_t = 0.0
     fed = np.empty(8)
-    corr = np.zeros(4)  # K1 e_p1(t - tau), K3 e_p3(t - tau)
     des = np.empty((3, 4))
-    now = np.empty((3, 4))
+    now = np.empty((1, 4))
     has_last_t = False
     last_t = 0.0
     lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0  # last (u1, u2)
@@ -610,10 +352,10 @@ def _kernel(
     law_roll, law_pitch = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
     # predictor (7): state, injection e_p(t - tau), and its history
-    ap = np.zeros(8)
+    ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     inj = np.zeros(8)
-    bias = np.zeros(4)  # estimated acceleration bias (z, psi, x, y), beyond the paper
-    p_att = np.zeros(2)  # predicted (roll, pitch) of the lagging vehicle, beyond the paper
+    bias = (0.0, 0.0, 0.0, 0.0)  # estimated acceleration bias (z, psi, x, y), beyond the paper
+    p_att = (0.0, 0.0)  # predicted (roll, pitch) of the lagging vehicle, beyond the paper
     p_time = 0.0
     hist_t = np.empty(n_ticks + 1)
     hist_s = np.empty((n_ticks + 1, 8))
@@ -625,12 +367,12 @@ def _kernel(
     ol_head = 0
     ol_tail = 0
     sc = np.empty((9, n_ticks if fed_mode == FED_OPEN_LOOP else 1))
-    # onboard setpoint reference (AttitudeReference)
-    ref = np.zeros(12)
-    ref_sh = np.zeros(12)  # the shaped reference (attitude_tc_s > 0)
-    sh_ang = np.zeros(2)
+    # onboard setpoint reference (AttitudeReference): angles, rates, accels, thrust_accel, yaw_accel
+    ref = np.zeros(11)
+    sh_roll, sh_pitch = 0.0, 0.0  # FirstOrderShaping's state
     ref_has = False
     ref_at = -math.inf
+    gap = link.derivative_gap_s
     # noise: random.Random.gauss (Box-Muller in pairs) over the pre-drawn uniforms
     n_uniform = 0
     gauss_next = 0.0
@@ -640,13 +382,13 @@ def _kernel(
     diverged = -1
     reason = 0
     impact = 0.0
-    for i in range(steps):
+    for i in range(run.steps):
         t = i * dt
-        if i % every == 0:
+        if i % run.every == 0:
             # measured_reduced_state: (z, psi, dz, dpsi, x, y, dx, dy)
             meas[0], meas[1], meas[2], meas[3] = x[2], x[8], x[5], x[11]
             meas[4], meas[5], meas[6], meas[7] = x[0], x[1], x[3], x[4]
-            if noisy:
+            if run.noisy:
                 for q in range(6):
                     if has_gauss_next:
                         z = gauss_next
@@ -659,10 +401,10 @@ def _kernel(
                         gauss_next = math.sin(x2pi) * g2rad
                         has_gauss_next = True
                     j = (0, 4, 5, 2, 6, 7)[q]
-                    sigma = noise_pos if q < 3 else noise_vel
+                    sigma = link.noise_pos_m if q < 3 else link.noise_vel_m_s
                     meas[j] += 0.0 + z * sigma
             # downlink
-            dl_t[dl_tail] = t + down_delay
+            dl_t[dl_tail] = t + link.down_delay_s
             for j in range(8):
                 dl_s[dl_tail, j] = meas[j]
             dl_tail += 1
@@ -678,17 +420,16 @@ def _kernel(
                 ci_t = t
                 for j in range(8):
                     ci_s[j] = meas[j]
-            t_m = ci_t - stamp_offset  # 0 with measure_delay: stamped by arrival
+            t_m = ci_t - link.stamp_offset_s  # 0 with measure_delay: stamped by arrival
             # ---- GroundController.update(t, ci_s, measured_time=t_m)
             if not has_last_t:  # reset: seed the prediction with the measurement
                 p_time = t
+                ap = (ci_s[0], ci_s[1], ci_s[2], ci_s[3], ci_s[4], ci_s[5], ci_s[6], ci_s[7])
                 for j in range(8):
-                    ap[j] = ci_s[j]
                     inj[j] = 0.0
                     hist_s[0, j] = ci_s[j]
-                for j in range(4):
-                    bias[j] = 0.0
-                p_att[0], p_att[1] = 0.0, 0.0
+                bias = (0.0, 0.0, 0.0, 0.0)
+                p_att = (0.0, 0.0)
                 has_law_angles = False
                 hist_t[0] = t
                 h_head = 0
@@ -699,45 +440,12 @@ def _kernel(
                 has_angles = False
             dtc = t - last_t
             dtc = 0.0 if 0.0 > dtc else dtc
+            k1e_z, k1e_psi, k3e_x, k3e_y = 0.0, 0.0, 0.0, 0.0
             if fed_mode == FED_PREDICTOR:
                 if dtc > 0.0:
-                    # eq. (7): advance a_p by dtc with (u1, u2) and e_p(t - tau) held (exact double integrators)
-                    half_dt2 = 0.5 * dtc * dtc
-                    # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
-                    # (+ the bias: on z a thrust-scale error, d_z at hover, scaling with g - nu_z)
-                    thrust_scale = 1.0 - bias[0] / g_c
-                    acc_z = lu0 + kg[2] * inj[2] + bias[0] * (g_c - lu0) / g_c
-                    acc_psi = lu1 + kg[3] * inj[3] + bias[1]
-                    pu2, pu3 = lu2, lu3
-                    if att_lag > 0.0:  # the autopilot's first-order attitude lag (beyond the paper)
-                        pu2 = math.tan(p_att[1])  # inputs_from_attitude(lagged roll, pitch)
-                        pu3 = math.tan(p_att[0]) / math.cos(p_att[1])
-                        roll_c = math.atan(lu3 / math.sqrt(1.0 + lu2 * lu2))  # eq. (4) of the command
-                        pitch_c = math.atan(lu2)
-                        decay = math.exp(-dtc / att_lag)
-                        p_att[0] = roll_c + (p_att[0] - roll_c) * decay
-                        p_att[1] = pitch_c + (p_att[1] - pitch_c) * decay
-                    # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
-                    cpsi, spsi = math.cos(ap[1]), math.sin(ap[1])
-                    gx = cpsi * pu2 + spsi * pu3
-                    gy = spsi * pu2 - cpsi * pu3
-                    kz = (g_c + (lu0 - g_c) * thrust_scale) - g_c
-                    acc_x = kz * gx + kg[6] * inj[6] + bias[2]
-                    acc_y = kz * gy + kg[7] * inj[7] + bias[3]
-                    if has_bias:  # d_hat' = l e_p(t - tau)
-                        bias[0] = bias[0] + lg[0] * inj[2] * dtc
-                        bias[1] = bias[1] + lg[1] * inj[3] * dtc
-                        bias[2] = bias[2] + lg[2] * inj[6] * dtc
-                        bias[3] = bias[3] + lg[3] * inj[7] * dtc
-                    n0 = ap[0] + (ap[2] + kg[0] * inj[0]) * dtc + acc_z * half_dt2
-                    n1 = ap[1] + (ap[3] + kg[1] * inj[1]) * dtc + acc_psi * half_dt2
-                    n2 = ap[2] + acc_z * dtc
-                    n3 = ap[3] + acc_psi * dtc
-                    n4 = ap[4] + (ap[6] + kg[4] * inj[4]) * dtc + acc_x * half_dt2
-                    n5 = ap[5] + (ap[7] + kg[5] * inj[5]) * dtc + acc_y * half_dt2
-                    n6 = ap[6] + acc_x * dtc
-                    n7 = ap[7] + acc_y * dtc
-                    ap[0], ap[1], ap[2], ap[3], ap[4], ap[5], ap[6], ap[7] = n0, n1, n2, n3, n4, n5, n6, n7
+                    ap, bias, p_att = predictor_step(  # eq. (7)
+                        ap, inj, bias, lu0, lu1, lu2, lu3, p_att[0], p_att[1], ground.k, ground.predictor_lag_s,
+                        g_c, dtc, run.has_bias, ground.bias_gains)
                     p_time += dtc
                     hist_t[h_tail] = p_time
                     for j in range(8):
@@ -769,60 +477,35 @@ def _kernel(
                         inj[j] = ci_s[j] - (a0 + w * (hist_s[lo, j] - a0))
                 for j in range(8):
                     fed[j] = ap[j]
-                corr[0], corr[1] = kg[0] * inj[0], kg[1] * inj[1]
-                corr[2], corr[3] = kg[4] * inj[4], kg[5] * inj[5]
+                k = ground.k
+                k1e_z, k1e_psi, k3e_x, k3e_y = k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5]
             elif fed_mode == FED_OPEN_LOOP:
                 ol_head = _open_loop_predict(t, t_m, tau, g_c, ci_s, ol_t, ol_u, ol_head, ol_tail, sc, fed)
             else:
                 for j in range(8):
                     fed[j] = ci_s[j]
-            _desired(t + horizon, mis, amp, omg, phase, poly, dpow, des)  # a_d(t) = s_d(t + tau)
-            nu_z, nu_psi, nu_x, nu_y, violated = _backstepping(des, fed, corr, bg, cg, g_c, has_bias, bias)  # eq. (15)
-            if violated:
+            lemniscate_setpoint(t + ground.horizon, 2, mission, des)  # a_d(t) = s_d(t + tau), eq. (17)
+            law = smooth_backstepping(des[0], des[1], des[2], fed, k1e_z, k1e_psi, k3e_x, k3e_y,  # eq. (15)
+                                      ground.b, ground.c, g_c, run.has_bias, bias)
+            nu_psi = law[1]
+            if law[12]:
                 a5_count += 1
-            # ---- command shaping (GroundController._shape): explicit limits, NOTES item 15
-            nu_z_cmd = nu_z
-            thrust_limited = False
-            if nu_z_cmd < -max_up:
-                nu_z_cmd = -max_up
-                thrust_limited = True
-            cap = g_c - ASSUMPTION5_MARGIN_M_S2
-            nu_z_cmd = cap if cap < nu_z_cmd else nu_z_cmd
-            # eq. (4): theta_d = atan(nu_x), phi_d = atan(nu_y / sqrt(1 + nu_x^2))
-            roll = math.atan(nu_y / math.sqrt(1.0 + nu_x * nu_x))
-            pitch = math.atan(nu_x)
-            if lead_on:  # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
-                if has_law_angles and dtc > 0.0:
-                    lead_roll = ctl[6] * (roll - law_roll) / dtc
-                    lead_pitch = ctl[6] * (pitch - law_pitch) / dtc
-                else:
-                    lead_roll = 0.0
-                    lead_pitch = 0.0
+            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
+             law_pitch) = shape_command(law[0], law[2], law[3], dtc, ground.max_up_accel_m_s2, ground.max_tilt_rad,
+                                        g_c, ground.lead_s, has_law_angles, law_roll, law_pitch, has_angles,
+                                        last_roll, last_pitch)
+            if ground.lead_s > 0.0:
                 has_law_angles = True
-                law_roll, law_pitch = roll, pitch
-                roll, pitch = roll + lead_roll, pitch + lead_pitch
-            if abs(roll) > max_tilt or abs(pitch) > max_tilt:
-                roll = roll if roll < max_tilt else max_tilt
-                roll = roll if roll > -max_tilt else -max_tilt
-                pitch = pitch if pitch < max_tilt else max_tilt
-                pitch = pitch if pitch > -max_tilt else -max_tilt
+            if tilt_limited:
                 tilt_count += 1
             if thrust_limited:
                 thrust_count += 1
-            if has_angles and dtc > 0.0:
-                roll_rate = (roll - last_roll) / dtc
-                pitch_rate = (pitch - last_pitch) / dtc
-            else:
-                roll_rate = 0.0
-                pitch_rate = 0.0
             has_angles = True
             last_roll, last_pitch = roll, pitch
-            if yaw_paper:
+            if run.yaw_paper:
                 yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
             else:
                 yaw, yaw_rate, yaw_accel = des[0, 3], des[1, 3], 0.0
-            u2x = math.tan(pitch)  # inverse of eq. (4)
-            u2y = math.tan(roll) / math.cos(pitch)
             if fed_mode == FED_OPEN_LOOP:  # OpenLoopPredictor.record
                 ol_t[ol_tail] = t
                 ol_u[ol_tail, 0], ol_u[ol_tail, 1], ol_u[ol_tail, 2], ol_u[ol_tail, 3] = nu_z_cmd, nu_psi, u2x, u2y
@@ -833,9 +516,10 @@ def _kernel(
             lu0, lu1, lu2, lu3 = nu_z_cmd, nu_psi, u2x, u2y
             last_t = t
             # uplink: the command reaches the vehicle up_delay later
-            release = t + up_delay
+            release = t + link.up_delay_s
+            jitter = link.jitter_s
             if jitter > 0:  # up_delay + U(-jitter, jitter), at least 0, FIFO kept
-                jd = up_delay + (-jitter + (jitter - -jitter) * jitter_u[row])
+                jd = link.up_delay_s + (-jitter + (jitter - -jitter) * jitter_u[row])
                 jd = 0.0 if 0.0 > jd else jd
                 release = t + jd
                 release = last_release if last_release > release else release
@@ -845,15 +529,12 @@ def _kernel(
             ul_c[ul_tail, 3], ul_c[ul_tail, 4], ul_c[ul_tail, 5] = roll_rate, pitch_rate, yaw_rate
             ul_c[ul_tail, 6], ul_c[ul_tail, 7] = nu_z_cmd, yaw_accel
             ul_tail += 1
-            _desired(t, mis, amp, omg, phase, poly, dpow, now)
-            r = rows[row]
-            r[0], r[1], r[2], r[3], r[4] = t, x[0], x[1], x[2], x[8]
-            r[5], r[6], r[7], r[8] = now[0, 0], now[0, 1], now[0, 2], now[0, 3]
-            r[9], r[10], r[11], r[12] = fed[4], fed[5], fed[0], fed[1]
-            r[13], r[14], r[15], r[16] = x[6], x[7], roll, pitch
-            r[17], r[18], r[19] = nu_z_cmd, nu_psi, tilt_x * _RAD_TO_DEG
+            lemniscate_setpoint(t, 0, mission, now)
+            r = series_row(t, x, now[0], fed, roll, pitch, nu_z_cmd, nu_psi)
+            for j in range(len(r)):
+                rows[row, j] = r[j]
             row += 1
-        # the vehicle takes the setpoints that have arrived (AttitudeReference.receive)
+        # the vehicle takes the setpoints that have arrived (AttitudeReference.receive with the rates given)
         while ul_head < ul_tail and ul_t[ul_head] <= t + 1e-9:
             c = ul_c[ul_head]
             ul_head += 1
@@ -873,48 +554,19 @@ def _kernel(
             ref_at = t
             ref_has = True
         if ref_has:
-            if att_tc > 0.0:
-                # FirstOrderShaping (beyond the paper): roll/pitch targets through a first-order lag T,
-                # whose rate and acceleration become the eq. (3) feed-forward
-                decay = math.exp(-dt / att_tc)
-                for j in range(2):
-                    sh_ang[j] = ref[j] + (sh_ang[j] - ref[j]) * decay
-                    ref_sh[j] = sh_ang[j]
-                    ref_sh[3 + j] = (ref[j] - sh_ang[j]) / att_tc
-                    ref_sh[6 + j] = (ref[3 + j] - ref_sh[3 + j]) / att_tc
-                for j in (2, 5, 8, 9, 10, 11):
-                    ref_sh[j] = ref[j]
-                thrust, tq0, tq1, tq2 = _onboard(x, ref_sh, yaw_paper, bel, onb)  # eqs. (2)-(3)
-            else:
-                thrust, tq0, tq1, tq2 = _onboard(x, ref, yaw_paper, bel, onb)  # eqs. (2)-(3)
+            angles, rates, accels = (ref[0], ref[1], ref[2]), (ref[3], ref[4], ref[5]), (ref[6], ref[7], ref[8])
+            if link.attitude_tc_s > 0.0:  # FirstOrderShaping (beyond the paper)
+                sh_roll, sh_pitch, r_rate, p_rate, r_acc, p_acc = first_order_lag(
+                    sh_roll, sh_pitch, ref[0], ref[1], ref[3], ref[4], link.attitude_tc_s, dt)
+                angles, rates, accels = (sh_roll, sh_pitch, ref[2]), (r_rate, p_rate, ref[5]), (r_acc, p_acc, ref[8])
+            thrust, tq0, tq1, tq2 = attitude_law(x, angles, rates, accels, ref[9], ref[10], run.yaw_paper,
+                                                 believed, gains)  # eqs. (2)-(3)
         else:
             thrust, tq0, tq1, tq2 = 0.0, 0.0, 0.0, 0.0  # armed, idle, waiting for setpoints
-        _rk4_step(x, thrust, tq0, tq1, tq2, veh, dt, work)  # eq. (1)
-        # ground contact at z = 0
-        impact = 0.0
-        if not x[2] < 0.0:
-            impact = 0.0 if 0.0 > x[5] else x[5]
-            resting = thrust * math.cos(x[6]) * math.cos(x[7]) <= veh[0] * veh[4]
-            x[2] = 0.0
-            if x[5] > 0.0:
-                x[5] = 0.0
-            if resting:
-                x[3], x[4], x[5], x[6], x[7], x[9], x[10], x[11] = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        finite = True
-        for j in range(12):
-            if not math.isfinite(x[j]):
-                finite = False
-        if impact > CRASH_IMPACT_SPEED_M_S:
-            reason = 1
-        elif not finite:
-            reason = 2
-        else:
-            tilt_x = _tilt(x)
-            if tilt_x > CRASH_TILT_RAD:
-                reason = 3
-            elif a5_count > 0:
-                reason = 4
-        if reason != 0:
+        x, _, impact, reason = plant_step(x, thrust, tq0, tq1, tq2, plant, dt)  # eq. (1), contact, crash checks
+        if reason == CRASH_NONE and a5_count > 0:
+            reason = STOP_ASSUMPTION5
+        if reason != CRASH_NONE:
             diverged = i
             break
     return row, diverged, reason, impact, tilt_count, thrust_count, a5_count
@@ -923,19 +575,6 @@ def _kernel(
 # ----------------------------------------------------------------------------------------------
 # Python side
 # ----------------------------------------------------------------------------------------------
-def _poly_table() -> np.ndarray:
-    """Coefficients of the smoothstep and its first two derivatives, as gcs.control.trajectory builds them."""
-    table = np.zeros((3, len(_SMOOTHSTEP9)))
-    c = list(_SMOOTHSTEP9)
-    for k in range(3):
-        table[k, : len(c)] = c
-        c = [i * c[i] for i in range(1, len(c))] or [0.0]
-    return table
-
-
-_POLY = _poly_table()
-
-
 def uniform_stream(seed: int, count: int) -> np.ndarray:
     """The first ``count`` values of ``random.Random(seed).random()``, generated in bulk.
 
@@ -1033,20 +672,36 @@ def check_modelled(config: SimulationConfig) -> None:
                 )
 
 
-def pack(config: SimulationConfig) -> dict:
-    """The kernel's arguments for one configuration (everything Python computes with ``**`` included).
+class KernelArgs(NamedTuple):
+    """Everything :func:`_kernel` takes but the output array, and what :func:`simulate` needs afterwards."""
 
-    Also draws the random streams (noise, uplink jitter) and returns the
-    controller configuration in force (``measure_delay`` changes its tau).
-    """
+    run: RunPlan
+    link: LinkPlan
+    ground: GroundPlan
+    mission: MissionTimes
+    plant: RigidBody
+    believed: OnboardBody
+    gains: AttitudeGains
+    uniforms: np.ndarray
+    jitter_u: np.ndarray
+    n_ticks: int
+    controller: object  # the ControllerConfig in force (measure_delay changes its tau)
+
+
+def _floats(values) -> tuple:
+    """A tuple of Python floats (one numba type whatever the caller passed)."""
+    return tuple(float(v) for v in values)
+
+
+def pack(config: SimulationConfig) -> KernelArgs:
+    """The kernel's arguments for one configuration; also draws the random streams (noise, uplink jitter)."""
     check_modelled(config)
     ctrl0 = config.controller
     ctrl = ctrl0
-    lag = getattr(ctrl0, "attitude_lag_s", 0.0)
+    lag = ctrl0.attitude_lag_s
     if config.measure_delay and ctrl0.scheme in ("paper", "fsa"):
         # GroundController.set_horizon(up + down): the round trip TIMESYNC measures
         ctrl = replace(ctrl0, tau=config.plant_delay_s + config.downlink_delay_s)
-    mission = config.mission
     dt = config.dt
     steps = int(round(config.duration_s / dt))
     every = max(1, int(round(1.0 / (config.control_rate_hz * dt))))
@@ -1061,113 +716,72 @@ def pack(config: SimulationConfig) -> dict:
     # set_horizon re-derives default bias gains for the new horizon (as GroundController does)
     bias_gains = ctrl.resolved_bias_gains
     has_bias = fed_mode == FED_PREDICTOR and ctrl.estimate_bias and bias_gains is not None
-    plant = config.vehicle.with_mass_error(config.mass_error)
-    bel = config.vehicle
-    onb = config.onboard
-    omegas = (math.pi / 5.0, 2.0 * math.pi / 5.0, math.pi / 10.0, math.pi / 20.0)  # eq. (17)
-    amp = np.array([[0.5 * w**k for k in range(3)] for w in omegas])
-    durations = (mission.takeoff_s, mission.landing_s, mission.blend_s)
-    return {
-        "steps": steps,
-        "every": every,
-        "fed_mode": fed_mode,
-        "yaw_paper": ctrl.yaw_mode == "paper",
-        "noisy": bool(noisy),
-        "has_bias": bool(has_bias),
-        "sim": np.array(
-            [
-                dt,
-                config.plant_delay_s,
-                config.downlink_delay_s,
-                config.noise_pos_m,
-                config.noise_vel_m_s,
-                0.0 if config.measure_delay else config.downlink_delay_s,
-                config.jitter_s,
-                getattr(config, "attitude_tc_s", 0.0),
-            ],
-            float,
+    mission = config.mission.times
+    return KernelArgs(
+        run=RunPlan(steps, every, fed_mode, ctrl.yaw_mode == "paper", bool(noisy), bool(has_bias)),
+        link=LinkPlan(*_floats((
+            dt, config.plant_delay_s, config.downlink_delay_s, config.noise_pos_m, config.noise_vel_m_s,
+            0.0 if config.measure_delay else config.downlink_delay_s, config.jitter_s, config.attitude_tc_s,
+            config.onboard.derivative_gap_s,
+        ))),
+        ground=GroundPlan(
+            *_floats((ctrl.tau, ctrl.horizon, ctrl.gravity, ctrl.limits.max_tilt_rad, ctrl.limits.max_up_accel_m_s2,
+                      lag if fed_mode == FED_PREDICTOR else 0.0,  # the predictor's lag model
+                      lag if lag > 0.0 and ctrl.uses_predictor else 0.0)),  # the lead in the command shaping
+            k=_floats(ctrl.resolved_predictor_gains),
+            b=_floats(ctrl.gains.b),
+            c=_floats(ctrl.gains.c),
+            bias_gains=_floats(bias_gains if has_bias else (0.0,) * 4),
         ),
-        "ctl": np.array(
-            [
-                ctrl.tau,
-                ctrl.horizon,
-                ctrl.gravity,
-                ctrl.limits.max_tilt_rad,
-                ctrl.limits.max_up_accel_m_s2,
-                lag if fed_mode == FED_PREDICTOR else 0.0,  # the predictor's lag model
-                lag if lag > 0.0 and ctrl.uses_predictor else 0.0,  # the lead in the command shaping
-            ],
-            float,
-        ),
-        "kg": np.array(ctrl.resolved_predictor_gains, float),
-        "bg": np.array(ctrl.gains.b, float),
-        "cg": np.array(ctrl.gains.c, float),
-        "lg": np.array(bias_gains if has_bias else (0.0,) * 4, float),
-        "mis": np.array(
-            [
-                mission.start_s,
-                mission.end_s,
-                mission.blend_s,
-                mission.takeoff_start_s,
-                mission.takeoff_s,
-                mission.end_s + mission.landing_delay_s,
-                mission.landing_s,
-                mission.hover_z_m,
-                mission.landing_z_m - mission.hover_z_m,
-                mission.end_s - mission.blend_s,
-                *mission.origin,
-            ],
-            float,
-        ),
-        "amp": amp,
-        "omg": np.array(omegas),
-        "phase": np.array([k * math.pi / 2 for k in range(3)]),
-        "poly": _POLY,
-        "dpow": np.array([[d**k for k in range(3)] for d in durations]),
-        "veh": np.array([plant.mass_kg, plant.ixx, plant.iyy, plant.izz, plant.gravity_m_s2], float),
-        "bel": np.array(
-            [bel.mass_kg, bel.ixx, bel.iyy, bel.izz, bel.gravity_m_s2, bel.max_thrust_n, *bel.max_torque_nm], float
-        ),
-        "onb": np.array(
-            [onb.kp_roll, onb.kd_roll, onb.kp_pitch, onb.kd_pitch, onb.kp_yaw, onb.kd_yaw, onb.derivative_gap_s],
-            float,
-        ),
-        "n_ticks": n_ticks,
-        "controller": ctrl,
+        mission=MissionTimes(*_floats(mission)),
+        plant=RigidBody(*_floats(rigid_body(config.vehicle.with_mass_error(config.mass_error)))),
+        believed=OnboardBody(*_floats(onboard_body(config.vehicle))),
+        gains=AttitudeGains(*_floats(attitude_gains(config.onboard))),
         # at most 6 normals per tick, 2 uniforms per pair of normals (random.Random(seed).gauss)
-        "uniforms": uniform_stream(config.seed, 6 * n_ticks) if noisy else np.zeros(0),
+        uniforms=uniform_stream(config.seed, 6 * n_ticks) if noisy else np.zeros(0),
         # one random.Random(seed + 1).uniform per command
-        "jitter_u": uniform_stream(config.seed + 1, n_ticks) if config.jitter_s > 0 else np.zeros(0),
-    }
-
-
-def _call_kernel(args: dict, rows: np.ndarray) -> tuple:
-    return _kernel(
-        args["steps"],
-        args["every"],
-        args["fed_mode"],
-        args["yaw_paper"],
-        args["noisy"],
-        args["has_bias"],
-        args["sim"],
-        args["ctl"],
-        args["kg"],
-        args["bg"],
-        args["cg"],
-        args["lg"],
-        args["mis"],
-        args["amp"],
-        args["omg"],
-        args["phase"],
-        args["poly"],
-        args["dpow"],
-        args["veh"],
-        args["bel"],
-        args["onb"],
-        args["uniforms"],
-        args["jitter_u"],
-        rows,
+        jitter_u=uniform_stream(config.seed + 1, n_ticks) if config.jitter_s > 0 else np.zeros(0),
+        n_ticks=n_ticks,
+        controller=ctrl,
     )
+
+
+def _call_kernel(args: KernelArgs, rows: np.ndarray) -> tuple:
+    return _kernel(args.run, args.link, args.ground, args.mission, args.plant, args.believed, args.gains,
+                   args.uniforms, args.jitter_u, rows)
+
+
+def _leaf_digest() -> str:
+    """SHA-256 of this module and of every module whose leaves the kernel inlines."""
+    digest = hashlib.sha256()
+    for module in (sys.modules[__name__], *LEAF_MODULES):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()
+
+
+def _drop_stale_cache() -> None:
+    """Drop numba's cached kernel when a leaf module changed since it was cached.
+
+    numba invalidates a cached function only when its own source file
+    changes; the kernel inlines the leaves of other modules, so their
+    digest is kept in a file next to the cache.
+    """
+    cache = getattr(_kernel, "_cache", None)
+    path = getattr(cache, "_cache_path", None)
+    if cache is None or path is None:
+        return
+    stamp = Path(path) / "gcs_sim_fastsim.leaves.sha256"
+    digest = _leaf_digest()
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    cache.flush()
+    try:
+        stamp.write_text(digest)
+    except OSError:
+        pass
 
 
 def warm_up() -> float:
@@ -1181,11 +795,12 @@ def warm_up() -> float:
     from gcs.control.controller import ControllerConfig
 
     t0 = time.perf_counter()
+    _drop_stale_cache()
     config = SimulationConfig(
         controller=ControllerConfig(scheme="fsa"), duration_s=0.002, noise_pos_m=1e-3, jitter_s=1e-3
     )
     args = pack(config)
-    _call_kernel(args, np.empty((args["n_ticks"], len(COLUMNS))))
+    _call_kernel(args, np.empty((args.n_ticks, len(COLUMNS))))
     np_sum(np.zeros(3))
     JIT_SECONDS = time.perf_counter() - t0
     return JIT_SECONDS
@@ -1207,21 +822,22 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         ``sim_wall_s`` covers packing, noise generation and the compiled loop,
         not the JIT compilation (see :func:`warm_up`).
     """
-    if tuple(COLUMNS) != KERNEL_COLUMNS:
-        raise RuntimeError("gcs.report.metrics.COLUMNS changed: update the rows written by gcs.sim.fastsim._kernel")
     warm_up()
     if progress is not None:
         progress(0.0)
     wall0 = time.perf_counter()
     args = pack(config)
-    rows = np.empty((args["n_ticks"], len(COLUMNS)))
+    rows = np.empty((args.n_ticks, len(COLUMNS)))
     n_rows, diverged, reason, impact, tilt_count, thrust_count, a5_count = _call_kernel(args, rows)
     sim_wall = time.perf_counter() - wall0
     if progress is not None:
         progress(1.0)
     series = rows[:n_rows]
     diverged_at = None if diverged < 0 else diverged * config.dt
-    failure = REASONS[reason].format(impact=impact) if reason else None
+    if reason == STOP_ASSUMPTION5:
+        failure = offline.ASSUMPTION5_REASON
+    else:
+        failure = crash_reason(reason, impact) or None
     counters = {
         "late_commands": 0,
         "crash": int(reason != 0),
@@ -1229,5 +845,5 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         "thrust_limited": int(thrust_count),
         "assumption5_violations": int(a5_count),
     }
-    metrics = compute_metrics(series, COLUMNS, args["controller"].horizon, diverged_at, failure)
+    metrics = compute_metrics(series, COLUMNS, args.controller.horizon, diverged_at, failure)
     return SimulationResult(config, series, metrics, sim_wall, counters)

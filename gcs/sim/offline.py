@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import random
 import time
-from collections import deque
+from collections import deque, namedtuple
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -26,14 +26,21 @@ from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.report.metrics import COLUMNS, FlightMetrics, compute_metrics
 from sitl_vehicle.dynamics import (
-    CRASH_IMPACT_SPEED_M_S,
-    CRASH_TILT_RAD,
-    apply_ground_contact,
+    CRASH_NONE,
+    crash_reason,
     initial_state,
-    rk4_step,
+    plant_step,
+    rigid_body,
     tilt_rad,
 )
-from sitl_vehicle.onboard import AttitudeReference, AttitudeTarget, FirstOrderShaping, onboard_control
+from sitl_vehicle.onboard import (
+    AttitudeReference,
+    AttitudeTarget,
+    FirstOrderShaping,
+    attitude_gains,
+    attitude_law,
+    onboard_body,
+)
 from sitl_vehicle.params import OnboardGains, VehicleParams
 
 
@@ -138,6 +145,43 @@ class SimulationResult:
         return self.series[:, COLUMNS.index(name)]
 
 
+#: One row of the time series, fields named by gcs.report.metrics.COLUMNS (the one list of the columns).
+SeriesRow = namedtuple("SeriesRow", COLUMNS)
+_RAD_TO_DEG = 180.0 / math.pi  # what math.degrees multiplies by
+
+
+def series_row(t: float, state, desired_now, fed, roll_cmd: float, pitch_cmd: float, nu_z: float,
+               nu_psi: float) -> SeriesRow:
+    """The time-series row of one control tick (leaf function: plain Python, numba-compilable).
+
+    Parameters
+    ----------
+    t : float
+        Mission time [s].
+    state : indexable of 12 floats
+        The vehicle's full state (see :mod:`sitl_vehicle.dynamics`).
+    desired_now : indexable of 4 floats
+        [x_d, y_d, z_d, psi_d] at t [m, rad] (NED).
+    fed : indexable of 8 floats
+        The reduced state fed to the law (15) (z, psi, dz, dpsi, x, y, dx, dy).
+    roll_cmd, pitch_cmd : float
+        The commanded attitude [rad].
+    nu_z, nu_psi : float
+        The commanded thrust acceleration [m/s^2] and nu_psi of the law [rad/s^2].
+    """
+    return SeriesRow(
+        t=t, x=state[0], y=state[1], z=state[2], psi=state[8],
+        x_d=desired_now[0], y_d=desired_now[1], z_d=desired_now[2], psi_d=desired_now[3],
+        x_p=fed[4], y_p=fed[5], z_p=fed[0], psi_p=fed[1],
+        roll=state[6], pitch=state[7], roll_cmd=roll_cmd, pitch_cmd=pitch_cmd,
+        nu_z=nu_z, nu_psi=nu_psi, tilt_deg=tilt_rad(state) * _RAD_TO_DEG,
+    )
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (series_row,)
+
+
 def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.controller.AttitudeCommand
     """The vehicle-side view of a ground command (the wire, without MAVLink)."""
     return AttitudeTarget(
@@ -155,6 +199,121 @@ def measured_reduced_state(state: list[float]) -> list[float]:
     return [state[2], state[8], state[5], state[11], state[0], state[1], state[3], state[4]]
 
 
+#: The failure text when the ground's law hits Assumption 5 (the vehicle's own reasons: dynamics.crash_reason).
+ASSUMPTION5_REASON = "Assumption 5 violated (nu_z >= g)"
+
+
+class _ReferenceLoop:
+    """The state of one reference run and its steps: ground tick, setpoint delivery, vehicle step.
+
+    Fig. 2 of the paper: the ground (predictor 7, law 15) ticks every
+    ``every`` plant steps; its commands reach the vehicle through the uplink
+    queue, its measurements come through the downlink queue; the vehicle runs
+    eqs. (2)-(3) and eq. (1) every step.
+    """
+
+    def __init__(self, config: SimulationConfig) -> None:
+        self.config = config
+        self.ctrl = GroundController(config.controller, config.mission)
+        self.plant = rigid_body(config.vehicle.with_mass_error(config.mass_error))
+        self.believed = onboard_body(config.vehicle)  # the vehicle believes its nominal parameters
+        self.gains = attitude_gains(config.onboard)
+        self.dt = config.dt
+        self.steps = int(round(config.duration_s / self.dt))
+        self.every = max(1, int(round(1.0 / (config.control_rate_hz * self.dt))))
+        self.up_delay = config.plant_delay_s
+        self.down_delay = config.downlink_delay_s
+        if config.measure_delay and config.controller.scheme in ("paper", "fsa"):
+            self.ctrl.set_horizon(self.up_delay + self.down_delay)  # the round trip TIMESYNC measures
+        # measured_time = arrival - stamp_offset: the exact sample time, or its arrival
+        self.stamp_offset = 0.0 if (config.measure_delay or config.measurement_stamps == "arrival") \
+            else self.down_delay
+        self.noisy = config.noise_pos_m > 0 or config.noise_vel_m_s > 0
+        self.rng = random.Random(config.seed)
+        self.jitter_rng = random.Random(config.seed + 1)
+        self.last_release = -math.inf
+        origin = config.mission.origin
+        self.state: tuple[float, ...] | list[float] = initial_state(origin[0], origin[1], 0.0, origin[2])
+        self.reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
+        self.shaping = FirstOrderShaping(config.attitude_tc_s)
+        self.uplink: deque[tuple[float, AttitudeTarget]] = deque()
+        self.downlink: deque[tuple[float, list[float]]] = deque()
+        self.ctrl_input: tuple[float, list[float]] | None = None
+        self.rows: list[SeriesRow] = []
+
+    def measure(self) -> list[float]:
+        """The reduced state as the vehicle reports it (with the configured Gaussian noise)."""
+        measured = measured_reduced_state(self.state)
+        if self.noisy:
+            cfg, rng = self.config, self.rng
+            for j in (0, 4, 5):
+                measured[j] += rng.gauss(0.0, cfg.noise_pos_m)
+            for j in (2, 6, 7):
+                measured[j] += rng.gauss(0.0, cfg.noise_vel_m_s)
+        return measured
+
+    def ground_tick(self, t: float) -> None:
+        """One tick of the ground: downlink arrivals, GroundController.update, the command on the uplink."""
+        measured = self.measure()
+        self.downlink.append((t + self.down_delay, measured))
+        latest = None
+        while self.downlink and self.downlink[0][0] <= t + 1e-9:
+            latest = self.downlink.popleft()
+        if latest is not None:
+            self.ctrl_input = latest
+        elif self.ctrl_input is None:
+            self.ctrl_input = (t, measured)  # the first tick, before anything arrived
+        arrival, received = self.ctrl_input
+        step = self.ctrl.update(t, received, measured_time=arrival - self.stamp_offset)
+        self.send(t, target_from_command(step.command))
+        cmd = step.command
+        self.rows.append(series_row(t, self.state, step.desired_now, step.fed_state, cmd.roll, cmd.pitch,
+                                    cmd.thrust_accel, step.control.u1[1]))
+
+    def send(self, t: float, target: AttitudeTarget) -> None:
+        """Put a command on the uplink: it arrives up_delay (+ jitter, FIFO kept) later."""
+        release = t + self.up_delay
+        jitter = self.config.jitter_s
+        if jitter > 0:
+            release = max(t + max(self.up_delay + self.jitter_rng.uniform(-jitter, jitter), 0.0), self.last_release)
+        self.last_release = release
+        self.uplink.append((release, target))
+
+    def deliver(self, t: float) -> None:
+        """The vehicle takes the setpoints that have arrived by t."""
+        while self.uplink and self.uplink[0][0] <= t + 1e-9:
+            _, target = self.uplink.popleft()
+            self.reference.receive(t, target)
+
+    def vehicle_step(self) -> tuple[int, float]:
+        """Eqs. (2)-(3) on board, then :func:`sitl_vehicle.dynamics.plant_step`; returns (crash code, impact)."""
+        reference = self.reference
+        if reference.target is None:
+            thrust, tq0, tq1, tq2 = 0.0, 0.0, 0.0, 0.0  # armed, idle, waiting for setpoints
+        else:
+            ref = self.shaping.apply(self.dt, reference)
+            yaw_accel = ref.target.yaw_accel
+            thrust, tq0, tq1, tq2 = attitude_law(
+                self.state, ref.angles, ref.rates, ref.accels, ref.target.thrust_accel,
+                0.0 if yaw_accel is None else yaw_accel, yaw_accel is not None, self.believed, self.gains)
+        self.state, _, impact, crash = plant_step(self.state, thrust, tq0, tq1, tq2, self.plant, self.dt)
+        return crash, impact
+
+    def result(self, sim_wall: float, diverged_at: float | None, reason: str | None) -> SimulationResult:
+        """The series, counters and metrics of the run."""
+        ctrl = self.ctrl
+        series = np.array(self.rows, dtype=float)
+        counters = {
+            "late_commands": 0,
+            "crash": int(reason is not None),
+            "tilt_limited": ctrl.tilt_limit_count,
+            "thrust_limited": ctrl.thrust_limit_count,
+            "assumption5_violations": ctrl.assumption5_count,
+        }
+        metrics = compute_metrics(series, COLUMNS, ctrl.config.horizon, diverged_at, reason)
+        return SimulationResult(self.config, series, metrics, sim_wall, counters)
+
+
 def simulate(config: SimulationConfig, progress: Callable[[float], None] | None = None) -> SimulationResult:
     """Run one closed-loop simulation (the scalar reference path).
 
@@ -164,113 +323,30 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
     progress : callable, optional
         Called with the fraction done, about 100 times per run.
     """
-    ctrl = GroundController(config.controller, config.mission)
-    plant = config.vehicle.with_mass_error(config.mass_error)
-    believed = config.vehicle
-    dt = config.dt
-    steps = int(round(config.duration_s / dt))
-    every = max(1, int(round(1.0 / (config.control_rate_hz * dt))))
-    up_delay = config.plant_delay_s
-    down_delay = config.downlink_delay_s
-    if config.measure_delay and config.controller.scheme in ("paper", "fsa"):
-        ctrl.set_horizon(up_delay + down_delay)  # the round trip TIMESYNC measures
-    stamp_offset = 0.0 if (config.measure_delay or config.measurement_stamps == "arrival") else down_delay
-    rng = random.Random(config.seed)
-    jitter_rng = random.Random(config.seed + 1)
-    last_release = -math.inf
-    origin = config.mission.origin
-    state = initial_state(origin[0], origin[1], 0.0, origin[2])
-    reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
-    shaping = FirstOrderShaping(config.attitude_tc_s)
-    uplink: deque[tuple[float, AttitudeTarget]] = deque()
-    downlink: deque[tuple[float, list[float]]] = deque()
-    rows = []
-    counters = {"late_commands": 0, "crash": 0}
-    diverged_at = None
-    reason = None
+    loop = _ReferenceLoop(config)
+    steps, every, dt = loop.steps, loop.every, loop.dt
     report_every = max(1, steps // 100)
+    diverged_at = reason = None
     wall0 = time.perf_counter()
     for i in range(steps):
         t = i * dt
         if i % every == 0:
-            measured = measured_reduced_state(state)
-            if config.noise_pos_m > 0 or config.noise_vel_m_s > 0:
-                for j in (0, 4, 5):
-                    measured[j] += rng.gauss(0.0, config.noise_pos_m)
-                for j in (2, 6, 7):
-                    measured[j] += rng.gauss(0.0, config.noise_vel_m_s)
-            downlink.append((t + down_delay, measured))
-            latest = None
-            while downlink and downlink[0][0] <= t + 1e-9:
-                latest = downlink.popleft()
-            if latest is not None:
-                ctrl_input = latest
-            elif i == 0:
-                ctrl_input = (t, measured)
-            step = ctrl.update(t, ctrl_input[1], measured_time=ctrl_input[0] - stamp_offset)
-            release = t + up_delay
-            if config.jitter_s > 0:
-                release = max(t + max(up_delay + jitter_rng.uniform(-config.jitter_s, config.jitter_s), 0.0),
-                              last_release)
-            last_release = release
-            uplink.append((release, target_from_command(step.command)))
-            cmd = step.command
-            rows.append(
-                (
-                    t,
-                    state[0],
-                    state[1],
-                    state[2],
-                    state[8],
-                    *step.desired_now,
-                    step.fed_state[4],
-                    step.fed_state[5],
-                    step.fed_state[0],
-                    step.fed_state[1],
-                    state[6],
-                    state[7],
-                    cmd.roll,
-                    cmd.pitch,
-                    cmd.thrust_accel,
-                    step.control.u1[1],
-                    math.degrees(tilt_rad(state)),
-                )
-            )
-        while uplink and uplink[0][0] <= t + 1e-9:
-            arrive, target = uplink.popleft()
-            reference.receive(t, target)
-        if reference.target is None:
-            thrust, torque = 0.0, (0.0, 0.0, 0.0)  # armed, idle, waiting for setpoints
-        else:
-            thrust, torque = onboard_control(state, shaping.apply(dt, reference), believed, config.onboard)
-        state = rk4_step(state, thrust, torque, plant, dt)
-        contact = apply_ground_contact(state, thrust, plant)
-        state = contact.state
-        if contact.impact_speed_m_s > CRASH_IMPACT_SPEED_M_S:
-            reason = f"ground impact at {contact.impact_speed_m_s:.1f} m/s"
-        elif not all(math.isfinite(v) for v in state):
-            reason = "state is not finite"
-        elif tilt_rad(state) > CRASH_TILT_RAD:
-            reason = "tilt past 80 deg"
-        elif ctrl.assumption5_count > 0:
-            reason = "Assumption 5 violated (nu_z >= g)"
+            loop.ground_tick(t)
+        loop.deliver(t)
+        crash, impact = loop.vehicle_step()
+        if crash != CRASH_NONE:
+            reason = crash_reason(crash, impact)
+        elif loop.ctrl.assumption5_count > 0:
+            reason = ASSUMPTION5_REASON
         if reason is not None:
             diverged_at = t
-            counters["crash"] = 1
             break
         if progress is not None and i % report_every == 0:
             progress(i / steps)
     sim_wall = time.perf_counter() - wall0
     if progress is not None:
         progress(1.0)
-    series = np.array(rows, dtype=float)
-    counters.update(
-        tilt_limited=ctrl.tilt_limit_count,
-        thrust_limited=ctrl.thrust_limit_count,
-        assumption5_violations=ctrl.assumption5_count,
-    )
-    metrics = compute_metrics(series, COLUMNS, ctrl.config.horizon, diverged_at, reason)
-    return SimulationResult(config, series, metrics, sim_wall, counters)
+    return loop.result(sim_wall, diverged_at, reason)
 
 
 def config_summary(config: SimulationConfig) -> dict:
