@@ -44,12 +44,14 @@ from collections import Counter
 from dataclasses import dataclass
 
 from sitl_vehicle.dynamics import (
-    CRASH_IMPACT_SPEED_M_S,
-    CRASH_TILT_RAD,
-    apply_ground_contact,
+    CRASH_NONE,
+    CRASH_NONFINITE,
     body_rates_to_euler_rates,
+    crash_check,
+    crash_reason,
     initial_state,
-    rk4_step,
+    plant_step,
+    rigid_body,
 )
 from sitl_vehicle.flavour import Flavour
 from sitl_vehicle.onboard import (
@@ -92,7 +94,6 @@ HOLD_TILT_MAX_RAD = math.radians(35.0)
 LANDED_STATE_ON_GROUND = 1
 LANDED_STATE_IN_AIR = 2
 LANDED_STATE_LANDING = 4
-_COS_CRASH_TILT = math.cos(CRASH_TILT_RAD)
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
@@ -257,6 +258,7 @@ class Autopilot:
         p = self.params
         self.believed = p.vehicle_params()
         self.plant = p.plant_params()
+        self.body = rigid_body(self.plant)  # what plant_step takes
         self.gains = p.onboard_gains()
         cfg = self.flavour.settings(p)  # the flavour's parameter names, in SI units
         self.cfg = cfg
@@ -597,14 +599,14 @@ class Autopilot:
         prev = self.state
         if thrust == 0.0 and self.landed:
             state = prev  # resting on the ground with the motors off: nothing moves
-            on_ground, impact = True, 0.0
+            on_ground, impact, crash = True, 0.0, crash_check(prev, 0.0)
         else:
-            state = rk4_step(prev, thrust, torque, self.plant, self.dt)
-            contact = apply_ground_contact(state, thrust, self.plant)
-            state, on_ground, impact = contact.state, contact.on_ground, contact.impact_speed_m_s
+            # eq. (1) by RK4, ground contact and the crash checks: the step the offline simulators take
+            new, on_ground, impact, crash = plant_step(prev, thrust, torque[0], torque[1], torque[2],
+                                                       self.body, self.dt)
+            state = list(new)
         t_end = now + self.dt
-        total = sum(state)
-        if total - total != 0.0:  # NaN or inf somewhere
+        if crash == CRASH_NONFINITE:  # NaN or inf somewhere
             self._reset_nonfinite(t_end, prev)
             return
         self.state = state
@@ -617,10 +619,8 @@ class Autopilot:
         self.landed = on_ground
         if not self.armed:
             return
-        if impact > CRASH_IMPACT_SPEED_M_S:
-            self._crash(t_end, f"ground impact at {impact:.1f} m/s")
-        elif math.cos(state[6]) * math.cos(state[7]) < _COS_CRASH_TILT:
-            self._crash(t_end, f"tilt past {math.degrees(CRASH_TILT_RAD):.0f} deg")
+        if crash != CRASH_NONE:  # ground impact or tilt
+            self._crash(t_end, crash_reason(crash, impact))
         elif self.landed and self.landed_since is not None:
             landed_for = t_end - self.landed_since
             delay = self.cfg.disarm_landed_s if self.has_flown else self.cfg.disarm_preflight_s
