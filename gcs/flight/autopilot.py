@@ -83,8 +83,8 @@ class ParamRequirement:
     otherwise : str
         What flying without it would mean, for the refusal.
     switch : str
-        Key of the permission to set it (:func:`gcs.flight.mission.preflight` looks it up in the
-        flight's settings; ``"thrust_option"`` is ``FlightConfig.set_thrust_option``).
+        Key of the permission to set it (:func:`gcs.flight.mission.param_permissions` maps the
+        flight's settings to them; ``"thrust_option"`` is ``FlightConfig.set_thrust_option``).
     forbidding_flag : str
         Command-line flag that withholds that permission (named in the refusal).
     bits : int or None
