@@ -105,9 +105,28 @@ def test_every_preflight_switch_has_a_permission() -> None:
     known = param_permissions(config)
     for profile in PROFILES.values():
         assert preflight_requirements(profile, config) == profile.preflight_params
-        for requirement in preflight_requirements(profile, config):
+        for requirement in (*preflight_requirements(profile, config), *profile.failsafe_params):
             assert requirement.switch in known, (profile.name, requirement.name)
-    assert param_permissions(FlightConfig(set_thrust_option=False)) == {"thrust_option": False}
+    assert param_permissions(FlightConfig(set_thrust_option=False)) == {"thrust_option": False, "failsafe": True}
+    assert param_permissions(FlightConfig(set_failsafe=False))["failsafe"] is False
+
+
+def test_failsafe_rows_land_the_vehicle_and_keep_what_already_does() -> None:
+    """ArduCopter FS_GCS_ENABLE: 0 (its default) leaves the vehicle airborne; 5 Land is set; the RTL, SmartRTL and
+    brake-or-land choices land too and are kept.  PX4 NAV_DLL_ACT 0 (default) is off, 3 Land set, 2 Return kept;
+    COM_OBL_RC_ACT 0 (Position: holds without RC) becomes 4 Land, 3 Return kept."""
+    ap, px4 = PROFILES["ardupilot"], PROFILES["px4"]
+    (fs_gcs,) = ap.failsafe_params
+    assert fs_gcs.name == "FS_GCS_ENABLE" and not fs_gcs.satisfied(0.0) and fs_gcs.wanted(0.0) == 5.0
+    assert all(fs_gcs.satisfied(v) for v in (1.0, 3.0, 4.0, 5.0, 6.0, 7.0)) and not fs_gcs.satisfied(2.0)
+    dll, obl = px4.failsafe_params
+    assert (dll.name, obl.name) == ("NAV_DLL_ACT", "COM_OBL_RC_ACT")
+    assert not dll.satisfied(0.0) and not dll.satisfied(1.0) and dll.satisfied(2.0) and dll.wanted(0.0) == 3.0
+    assert not obl.satisfied(0.0) and not obl.satisfied(5.0) and obl.satisfied(3.0) and obl.wanted(0.0) == 4.0
+    assert ap.failsafe_timeout_params == ("FS_GCS_TIMEOUT",)
+    assert px4.failsafe_timeout_params == ("COM_DL_LOSS_T", "COM_OF_LOSS_T")
+    assert ap.in_land_mode(9) and not ap.in_land_mode(20)
+    assert px4.in_land_mode(px4.land_mode_number) and not px4.in_land_mode(dict(px4.modes)["LOITER"])
 
 
 def test_param_requirement_bits_and_values() -> None:

@@ -37,7 +37,8 @@ def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> 
     out = tmp_path / "fly"
     stats = tmp_path / "link.json"
     with processes() as procs:
-        sitl = start_sitl(vehicle_port, "--param", f"GUID_TIMEOUT={GUID_TIMEOUT_S}")
+        # (the ground-station failsafe, which the GCS turns on, later than this 7 s blackout: GUID_TIMEOUT alone)
+        sitl = start_sitl(vehicle_port, "--param", f"GUID_TIMEOUT={GUID_TIMEOUT_S}", "--param", "FS_GCS_TIMEOUT=20")
         procs.append(sitl)
         link = start_link(ground_port, vehicle_port, "--uplink-delay", str(UPLINK_S), "--stats-json", str(stats))
         procs.append(link)
@@ -57,12 +58,14 @@ def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> 
         i_fs = len(obs.positions)
         obs.pump(t_black + 7.0 - time.monotonic())
         t_end = time.monotonic()
+        hb = obs.latest["HEARTBEAT"]
         link.signal(signal.SIGUSR1)  # the link is back
         t_lost, lost_line = gcs.wait_line("telemetry lost", 1.0)
-        rc = gcs.wait(30.0)
+        rc = gcs.wait(30.0)  # the ground station stayed, and lands the vehicle once it answers
         obs.pump(1.0)
-        hb = obs.latest["HEARTBEAT"]
-        positions = obs.positions[i_fs:]
+        hb_end = obs.latest["HEARTBEAT"]
+        z_end = obs.latest["LOCAL_POSITION_NED"].z
+        positions = [(t, m) for t, m in obs.positions[i_fs:] if t <= t_end]
         assert sitl.stop() == 0
         assert link.stop() == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -85,8 +88,10 @@ def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> 
     assert rate > 60.0, rate
     # the ground station: noticed within its timeout, said so, sent nothing after
     assert TELEMETRY_TIMEOUT_S - 0.05 <= delay_lost < TELEMETRY_TIMEOUT_S + 0.6, (delay_lost, lost_line)
-    assert rc == 3
+    assert rc == 3  # the mission failed; the vehicle is known to be down
     assert summary["link_lost"] is True and summary["failure"].startswith("telemetry lost")
+    assert summary["link_loss"]["ended"] == "landed" and 6.0 < summary["link_loss"]["outage_s"] < 8.0
+    assert not hb_end.base_mode & 128 and z_end > -0.05, "landed and disarmed after the link came back"
     assert summary["setpoints_sent"] == summary["setpoints_sent_at_loss"] > 500
     doc = json.loads(stats.read_text())
     assert doc["blackout"]["dropped"]["uplink"] > 50 and doc["blackout"]["dropped"]["downlink"] > 500
@@ -102,7 +107,7 @@ def test_telemetry_loss_gcs_stops_streaming_and_requests_land(tmp_path: Path) ->
                           "--blackout-direction", "downlink")
         procs.append(link)
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "40",
-                        "--telemetry-timeout", str(TELEMETRY_TIMEOUT_S))
+                        "--telemetry-timeout", str(TELEMETRY_TIMEOUT_S), "--link-loss-wait", "3")
         procs.append(gcs)
         obs = Observer(vehicle_port)
         gcs.wait_line("armed in", 30.0)
@@ -130,7 +135,10 @@ def test_telemetry_loss_gcs_stops_streaming_and_requests_land(tmp_path: Path) ->
     assert counters.get("setpoint_not_guided", 0) == 0
     assert counters.get("setpoint_timeout", 0) == 0
     assert summary["setpoints_sent"] == summary["setpoints_sent_at_loss"]
-    assert summary["link_lost"] is True and rc == 3
+    # it never heard from the vehicle again (the downlink stayed dark): exit 4, with its last known state
+    assert summary["link_lost"] is True and rc == 4
+    assert summary["link_loss"]["ended"] == "gone" and summary["link_loss"]["last_state"]["armed"] is True
+    assert "last known state" in gcs.text()
     assert not any("Crash" in text for _, text in obs.texts)
 
 

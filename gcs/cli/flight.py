@@ -167,8 +167,35 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         "--telemetry-timeout",
         type=positive_float,
         default=1.5,
-        help="no position telemetry for this long ends the mission: setpoints stop, LAND is requested "
-        "(default 1.5 s)",
+        help="no position telemetry for this long ends the mission: setpoints stop and the ground station "
+        "waits for the vehicle (--link-loss-wait) (default 1.5 s)",
+    )
+    p.add_argument(
+        "--link-loss-wait",
+        type=nonnegative_float,
+        default=120.0,
+        metavar="S",
+        help="after the telemetry is lost, stay this long keeping the link alive (HEARTBEAT and, with "
+        "--on-link-loss land, a LAND request every second) for the vehicle to answer (default 120 s)",
+    )
+    p.add_argument(
+        "--on-link-loss",
+        choices=("land", "hold", "resume"),
+        default="land",
+        help="when the vehicle answers again after a link loss: land it and wait until it is disarmed on the "
+        "ground, or (still armed in the attitude mode and airborne) re-attach and hold its position or resume "
+        "the lemniscate (default land)",
+    )
+    p.add_argument(
+        "--no-set-failsafe",
+        action="store_true",
+        help="refuse to fly instead of setting the autopilot's own link-loss failsafe to land when it would not "
+        "(ArduPilot FS_GCS_ENABLE; PX4 NAV_DLL_ACT, COM_OBL_RC_ACT)",
+    )
+    p.add_argument(
+        "--restore-failsafe",
+        action="store_true",
+        help="after landing, put back the failsafe parameters this ground station changed",
     )
     p.add_argument(
         "--signing-key-file",
@@ -219,6 +246,10 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         laps=laps,
         on_attach=args.on_attach,
         telemetry_timeout_s=args.telemetry_timeout,
+        link_loss_wait_s=args.link_loss_wait,
+        on_link_loss=args.on_link_loss,
+        set_failsafe=not args.no_set_failsafe,
+        restore_failsafe=args.restore_failsafe,
         signing_key=signing_key,
         connect=(getattr(args, "connect", None) or [DEFAULT_CONNECT])[0],
         autopilot=getattr(args, "autopilot", "auto"),
@@ -264,6 +295,9 @@ def run(args: argparse.Namespace) -> int:
     if refused:  # every datagram or message the ground station refused, by reason
         print("gcs: refused " + ", ".join(f"{k}={v}" for k, v in sorted(refused.items())), file=sys.stderr)
     ok = summary.get("bounded", False)
+    link_loss = summary.get("link_loss")
+    if link_loss is not None:  # the flight ended in a link loss: say how it ended for the vehicle
+        print(f"gcs: link loss: {link_loss['message']}", file=sys.stderr)
     rms = summary.get("rms_position_error_m")
     rtt = summary.get("measured_rtt_s")
     rms_text = "n/a" if rms is None else f"{rms * 100:.2f} cm"
@@ -274,7 +308,25 @@ def run(args: argparse.Namespace) -> int:
         f"max tilt {summary.get('max_tilt_deg') or 0:.1f} deg, rate {summary['achieved_rate_hz']:.1f} Hz, "
         f"late ticks {summary['late_ticks']}, rtt {rtt_text}, {state} -> {config.out}/"
     )
-    return 0 if ok else 3
+    return exit_code(summary)
+
+
+#: ``gcs fly``'s exit codes (README, docs/link-loss.md).
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_FAILED, EXIT_VEHICLE_NOT_SECURED = 0, 1, 2, 3, 4
+
+
+def exit_code(summary: dict) -> int:
+    """0 flown and bounded; 3 the mission failed but the vehicle is known to be down (or flew on after a
+    re-attach and ended so); 4 the vehicle was last seen airborne or never answered after a link loss."""
+    chain = summary.get("after_link_loss") or []
+    last = chain[-1] if chain else summary
+    link_loss = last.get("link_loss")
+    if link_loss is not None and link_loss.get("ended") in ("gone", "airborne"):
+        return EXIT_VEHICLE_NOT_SECURED
+    if chain:
+        return EXIT_OK if last.get("bounded") and last.get("ended", "").startswith(("landed", "LAND mode")) \
+            else EXIT_FAILED
+    return EXIT_OK if summary.get("bounded", False) else EXIT_FAILED
 
 
 def _run_fleet(config, connects: list[str]) -> int:  # noqa: ANN001 - FlightConfig

@@ -90,7 +90,9 @@ class ParamRequirement:
     bits : int or None
         Bits that must be set.
     value : float or None
-        Value the parameter must hold (in the parameter's own unit).
+        Value the parameter must hold (in the parameter's own unit), and the one set when it does not.
+    accepted : tuple of float
+        Other values that meet the requirement as well (kept when found).
     """
 
     name: str
@@ -100,16 +102,17 @@ class ParamRequirement:
     forbidding_flag: str
     bits: int | None = None
     value: float | None = None
+    accepted: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if (self.bits is None) == (self.value is None):
             raise ValueError(f"{self.name}: give exactly one of bits and value")
 
     def satisfied(self, current: float) -> bool:
-        """True when the current value already meets the requirement."""
+        """True when the current value already meets the requirement (``value`` or one of ``accepted``)."""
         if self.bits is not None:
             return int(current) & self.bits == self.bits
-        return math.isclose(float(current), self.value, rel_tol=1e-6, abs_tol=1e-6)
+        return any(math.isclose(float(current), v, rel_tol=1e-6, abs_tol=1e-6) for v in (self.value, *self.accepted))
 
     def wanted(self, current: float) -> float:
         """The value to set: the current one with the bits added, or the required value."""
@@ -130,6 +133,39 @@ class ParamRequirement:
         how = f"set bit {self.bits}" if self.bits is not None else f"set it to {self.value:g}"
         return f"{self.name}={self.show(current)}: {self.otherwise}; {how} or run without {self.forbidding_flag}"
 
+
+#: ArduCopter's ground-station failsafe must end on the ground: 5 Land (set), or RTL / SmartRTL / Auto-land /
+#: Brake-or-Land (1, 3, 4, 6, 7: each lands in the end; without a position estimate ArduCopter falls back to LAND).
+#: 0 (ArduPilot's default) leaves an airborne vehicle hovering alone; 2 is removed since ArduCopter 4.0.
+FS_GCS_LAND = ParamRequirement(
+    name="FS_GCS_ENABLE",
+    purpose="the vehicle lands by itself if this ground station goes silent",
+    otherwise="after a link loss the vehicle would hover alone until its battery dies",
+    switch="failsafe",
+    forbidding_flag="--no-set-failsafe",
+    value=5.0,
+    accepted=(1.0, 3.0, 4.0, 6.0, 7.0),
+)
+#: PX4's data-link-loss action: 3 Land (set) or 2 Return; 0 (PX4's default) disables it.
+NAV_DLL_LAND = ParamRequirement(
+    name="NAV_DLL_ACT",
+    purpose="the vehicle lands by itself if this ground station goes silent",
+    otherwise="after a link loss the vehicle would stay in Hold until its battery dies",
+    switch="failsafe",
+    forbidding_flag="--no-set-failsafe",
+    value=3.0,
+    accepted=(2.0,),
+)
+#: PX4's offboard-loss action: 4 Land (set) or 3 Return; 0 (default) is Position mode, which without RC holds.
+COM_OBL_LAND = ParamRequirement(
+    name="COM_OBL_RC_ACT",
+    purpose="offboard loss lands instead of holding",
+    otherwise="after offboard setpoints stop the vehicle would hold position with nobody to end it",
+    switch="failsafe",
+    forbidding_flag="--no-set-failsafe",
+    value=4.0,
+    accepted=(3.0,),
+)
 
 #: ArduPilot's GUID_OPTIONS bit 3: the ``thrust`` field is thrust, not a climb rate.
 GUID_OPTIONS_THRUST = ParamRequirement(
@@ -170,6 +206,12 @@ class AutopilotProfile:
         How DO_SET_MODE param2, param3, ... are cut out of a custom_mode (param1 is the base mode).
     preflight_params : tuple of ParamRequirement
         Parameters checked (and set if allowed) before take-off.
+    failsafe_params : tuple of ParamRequirement
+        The autopilot's own link-loss failsafe, checked (and set unless ``--no-set-failsafe``) before
+        take-off so that the vehicle lands by itself if the ground never comes back (docs/link-loss.md).
+    failsafe_timeout_params : tuple of str
+        The failsafes' timeouts, read and reported (ArduPilot FS_GCS_TIMEOUT; PX4 COM_DL_LOSS_T,
+        COM_OF_LOSS_T) [s].
     hover_param : str
         Parameter holding the hover thrust (normalised, 0..1).
     setpoint_timeout_param, default_setpoint_timeout_s : str, float
@@ -197,6 +239,8 @@ class AutopilotProfile:
     mode_bits: int
     set_mode_fields: tuple[tuple[int, int], ...]
     preflight_params: tuple[ParamRequirement, ...]
+    failsafe_params: tuple[ParamRequirement, ...]
+    failsafe_timeout_params: tuple[str, ...]
     hover_param: str
     setpoint_timeout_param: str
     default_setpoint_timeout_s: float
@@ -229,6 +273,10 @@ class AutopilotProfile:
         """True when a HEARTBEAT's custom_mode is one of the attitude-target modes."""
         bits = self.mode_bits
         return custom_mode & bits in {m & bits for m in self.attitude_mode_numbers}
+
+    def in_land_mode(self, custom_mode: int) -> bool:
+        """True when a HEARTBEAT's custom_mode is the land mode (exact: PX4's Hold shares LAND's main mode)."""
+        return custom_mode == self.land_mode_number
 
     def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
         """MAV_CMD_DO_SET_MODE params for a custom mode: the base mode, then the ``set_mode_fields``."""
@@ -303,6 +351,8 @@ class ArduPilotProfile(AutopilotProfile):
     mode_bits: int = ALL_MODE_BITS
     set_mode_fields: tuple[tuple[int, int], ...] = SET_MODE_WHOLE
     preflight_params: tuple[ParamRequirement, ...] = (GUID_OPTIONS_THRUST,)
+    failsafe_params: tuple[ParamRequirement, ...] = (FS_GCS_LAND,)
+    failsafe_timeout_params: tuple[str, ...] = ("FS_GCS_TIMEOUT",)
     hover_param: str = "MOT_THST_HOVER"
     setpoint_timeout_param: str = "GUID_TIMEOUT"
     default_setpoint_timeout_s: float = 3.0
@@ -346,6 +396,8 @@ class Px4Profile(AutopilotProfile):
     mode_bits: int = PX4_MAIN_MODE_BITS
     set_mode_fields: tuple[tuple[int, int], ...] = SET_MODE_PX4_MAIN_SUB
     preflight_params: tuple[ParamRequirement, ...] = ()
+    failsafe_params: tuple[ParamRequirement, ...] = (NAV_DLL_LAND, COM_OBL_LAND)
+    failsafe_timeout_params: tuple[str, ...] = ("COM_DL_LOSS_T", "COM_OF_LOSS_T")
     hover_param: str = "MPC_THR_HOVER"
     setpoint_timeout_param: str = "COM_OF_LOSS_T"
     default_setpoint_timeout_s: float = 1.0

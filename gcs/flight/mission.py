@@ -32,6 +32,7 @@ from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
+from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
@@ -97,6 +98,17 @@ class FlightConfig:
     stop_unused_streams : bool
         Switch off ATTITUDE_QUATERNION and ATTITUDE_TARGET (SET_MESSAGE_INTERVAL -1), which the controller
         does not read; a fleet does, to save the one ground loop their decoding.
+    link_loss_wait_s : float
+        After the telemetry timeout, how long the ground station stays, keeping the link alive, for the
+        vehicle to answer again [s] (:mod:`gcs.flight.link_loss`).
+    on_link_loss : str
+        When it answers: ``land`` (default) it, ``hold`` position or ``resume`` the lemniscate (re-attach).
+    landing_timeout_s : float
+        How long a landing after a link loss may take before the ground station gives up watching [s].
+    set_failsafe : bool
+        Set the autopilot's own link-loss failsafe to land before take-off (else refuse to fly without it).
+    restore_failsafe : bool
+        Put the failsafe parameters back to their previous values after landing.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -120,8 +132,19 @@ class FlightConfig:
     signing_key: bytes | None = field(default=None, repr=False)
     label: str = ""
     stop_unused_streams: bool = False
+    link_loss_wait_s: float = 120.0
+    on_link_loss: str = "land"
+    landing_timeout_s: float = 90.0
+    set_failsafe: bool = True
+    restore_failsafe: bool = False
 
     def __post_init__(self) -> None:
+        if self.on_link_loss not in LINK_LOSS_ACTIONS:
+            raise ValueError(f"unknown --on-link-loss {self.on_link_loss!r}; "
+                             f"choose one of {', '.join(LINK_LOSS_ACTIONS)}")
+        if not (self.link_loss_wait_s >= 0 and math.isfinite(self.link_loss_wait_s)):
+            raise ValueError(f"--link-loss-wait must be a finite number of seconds >= 0, "
+                             f"got {self.link_loss_wait_s}")
         if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
             raise ValueError(f"loop rate must be a positive number of Hz, got {self.rate_hz}")
         if self.controller.uses_predictor:  # Lemma 3 holds (ControllerConfig); now at this loop's period
@@ -243,12 +266,14 @@ def param_permissions(config: FlightConfig) -> dict[str, bool]:
     Returns
     -------
     dict of str to bool
-        ``ParamRequirement.switch`` -> may set it (``thrust_option``: ``set_thrust_option``).
+        ``ParamRequirement.switch`` -> may set it (``thrust_option``: ``set_thrust_option``;
+        ``failsafe``: ``set_failsafe``).
     """
-    return {"thrust_option": config.set_thrust_option}
+    return {"thrust_option": config.set_thrust_option, "failsafe": config.set_failsafe}
 
 
-def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: bool, config: FlightConfig) -> None:
+def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: bool,
+                 config: FlightConfig) -> tuple[float, float]:
     """Read one pre-flight parameter; set it if it misses the requirement and ``may_set``, else refuse.
 
     Parameters
@@ -261,6 +286,11 @@ def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: 
     config : FlightConfig
         (progress lines only)
 
+    Returns
+    -------
+    (before, after) : tuple of float
+        The value found and the value the vehicle holds now.
+
     Raises
     ------
     FlightAborted
@@ -271,7 +301,7 @@ def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: 
     if current is None:
         raise FlightAborted(f"vehicle did not answer PARAM_REQUEST_READ {name}")
     if requirement.satisfied(current):
-        return
+        return current, current
     if not may_set:
         raise FlightAborted(requirement.refusal(current))
     new = requirement.wanted(current)
@@ -279,6 +309,43 @@ def ensure_param(client: VehicleClient, requirement: ParamRequirement, may_set: 
     if echoed is None or not requirement.echo_matches(echoed, new):
         raise FlightAborted(f"could not set {name}={requirement.show(new)} (vehicle answered {echoed})")
     _say(config, f"set {name} {requirement.show(current)} -> {requirement.show(new)} ({requirement.purpose})")
+    return current, echoed
+
+
+def configure_failsafe(client: VehicleClient, profile: AutopilotProfile, config: FlightConfig) -> dict:
+    """Make sure the autopilot lands by itself if this ground station goes silent; what it found and left.
+
+    Every row of the profile's ``failsafe_params`` is read, set if it would not land and
+    ``set_failsafe`` allows it (else the flight is refused, naming ``--no-set-failsafe``), and read back
+    (the PARAM_VALUE echo); the failsafes' timeouts are read and reported.
+
+    Returns
+    -------
+    dict
+        ``{"params": {name: {"before": v, "after": v}}, "timeouts_s": {name: v}, "set_by_gcs": bool}``
+        for summary.json (``failsafe``).
+    """
+    may_set = param_permissions(config)
+    params: dict[str, dict[str, float]] = {}
+    for requirement in profile.failsafe_params:
+        before, after = ensure_param(client, requirement, may_set[requirement.switch], config)
+        params[requirement.name] = {"before": before, "after": after}
+    timeouts = {name: client.get_param(name) for name in profile.failsafe_timeout_params}
+    shown = ", ".join(f"{n}={v['after']:g}" for n, v in params.items())
+    waits = ", ".join(f"{n}={v:g} s" if v is not None else f"{n}=?" for n, v in timeouts.items())
+    _say(config, f"link-loss failsafe: {shown} ({waits})")
+    return {"params": params, "timeouts_s": timeouts,
+            "set_by_gcs": any(v["before"] != v["after"] for v in params.values())}
+
+
+def restore_failsafe(client: VehicleClient, failsafe: dict, config: FlightConfig) -> dict:
+    """Put back the failsafe parameters this ground station changed; name -> the value the vehicle echoed."""
+    restored = {}
+    for name, values in failsafe.get("params", {}).items():
+        if values["before"] != values["after"]:
+            restored[name] = client.set_param(name, values["before"])
+            _say(config, f"restored {name} {values['after']:g} -> {values['before']:g} (answered {restored[name]})")
+    return restored
 
 
 def hover_thrust(client: VehicleClient, profile: AutopilotProfile, config: FlightConfig) -> float:
@@ -431,9 +498,9 @@ def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> No
     result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise FlightAborted(f"vehicle refused to arm (MAV_RESULT {result}): not armable" + _last_text(client))
-    end = time.monotonic() + 3.0
-    while time.monotonic() < end and not (tel.armed and tel.custom_mode == mode):
-        client.pump(0.05)
+    # armed from the ACK on, its setpoint timeout runs: idle setpoints until the (1 Hz) HEARTBEAT shows it,
+    # so that a short GUID_TIMEOUT does not fire before the mission's first setpoint
+    _stream_idle(client, profile, config, 3.0, until=lambda: tel.armed and tel.custom_mode == mode)
     if not (tel.armed and tel.custom_mode == mode):
         raise FlightAborted(f"HEARTBEAT does not show armed in {profile.attitude_mode} after the ACKs")
     _say(config, f"armed in {profile.attitude_mode}")
@@ -478,8 +545,21 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
         summary["ended"] = "landed"
         return
     stale = time.monotonic() - tel.position_time > config.telemetry_timeout_s
+    if stale and not summary.get("interrupted"):
+        # the link is gone: stay, keep it alive, and see the vehicle onto the ground (gcs.flight.link_loss)
+        outcome = after_link_loss(client, profile, config.on_link_loss, config.link_loss_wait_s,
+                                  config.landing_timeout_s, config.telemetry_timeout_s,
+                                  say=lambda text: _say(config, text))
+        _say(config, outcome.message)
+        summary["link_loss"] = {"ended": outcome.ended, "message": outcome.message, "outage_s": outcome.outage_s,
+                                "last_state": outcome.last_state, "on_link_loss": config.on_link_loss,
+                                "wait_s": config.link_loss_wait_s}
+        summary["ended"] = {"landed": "landed after link loss", "reattach": "back after link loss: re-attach",
+                            "gone": "LAND requested (no telemetry)",
+                            "airborne": "airborne after link loss"}[outcome.ended]
+        return
     if stale or summary.get("interrupted"):
-        # no telemetry (link lost, vehicle gone) or told to stop: ask for LAND a few times, wait for nothing
+        # told to stop: ask for LAND a few times, wait for nothing
         why = "no telemetry" if stale else f"interrupted by {summary['interrupted']}"
         _say(config, f"{why}: requesting LAND without waiting for an answer")
         for _ in range(3):
@@ -669,6 +749,7 @@ class MissionFlight:
         profile, hover = preflight(client, config)
         self.profile, self.hover = profile, hover
         self.summary.update(autopilot=profile.name, hover_thrust=hover, signing=config.signing_key is not None)
+        self.summary["failsafe"] = configure_failsafe(client, profile, config)
         tel = client.telemetry
         airborne = tel.armed and is_airborne(tel.position)
         attached = airborne and profile.in_attitude_mode(tel.custom_mode or 0)
@@ -946,12 +1027,15 @@ class MissionFlight:
         client, summary, controller = self.client, self.summary, self.controller
         finish(client, self.profile, self.config, summary)
         try:
-            if summary["ended"].startswith("LAND requested"):
-                raise ConnectionFailed("not sent (airborne, no time to wait)")
+            if summary["ended"].startswith(("LAND requested", "airborne", "back after link loss")):
+                raise ConnectionFailed("not sent (airborne or not known to be on the ground)")
             result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,))
             summary["disarm_result"] = int(result)
         except ConnectionFailed as exc:
             summary["disarm_result"] = str(exc)
+        if self.config.restore_failsafe and summary["ended"] in ("landed", "LAND mode", "landed after link loss",
+                                                                  "landed, disarmed by the vehicle"):
+            summary["failsafe_restored"] = restore_failsafe(client, summary.get("failsafe", {}), self.config)
         summary["counts"] = dict(client.telemetry.counts)
         summary["rejected"] = client.rejection_counts()
         summary["setpoints_sent"] = client.sent_counts.get("SET_ATTITUDE_TARGET", 0)
@@ -1010,8 +1094,39 @@ class MissionFlight:
         return summary
 
 
+#: How many times one ``gcs fly`` re-attaches after link losses (``--on-link-loss hold|resume``).
+MAX_REATTACHES = 3
+
+
 def run_flight(config: FlightConfig) -> dict:
-    """Fly the mission; return the summary (also written to out/summary.json)."""
+    """Fly the mission; return the summary (also written to out/summary.json).
+
+    After a link loss with ``--on-link-loss hold|resume`` and the vehicle back, still armed in the
+    attitude mode and airborne, the ground station re-attaches as a restarted one would (``on_attach`` =
+    the link-loss action) and flies on; that flight's results go to ``OUT/after-link-loss-K/`` and its
+    summary into this one's ``after_link_loss`` list.
+    """
+    summary = _fly_once(config)
+    outer, chained = summary, []
+    for k in range(1, MAX_REATTACHES + 1):
+        if summary.get("link_loss", {}).get("ended") != "reattach":
+            break
+        again = replace(config, on_attach=config.on_link_loss, out=Path(config.out) / f"after-link-loss-{k}")
+        try:
+            summary = _fly_once(again)
+        except (FlightAborted, ConnectionFailed) as exc:
+            summary = {"ended": f"re-attach failed: {exc}", "bounded": False, "failure": str(exc)}
+        chained.append({"out": str(again.out), **{key: summary.get(key) for key in (
+            "ended", "bounded", "failure", "rms_position_error_m", "max_tilt_deg", "link_loss")}})
+    if chained:
+        outer["after_link_loss"] = chained
+        outer["ended_finally"] = chained[-1]["ended"]
+        write_json(Path(config.out) / "summary.json", outer)
+    return outer
+
+
+def _fly_once(config: FlightConfig) -> dict:
+    """One connection's flight: prepare, the mission loop, wind down, results."""
     flight = MissionFlight(config)
     stop: _StopRequest | None = None
     clock: TickClock | None = None
