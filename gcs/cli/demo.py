@@ -282,6 +282,9 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--hover-thrust", args.hover_thrust),
         ("--laps", args.laps),
         ("--telemetry-timeout", args.telemetry_timeout),
+        ("--link-loss-wait", args.link_loss_wait),
+        ("--on-link-loss", args.on_link_loss),
+        ("--landing-timeout", args.landing_timeout),
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),
@@ -293,6 +296,8 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--estimate-bias", args.estimate_bias),
         ("--measure-delay", args.measure_delay),
         ("--identify-attitude-lag", args.identify_attitude_lag),
+        ("--no-set-failsafe", args.no_set_failsafe),
+        ("--restore-failsafe", args.restore_failsafe),
     ):
         if on:
             gcs_argv.append(flag)

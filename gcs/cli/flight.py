@@ -187,6 +187,14 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         "the lemniscate (default land)",
     )
     p.add_argument(
+        "--landing-timeout",
+        type=positive_float,
+        default=90.0,
+        metavar="S",
+        help="after a link loss, how long the landing may take before the ground station stops watching "
+        "(exit 4) (default 90 s)",
+    )
+    p.add_argument(
         "--no-set-failsafe",
         action="store_true",
         help="refuse to fly instead of setting the autopilot's own link-loss failsafe to land when it would not "
@@ -248,6 +256,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         telemetry_timeout_s=args.telemetry_timeout,
         link_loss_wait_s=args.link_loss_wait,
         on_link_loss=args.on_link_loss,
+        landing_timeout_s=args.landing_timeout,
         set_failsafe=not args.no_set_failsafe,
         restore_failsafe=args.restore_failsafe,
         signing_key=signing_key,
