@@ -26,8 +26,8 @@ between autopilots is asked of the :class:`~sitl_vehicle.flavour.Flavour`):
 * STABILIZE has no pilot: throttle at minimum (the attitude is held level,
   the motors give no lift).
 * PX4 flavour: every valid SET_ATTITUDE_TARGET, in any mode, counts as the
-  offboard "proof of life" stream; OFFBOARD (and arming in it) needs that
-  stream (> 2 Hz for at least 1 s); entering OFFBOARD flies the last
+  offboard "proof of life"; OFFBOARD (and arming in it) needs the latest
+  one younger than COM_OF_LOSS_T (``offboardCheck.cpp``); entering OFFBOARD flies the last
   streamed setpoint; no setpoint for COM_OF_LOSS_T in OFFBOARD runs the
   COM_OBL_RC_ACT failsafe (Hold: a position loop holds x, y, z; Land;
   motors off).  Hold on the ground idles.
@@ -84,10 +84,6 @@ FORCE_ARM_MAGIC = 2989.0
 VERTICAL_LEASH_M = 1.0
 #: Time landed in LAND before the automatic disarm [s] (ArduPilot; PX4: COM_DISARM_LAND).
 LAND_DISARM_DELAY_S = 1.0
-#: A setpoint stream is continuous while its gaps are at most this long [s] (PX4: > 2 Hz).
-STREAM_MAX_GAP_S = 0.5
-#: A setpoint stream must have lasted this long before OFFBOARD is allowed [s] (PX4: "more than a second").
-STREAM_MIN_DURATION_S = 1.0
 #: Tilt limit of the position-hold loop [rad].
 HOLD_TILT_MAX_RAD = math.radians(35.0)
 # MAV_LANDED_STATE
@@ -232,7 +228,6 @@ class Autopilot:
         self.throttle_in = 0.0
         self.landed_since: float | None = 0.0
         self.has_flown = False
-        self.stream_start = -math.inf
         self.stream_last = -math.inf
         self.last_setpoint: GuidedSetpoint | None = None
         #: vehicle time of the ground's last HEARTBEAT (None: never seen) and whether its failsafe is on
@@ -319,13 +314,14 @@ class Autopilot:
         return LANDED_STATE_IN_AIR
 
     def stream_ok(self, now: float) -> bool:
-        """Whether a setpoint stream is present: fresh, continuous (> 2 Hz), for at least 1 s (PX4)."""
-        fresh = now - self.stream_last <= min(STREAM_MAX_GAP_S, self.cfg.setpoint_timeout_s)
-        return fresh and now - self.stream_start >= STREAM_MIN_DURATION_S
+        """Whether offboard control is available (PX4): the latest setpoint is younger than COM_OF_LOSS_T.
+
+        PX4's ``offboardCheck.cpp`` asks exactly this (``data_is_recent``); the "stream at > 2 Hz for a
+        second" of PX4's documentation is advice, not a check.
+        """
+        return now - self.stream_last < self.cfg.setpoint_timeout_s
 
     def _note_stream(self, now: float) -> None:
-        if now - self.stream_last > STREAM_MAX_GAP_S:
-            self.stream_start = now
         self.stream_last = now
 
     # ------------------------------------------------------------------ demands

@@ -25,9 +25,10 @@ and ``mode_guided.cpp``: SET_ATTITUDE_TARGET only in GUIDED/GUIDED_NOGPS;
 GUID_TIMEOUT level at the current yaw and hold altitude, mode unchanged.
 
 PX4 -- ``mavlink_receiver.cpp`` (``handle_message_set_attitude_target``),
-``commander`` (DO_SET_MODE: param2 main mode, param3 sub mode; offboard
-needs a setpoint stream, PX4's documented "proof of life": > 2 Hz for more
-than 1 s; COM_OF_LOSS_T / COM_OBL_RC_ACT failsafe, ``failsafe.cpp``
+``commander`` (DO_SET_MODE: param2 main mode, param3 sub mode; OFFBOARD
+needs the latest offboard setpoint younger than COM_OF_LOSS_T,
+``offboardCheck.cpp`` -- the "> 2 Hz for a second" of PX4's documentation is
+advice, not a check; COM_OF_LOSS_T / COM_OBL_RC_ACT failsafe, ``failsafe.cpp``
 ``fromOffboardLossActParam``), and the HEARTBEAT stream
 (``get_mavlink_navigation_mode``): custom_mode = main << 16 | sub << 24.
 """
@@ -377,9 +378,9 @@ class Px4Flavour(Flavour):
       what PX4 shows without a pilot).  MANUAL, STABILIZED, ALTCTL and POSCTL
       need manual control, which the simulated vehicle never has: switching
       to them is refused (TEMPORARILY_REJECTED), as PX4 does without RC.
-    * OFFBOARD only with a setpoint stream present (PX4: any offboard setpoint
-      message, > 2 Hz, for more than 1 s), else TEMPORARILY_REJECTED and
-      "Switching to Offboard is currently not possible".
+    * OFFBOARD only with an offboard setpoint (any SET_ATTITUDE_TARGET, in any
+      mode) younger than COM_OF_LOSS_T (``offboardCheck.cpp``), else
+      TEMPORARILY_REJECTED and "Switching to Offboard is currently not possible".
     * Arming: refused in OFFBOARD without the stream and in the land modes.
     * ``thrust``: normalised collective thrust along body z, no tilt
       compensation.  With attitude: roll/pitch body rates are ignored, the

@@ -131,8 +131,8 @@ def _mavsdk_scenario(connection_url: str) -> dict:
         out["mode_before"] = FlightMode(tel.flight_mode()).name
         action.arm()
         out["armed"] = wait(tel.armed, 5.0)
-        offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))  # MAVSDK streams it at 20 Hz from now on
-        time.sleep(1.3)
+        # MAVSDK's documented sequence (its offboard_attitude example): one initial setpoint, then start() at once
+        offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
         offboard.start()
         out["offboard"] = wait(lambda: FlightMode(tel.flight_mode()) == FlightMode.OFFBOARD, 5.0)
         alt0 = tel.position().relative_altitude_m

@@ -4,7 +4,8 @@ PX4 semantics checked (``mavlink_receiver.cpp``, ``commander``, ``failsafe.cpp``
 HEARTBEAT autopilot 12 with custom_mode = main << 16 | sub << 24; DO_SET_MODE
 as param2 main / param3 sub (a packed word in param2 is acknowledged and does
 nothing, as PX4's uint8 cast makes it); OFFBOARD refused
-(TEMPORARILY_REJECTED) until setpoints have streamed for more than a second;
+(TEMPORARILY_REJECTED) unless the latest setpoint is younger than COM_OF_LOSS_T
+(``offboardCheck.cpp``), accepted right after a single one;
 normalised thrust with no tilt compensation; COMMAND_LONG copies (MAVSDK's
 retries) each acknowledged; SET_MODE acknowledged as DO_SET_MODE; setpoint
 loss for COM_OF_LOSS_T -> Hold (AUTO_LOITER) holding position; AUTO_LAND and
@@ -77,9 +78,14 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         for attempt in range(3):
             assert client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=attempt).result == 0
         assert client.heartbeat(lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED) is not None
-        # stream level idle setpoints (MAVSDK's type_mask 7) for more than a second, then OFFBOARD
-        # with pymavlink's PX4 set_mode (param2 main, param3 sub)
-        client.stream(1.3, thrust=0.0)
+        # one setpoint, then older than COM_OF_LOSS_T (1 s): refused again
+        client.setpoint(thrust=0.0)
+        time.sleep(1.2)
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        assert ack.result == TEMPORARILY_REJECTED
+        # one fresh level idle setpoint (MAVSDK's type_mask 7), then OFFBOARD at once, with pymavlink's PX4
+        # set_mode (param2 main, param3 sub): accepted, as PX4's offboardCheck.cpp asks no more
+        client.setpoint(thrust=0.0)
         client.master.set_mode("OFFBOARD")
         ack = client.recv("COMMAND_ACK", cond=lambda m: m.command == M.MAV_CMD_DO_SET_MODE)
         assert ack.result == M.MAV_RESULT_ACCEPTED

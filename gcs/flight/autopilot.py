@@ -372,7 +372,8 @@ class Px4Profile(AutopilotProfile):
     cos(theta_d) cos(phi_d) itself (eq. 2 done on the ground).  With an
     attitude target PX4 ignores the roll and pitch body rates and takes the
     body yaw rate as the yaw-rate feed-forward.  OFFBOARD is refused unless
-    setpoints already stream (> 2 Hz for more than 1 s), and when they stop
+    an offboard setpoint younger than COM_OF_LOSS_T is there (the ground streams 1.5 s first, as PX4's
+    documentation advises), and when they stop
     for COM_OF_LOSS_T the vehicle leaves OFFBOARD for its COM_OBL_RC_ACT
     failsafe.
     """
