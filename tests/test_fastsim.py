@@ -128,6 +128,14 @@ def test_attitude_shaping_and_lag_aware_prediction_match():
     assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, attitude_tc_s=0.15))
 
 
+def test_measurement_filter_and_arrival_stamps_match():
+    ctrl = ControllerConfig(scheme="paper", tau=0.1, measurement_filter_hz=4.0, estimate_bias=True)
+    assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, noise_pos_m=1e-4, seed=3))
+    assert_same_run(SimulationConfig(controller=ControllerConfig(scheme="paper", measurement_filter_hz=8.0),
+                                     duration_s=6.0, downlink_delay_s=0.02, measurement_stamps="arrival",
+                                     jitter_s=0.003))
+
+
 def test_settings_the_kernel_does_not_model_are_refused(monkeypatch):
     known = dict(fastsim.MODELLED_FIELDS)
     known["SimulationConfig"] = known["SimulationConfig"] - {"jitter_s"}
@@ -277,6 +285,9 @@ FULL_MISSION_CASES = [
     ),
     ("none-mass-noise", {"scheme": "none", "tau": 0.05}, {"mass_error": 0.1, "noise_pos_m": 1e-4, "seed": 3}),
     ("ideal-shaping-desired-yaw", {"scheme": "ideal", "yaw_mode": "desired"}, {"attitude_tc_s": 0.15}),
+    ("paper-measurement-filter-noise", {"scheme": "paper", "measurement_filter_hz": 5.0},
+     {"noise_pos_m": 1e-4, "noise_vel_m_s": 1e-4, "seed": 7}),
+    ("paper-arrival-stamps", {"scheme": "paper"}, {"downlink_delay_s": 0.02, "measurement_stamps": "arrival"}),
 ]
 
 
@@ -313,3 +324,76 @@ def test_a_compressed_mission_with_its_landing_matches_the_reference():
         ref, fast = assert_same_run(config)
         assert max_deviation(ref, fast) <= ATOL
         assert ref.column("z")[-1] == 0.0
+
+
+# ------------------------------------------------------------------------------------- one source
+def _compiled(fn):
+    """``fn`` compiled by numba the way the kernel compiles it (the leaves are registered by gcs.sim.fastsim)."""
+    from numba import njit
+
+    return njit(fn)
+
+
+def test_the_compiled_leaves_give_the_python_numbers():
+    """Each leaf compiled by numba returns what it returns as Python, bit for bit, on random inputs."""
+    from gcs.control.backstepping import smooth_backstepping
+    from gcs.control.controller import shape_command
+    from gcs.control.predictor import innovation_filter_step, predictor_step
+    from gcs.control.trajectory import lemniscate_setpoint
+    from sitl_vehicle.dynamics import RigidBody, plant_step
+    from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_law, first_order_lag
+
+    def plant(s, f, t, body):
+        return plant_step(s, f, t[0], t[1], t[2], body, 1e-3)
+
+    def law(d, ap, corr, b, c, bias):
+        return smooth_backstepping(d[0], d[1], d[2], ap, corr[0], corr[1], corr[2], corr[3], b, c, 9.81, True, bias)
+
+    def onboard(s, ang, rat, acc, body, gains, paper):
+        return attitude_law(s, ang, rat, acc, -0.3, 0.2, paper, body, gains)
+
+    def mission(t, order, times, out):
+        lemniscate_setpoint(t, order, times, out)
+        return out
+
+    rng = np.random.default_rng(7)
+    tup = lambda n, scale=1.0: tuple(float(v) for v in rng.standard_normal(n) * scale)  # noqa: E731
+    body = RigidBody(1.1, 0.008, 0.0085, 0.016, 9.81)
+    believed = OnboardBody(1.0, 0.0082, 0.0082, 0.0164, 9.81, 19.6, 2.0, 2.0, 0.5)
+    gains = AttitudeGains(40.0, 12.0, 41.0, 12.5, 10.0, 5.0)
+    times = LemniscateMission().times
+    cplant, claw, conboard, cmission = _compiled(plant), _compiled(law), _compiled(onboard), _compiled(mission)
+    cpred, cshape = _compiled(predictor_step), _compiled(shape_command)
+    cfilter, clag = _compiled(innovation_filter_step), _compiled(first_order_lag)
+    for _ in range(50):
+        s = tup(12, 0.3)
+        f, t3 = float(10.0 + rng.standard_normal()), tup(3, 0.1)
+        assert cplant(s, f, t3, body) == plant(s, f, t3, body)
+        d, ap, corr, b, c, bias = (tup(4), tup(4), tup(4)), tup(8), tup(4), tup(8, 0.1), tup(8, 0.1), tup(4, 0.1)
+        b, c = tuple(2.0 + v for v in b), tuple(5.0 + v for v in c)
+        assert claw(d, ap, corr, b, c, bias) == law(d, ap, corr, b, c, bias)
+        for paper in (True, False):
+            args = (s, tup(3, 0.2), tup(3), tup(3), believed, gains, paper)
+            assert conboard(*args) == onboard(*args)
+        args = (tup(8), tup(8), tup(4, 0.1), -0.2, 0.1, 0.05, -0.03, 0.01, 0.02, tuple(3.7 for _ in range(8)),
+                0.15, 9.81, 1e-3, True, (1.0, 2.0, 3.0, 4.0))
+        assert cpred(*args) == predictor_step(*args)
+        args = (float(rng.standard_normal() * 3), *tup(2), 1e-3, 7.8, 0.6, 9.81, 0.15, True, *tup(2), True, *tup(2))
+        assert cshape(*args) == shape_command(*args)
+        args = (tup(8), tup(8), tup(8), 5.0, 1e-3)
+        assert cfilter(*args) == innovation_filter_step(*args)
+        args = (*tup(6), 0.15, 1e-3)
+        assert clag(*args) == first_order_lag(*args)
+        t = float(rng.uniform(0.0, 52.0))
+        for order in range(5):
+            py = np.array(mission(t, order, times, [[0.0] * 4 for _ in range(order + 1)]))
+            assert np.array_equal(cmission(t, order, times, np.zeros((order + 1, 4))), py)
+
+
+def test_the_kernel_writes_the_series_row_of_the_reference():
+    from gcs.report.metrics import COLUMNS
+    from gcs.sim.offline import SeriesRow
+
+    assert SeriesRow._fields == tuple(COLUMNS)
+    result = fastsim.simulate(SimulationConfig(duration_s=0.5))
+    assert result.series.shape[1] == len(COLUMNS)

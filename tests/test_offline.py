@@ -181,3 +181,22 @@ def test_bad_simulation_settings_are_refused():
         ControllerConfig(scheme="smith")
     with pytest.raises(ValueError):
         ControllerConfig(tau=-0.1)
+
+
+def test_the_row_builder_names_every_column():
+    from gcs.sim.offline import SeriesRow, series_row
+
+    assert SeriesRow._fields == tuple(COLUMNS)
+    state = [0.1 * i for i in range(12)]
+    row = series_row(1.5, state, (1.0, 2.0, 3.0, 4.0), tuple(10.0 + i for i in range(8)), 0.01, 0.02, -0.3, 0.4)
+    assert row.t == 1.5 and (row.x, row.y, row.z, row.psi) == (state[0], state[1], state[2], state[8])
+    assert (row.x_p, row.y_p, row.z_p, row.psi_p) == (14.0, 15.0, 10.0, 11.0)
+    assert (row.roll, row.pitch) == (state[6], state[7])
+    assert (row.roll_cmd, row.pitch_cmd, row.nu_z, row.nu_psi) == (0.01, 0.02, -0.3, 0.4)
+    assert row.tilt_deg == pytest.approx(math.degrees(math.acos(math.cos(state[6]) * math.cos(state[7]))), rel=1e-14)
+
+
+def test_a_crash_is_reported_with_the_vehicle_reason():
+    result = simulate(SimulationConfig(controller=ControllerConfig(scheme="none", tau=0.5), duration_s=8.0))
+    assert result.metrics.failure is not None and result.counters["crash"] == 1
+    assert result.metrics.diverged_at_s is not None

@@ -113,8 +113,45 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
     return new, bias, attitude
 
 
+def _low_pass(y: float, v: float, u: float, w: float, dt: float, decay: float) -> tuple:
+    """One exact step dt of y'' = w^2 (u - y) - 2 w y' (u held) from (y, v = y'); decay = exp(-w dt)."""
+    d = y - u
+    return u + decay * ((1.0 + w * dt) * d + dt * v), decay * (-w * w * dt * d + (1.0 - w * dt) * v)
+
+
+def innovation_filter_step(y, v, u, cutoff_hz: float, dt: float) -> tuple:
+    """One step ``dt`` [s] of the injection's low-pass w^2 / (s + w)^2, w = 2 pi f (leaf; beyond the paper).
+
+    Parameters
+    ----------
+    y, v : indexable of 8 floats
+        The filtered injection and its rate.
+    u : indexable of 8 floats
+        The raw e_p(t_m - tau), held over the step.
+    cutoff_hz : float
+        f [Hz].
+    dt : float
+
+    Returns
+    -------
+    tuple
+        (filtered injection, its rate), 8-tuples.
+    """
+    w = 2.0 * math.pi * cutoff_hz
+    decay = math.exp(-w * dt)
+    y0, v0 = _low_pass(y[0], v[0], u[0], w, dt, decay)
+    y1, v1 = _low_pass(y[1], v[1], u[1], w, dt, decay)
+    y2, v2 = _low_pass(y[2], v[2], u[2], w, dt, decay)
+    y3, v3 = _low_pass(y[3], v[3], u[3], w, dt, decay)
+    y4, v4 = _low_pass(y[4], v[4], u[4], w, dt, decay)
+    y5, v5 = _low_pass(y[5], v[5], u[5], w, dt, decay)
+    y6, v6 = _low_pass(y[6], v[6], u[6], w, dt, decay)
+    y7, v7 = _low_pass(y[7], v[7], u[7], w, dt, decay)
+    return (y0, y1, y2, y3, y4, y5, y6, y7), (v0, v1, v2, v3, v4, v5, v6, v7)
+
+
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (predictor_step,)
+LEAVES = (predictor_step, _low_pass, innovation_filter_step)
 _NO_BIAS = (0.0, 0.0, 0.0, 0.0)
 
 
@@ -265,14 +302,8 @@ class StatePredictor:
 
     def _filter_injection(self, dt: float) -> None:
         """Advance the critically damped low-pass of the injection by dt (raw error held; exact)."""
-        w = 2.0 * math.pi * self.innovation_filter_hz
-        decay = math.exp(-w * dt)
-        y, v = [], []
-        for yi, vi, ui in zip(self.injection, self._injection_rate, self._raw_injection):
-            d = yi - ui
-            y.append(ui + decay * ((1.0 + w * dt) * d + dt * vi))
-            v.append(decay * (-w * w * dt * d + (1.0 - w * dt) * vi))
-        self.injection, self._injection_rate = y, v
+        self.injection, self._injection_rate = innovation_filter_step(
+            self.injection, self._injection_rate, self._raw_injection, self.innovation_filter_hz, dt)
 
 
 @dataclass

@@ -81,7 +81,7 @@ from numba.extending import register_jitable
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
 from gcs.control.backstepping import smooth_backstepping
 from gcs.control.controller import shape_command
-from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, predictor_step
+from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, innovation_filter_step, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.sim import offline
@@ -144,6 +144,7 @@ class GroundPlan(NamedTuple):
     b: tuple  # b_1..b_8 of eq. (15)
     c: tuple  # c_1..c_8 of eq. (15)
     bias_gains: tuple  # l for (z, psi, x, y) (zeros without bias estimation)
+    filter_hz: float  # cut-off of the injection's low-pass [Hz] (0: the paper's predictor)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -354,6 +355,9 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     inj = np.zeros(8)
+    filtered = ground.filter_hz > 0.0
+    raw = np.zeros(8)  # with the low-pass: the unfiltered e_p(t_m - tau) ...
+    inj_rate = np.zeros(8)  # ... and the filter's rate state
     bias = (0.0, 0.0, 0.0, 0.0)  # estimated acceleration bias (z, psi, x, y), beyond the paper
     p_att = (0.0, 0.0)  # predicted (roll, pitch) of the lagging vehicle, beyond the paper
     p_time = 0.0
@@ -427,6 +431,8 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                 ap = (ci_s[0], ci_s[1], ci_s[2], ci_s[3], ci_s[4], ci_s[5], ci_s[6], ci_s[7])
                 for j in range(8):
                     inj[j] = 0.0
+                    raw[j] = 0.0
+                    inj_rate[j] = 0.0
                     hist_s[0, j] = ci_s[j]
                 bias = (0.0, 0.0, 0.0, 0.0)
                 p_att = (0.0, 0.0)
@@ -446,6 +452,11 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     ap, bias, p_att = predictor_step(  # eq. (7)
                         ap, inj, bias, lu0, lu1, lu2, lu3, p_att[0], p_att[1], ground.k, ground.predictor_lag_s,
                         g_c, dtc, run.has_bias, ground.bias_gains)
+                    if filtered:  # the injection's low-pass (beyond the paper), toward the raw error held
+                        inj_f, rate_f = innovation_filter_step(inj, inj_rate, raw, ground.filter_hz, dtc)
+                        for j in range(8):
+                            inj[j] = inj_f[j]
+                            inj_rate[j] = rate_f[j]
                     p_time += dtc
                     hist_t[h_tail] = p_time
                     for j in range(8):
@@ -455,13 +466,14 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     while h_tail - h_head > 2 and hist_t[h_head + 1] < keep_from:
                         h_head += 1
                 # e_p(t_m - tau) = s(t_m) - a_p(t_m - tau), the prediction made for the measurement's time
+                err = raw if filtered else inj
                 tq = t_m - tau
                 if tq <= hist_t[h_head]:
                     for j in range(8):
-                        inj[j] = ci_s[j] - hist_s[h_head, j]
+                        err[j] = ci_s[j] - hist_s[h_head, j]
                 elif tq >= hist_t[h_tail - 1]:
                     for j in range(8):
-                        inj[j] = ci_s[j] - hist_s[h_tail - 1, j]
+                        err[j] = ci_s[j] - hist_s[h_tail - 1, j]
                 else:
                     lo, hi = h_head, h_tail  # bisect_right
                     while lo < hi:
@@ -474,7 +486,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     w = (tq - t0) / (t1 - t0) if t1 > t0 else 1.0
                     for j in range(8):
                         a0 = hist_s[lo - 1, j]
-                        inj[j] = ci_s[j] - (a0 + w * (hist_s[lo, j] - a0))
+                        err[j] = ci_s[j] - (a0 + w * (hist_s[lo, j] - a0))
                 for j in range(8):
                     fed[j] = ap[j]
                 k = ground.k
@@ -603,6 +615,7 @@ MODELLED_FIELDS = {
         "jitter_s",
         "measure_delay",
         "attitude_tc_s",
+        "measurement_stamps",
         "seed",
         "vehicle",
         "onboard",
@@ -618,6 +631,7 @@ MODELLED_FIELDS = {
         "estimate_bias",
         "bias_gains",
         "attitude_lag_s",
+        "measurement_filter_hz",
     },
     "SafetyLimits": {"max_tilt_rad", "max_up_accel_m_s2"},
     "BacksteppingGains": {"b", "c"},
@@ -721,7 +735,8 @@ def pack(config: SimulationConfig) -> KernelArgs:
         run=RunPlan(steps, every, fed_mode, ctrl.yaw_mode == "paper", bool(noisy), bool(has_bias)),
         link=LinkPlan(*_floats((
             dt, config.plant_delay_s, config.downlink_delay_s, config.noise_pos_m, config.noise_vel_m_s,
-            0.0 if config.measure_delay else config.downlink_delay_s, config.jitter_s, config.attitude_tc_s,
+            0.0 if config.measure_delay or config.measurement_stamps == "arrival" else config.downlink_delay_s,
+            config.jitter_s, config.attitude_tc_s,
             config.onboard.derivative_gap_s,
         ))),
         ground=GroundPlan(
@@ -732,6 +747,7 @@ def pack(config: SimulationConfig) -> KernelArgs:
             b=_floats(ctrl.gains.b),
             c=_floats(ctrl.gains.c),
             bias_gains=_floats(bias_gains if has_bias else (0.0,) * 4),
+            filter_hz=float(ctrl.measurement_filter_hz if fed_mode == FED_PREDICTOR else 0.0),
         ),
         mission=MissionTimes(*_floats(mission)),
         plant=RigidBody(*_floats(rigid_body(config.vehicle.with_mass_error(config.mass_error)))),

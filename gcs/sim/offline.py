@@ -5,9 +5,13 @@ loop (2)-(3) at the same rate, the ground law (15) whose outputs reach the
 vehicle tau seconds later, and the predictor (7) feeding the law.  The
 ground side is :class:`gcs.control.controller.GroundController`, the vehicle side
 :mod:`sitl_vehicle.dynamics` and :mod:`sitl_vehicle.onboard`: the same
-objects the MAVLink processes use.
+objects the MAVLink processes use.  The vehicle's step is
+:func:`sitl_vehicle.dynamics.plant_step` (eq. 1 by RK4, ground contact, crash
+checks), the one the emulated vehicle and the compiled engine
+(:mod:`gcs.sim.fastsim`) take too; each control tick's row of the time
+series is :func:`series_row` (columns: :data:`gcs.report.metrics.COLUMNS`).
 
-This module is the only part of ``gcs`` that imports ``sitl_vehicle``.
+Together with :mod:`gcs.sim.fastsim`, the only part of ``gcs`` that imports ``sitl_vehicle``.
 """
 
 from __future__ import annotations
