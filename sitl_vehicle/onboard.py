@@ -4,7 +4,7 @@ The ground sends attitude targets (the eq. 4 angles), Euler-rate
 feed-forward and a thrust acceleration nu_z.  Eq. (3) also needs the second
 derivatives of the targets, which no wire format carries: the vehicle gets
 them by differencing successive received rate feed-forwards (backward
-difference over the arrival times, NOTES item 12).  When a setpoint carries
+difference over the senders' stamps, docs/paper-notes.md C3).  When a setpoint carries
 no rates, the rates too come from differencing the angles.
 
 Yaw: the paper's reduced model takes nu_psi directly.  A real autopilot takes
@@ -296,7 +296,7 @@ def attitude_from_reduced_inputs(nu_x: float, nu_y: float) -> tuple[float, float
 class FirstOrderShaping:
     """Attitude-response model of a real autopilot, ahead of the paper's eq. (3) loop.
 
-    Beyond the paper (issue: "real autopilots steer slower than eq. 3"):
+    Beyond the paper (docs/paper-notes.md B4: real autopilots steer slower than eq. 3):
     ArduCopter shapes the attitude target with its input time constant
     ATC_INPUT_TC (0.15 s by default) before its attitude controller; PX4's
     attitude P loop (MC_ROLL_P = 6.5) gives a first-order response with

@@ -42,7 +42,7 @@ YAW_MODES = ("paper", "desired")
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Explicit limits of the ground station (NOTES item 15), reported when they act.
+    """Explicit limits of the ground station (docs/paper-notes.md C6), reported when they act.
 
     Attributes
     ----------
@@ -73,7 +73,7 @@ class ControllerConfig:
     yaw_mode : str
         ``paper``: nu_psi travels as a yaw acceleration (offline only);
         ``desired``: the vehicle gets the heading psi_d(t + tau) and its rate
-        (README, "how yaw travels").
+        (docs/paper-notes.md C7).
     limits : SafetyLimits
     gravity : float
     estimate_bias : bool
@@ -349,7 +349,7 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float, max_up_accel
                   has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
-    Thrust limits (the explicit safety limits, NOTES item 15, and Assumption 5), eq. (4) angles, the
+    Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
     lead that cancels a modelled first-order attitude lag (beyond the paper), the tilt limit, and the
     Euler-rate feed-forward by backward difference.
 

@@ -5,7 +5,7 @@ Eq. (17) (Section 5.2)::
     x_d = sin(pi t / 5) / 2,   y_d = sin(2 pi t / 5) / 2,
     z_d = -1 - sin(pi t / 10) / 2,   psi_d = sin(pi t / 20) / 2
 
-NOTES item 10: evaluated literally at t it does not start at a hover, so it
+docs/paper-notes.md C1: evaluated literally at t it does not start at a hover, so it
 is evaluated at t - start_s (whole periods between 5 and 45 s: hover to
 hover) and multiplied by a C^4 envelope that rises from 0 to 1 over
 ``blend_s`` after the start and falls back before the end.  Before the start
@@ -113,7 +113,7 @@ def lemniscate_setpoint(t: float, order: int, m, out) -> None:
         out[k][2] = m.hover_z_m * up[k] + (m.landing_z_m - m.hover_z_m) * down[k]
         out[k][3] = 0.0
     if m.start_s < t < m.end_s:
-        tau = t - m.start_s  # eq. (17) evaluated at t - start (NOTES item 10)
+        tau = t - m.start_s  # eq. (17) evaluated at t - start (docs/paper-notes.md C1)
         rise = _step_derivatives(t, m.start_s, m.blend_s, order)
         fall = _step_derivatives(t, m.end_s - m.blend_s, m.blend_s, order)
         env = (rise[0] - fall[0], rise[1] - fall[1], rise[2] - fall[2], rise[3] - fall[3], rise[4] - fall[4])
