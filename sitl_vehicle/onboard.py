@@ -55,6 +55,34 @@ class AttitudeTarget:
     yaw_accel: float | None = None
 
 
+def differencing_interval(has_previous: bool, arrival_dt: float, has_sender_dt: bool, sender_dt: float,
+                          gap_s: float) -> tuple:
+    """How a new setpoint is differenced against the last one (leaf function: plain Python, numba-compilable).
+
+    Parameters
+    ----------
+    has_previous : bool
+        A setpoint was received before.
+    arrival_dt : float
+        Time between the two arrivals [s].
+    has_sender_dt, sender_dt : bool, float
+        Whether both carry the sender's stamp, and the interval between the stamps [s].
+    gap_s : float
+        Longest interval still differenced [s].
+
+    Returns
+    -------
+    tuple
+        (dt [s]: the sender interval when positive, else the arrival interval; fresh: difference
+        over dt; same_instant: equal stamps, or equal arrival times when unstamped, so the new
+        setpoint replaces the last one and keeps its derivatives).
+    """
+    dt = sender_dt if has_sender_dt and sender_dt > 0.0 else arrival_dt
+    same_instant = has_previous and (sender_dt == 0.0 if has_sender_dt else arrival_dt <= 1e-5)
+    fresh = has_previous and not same_instant and 1e-5 < dt <= gap_s and arrival_dt <= gap_s
+    return dt, fresh, same_instant
+
+
 @dataclass
 class AttitudeReference:
     """Turns received setpoints into (angle, rate, acceleration) references.
@@ -87,10 +115,9 @@ class AttitudeReference:
         angles = (target.roll, target.pitch, target.yaw)
         arrival_dt = t - self.received_at
         sender_dt = sent_s - self.sent_s if sent_s is not None and self.sent_s is not None else None
-        dt = sender_dt if sender_dt is not None and sender_dt > 0.0 else arrival_dt
-        # same instant: equal stamps (a duplicated datagram), or equal arrival times when unstamped
-        same_instant = self.target is not None and (arrival_dt <= 1e-5 if sender_dt is None else sender_dt == 0.0)
-        fresh = self.target is not None and not same_instant and 1e-5 < dt <= self.gap_s and arrival_dt <= self.gap_s
+        dt, fresh, same_instant = differencing_interval(
+            self.target is not None, arrival_dt, sender_dt is not None, 0.0 if sender_dt is None else sender_dt,
+            self.gap_s)
         given = target.euler_rates
         if given is not None and None not in given:
             rates = tuple(given)
@@ -198,7 +225,7 @@ def attitude_law(s, angles, rates, accels, thrust_accel: float, yaw_accel: float
     nu_theta = accels[1] + gains.kp_pitch * (angles[1] - theta) + gains.kd_pitch * (rates[1] - dtheta)
     if use_yaw_accel:
         nu_psi = yaw_accel
-    else:  # heading loop of the same form (deviation: README, "how yaw travels")
+    else:  # heading loop of the same form (deviation: docs/paper-notes.md C7)
         nu_psi = accels[2] + gains.kp_yaw * wrap_angle(angles[2] - psi) + gains.kd_yaw * (rates[2] - dpsi)
     # eq. (2), thrust with tilt compensation
     ctilt = math.cos(theta) * math.cos(phi)
@@ -339,7 +366,7 @@ class FirstOrderShaping:
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (wrap_angle, attitude_law, _clamp, first_order_lag)
+LEAVES = (wrap_angle, differencing_interval, attitude_law, _clamp, first_order_lag)
 
 #: Attitude-response presets: ``--attitude-response NAME`` -> first-order time constant [s].
 ATTITUDE_RESPONSES = {"paper": 0.0, "ardupilot": 0.15, "px4": 1.0 / 6.5}

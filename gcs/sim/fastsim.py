@@ -15,11 +15,13 @@ tuples, listed in each module's ``LEAVES``):
 * mission (17): :func:`gcs.control.trajectory.lemniscate_setpoint`;
 * the time-series row (columns: :data:`gcs.report.metrics.COLUMNS`): :func:`gcs.sim.offline.series_row`.
 
+The setpoint differencing rule is :func:`sitl_vehicle.onboard.differencing_interval`
+(the kernel takes the subset of :class:`sitl_vehicle.onboard.AttitudeReference`
+the offline loop uses: rates always given, no sender stamps).
+
 What stays here is the loop's bookkeeping, on arrays: the link queues, the
-predictor's history and its interpolation, the onboard setpoint
-differencing (the subset of :class:`sitl_vehicle.onboard.AttitudeReference`
-the offline loop uses: rates always given, no sender stamps), Python's
-Gaussian noise, and the open-loop (``fsa``) prediction, which the reference
+predictor's history and its interpolation, Python's Gaussian noise, and the
+open-loop (``fsa``) prediction, which the reference
 evaluates with numpy (:class:`gcs.control.predictor.OpenLoopPredictor`) and
 this module as a loop with numpy's pairwise summation, bit for bit.
 
@@ -88,7 +90,15 @@ from gcs.sim import offline
 from gcs.sim.offline import SimulationConfig, SimulationResult, series_row
 from sitl_vehicle import dynamics, onboard
 from sitl_vehicle.dynamics import CRASH_NONE, RigidBody, crash_reason, plant_step, rigid_body
-from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_gains, attitude_law, first_order_lag, onboard_body
+from sitl_vehicle.onboard import (
+    AttitudeGains,
+    OnboardBody,
+    attitude_gains,
+    attitude_law,
+    differencing_interval,
+    first_order_lag,
+    onboard_body,
+)
 
 #: The modules whose leaf functions the kernel compiles.
 LEAF_MODULES = (reduced_model, trajectory, predictor, backstepping, controller, dynamics, onboard, offline)
@@ -550,12 +560,11 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
         while ul_head < ul_tail and ul_t[ul_head] <= t + 1e-9:
             c = ul_c[ul_head]
             ul_head += 1
-            dtr = t - ref_at
-            fresh = ref_has and 1e-5 < dtr <= gap
+            dtr, fresh, same_instant = differencing_interval(ref_has, t - ref_at, False, 0.0, gap)
             for j in range(3):
                 if fresh:
                     acc = (c[3 + j] - ref[3 + j]) / dtr
-                elif ref_has and dtr <= 1e-5:
+                elif same_instant:
                     acc = ref[6 + j]  # a second setpoint in the same instant keeps the accelerations
                 else:
                     acc = 0.0
