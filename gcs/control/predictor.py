@@ -12,7 +12,6 @@ State vectors use the ordering of :mod:`gcs.control.reduced_model`.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -27,17 +26,36 @@ from gcs.control.stability import check_predictor_gains
 MAX_MEASUREMENT_AGE_S = 1.0
 
 
+def history_position(times, lo: int, hi: int, t: float) -> tuple:
+    """Where t falls in the ascending ``times[lo:hi]`` (leaf function: plain Python, numba-compilable).
+
+    Returns
+    -------
+    tuple
+        (j, w, exact): with ``exact`` the value is row j itself (t at or beyond an end: the
+        history is clamped); otherwise it is row j - 1 + w (row j - row j - 1), t_{j-1} <= t < t_j.
+    """
+    if t <= times[lo]:
+        return lo, 0.0, True
+    if t >= times[hi - 1]:
+        return hi - 1, 0.0, True
+    a, b = lo, hi  # bisect_right
+    while a < b:
+        mid = (a + b) // 2
+        if t < times[mid]:
+            b = mid
+        else:
+            a = mid + 1
+    t0, t1 = times[a - 1], times[a]
+    return a, ((t - t0) / (t1 - t0) if t1 > t0 else 1.0), False
+
+
 def _interpolate(times: deque[float], states: deque[list[float]], t: float) -> list[float]:
     """Linear interpolation in a time-ordered history (clamped at its ends)."""
-    if t <= times[0]:
-        return states[0]
-    if t >= times[-1]:
-        return states[-1]
-    j = bisect.bisect_right(times, t)
-    t0, t1 = times[j - 1], times[j]
-    w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
-    s0, s1 = states[j - 1], states[j]
-    return [a + w * (b - a) for a, b in zip(s0, s1)]
+    j, w, exact = history_position(times, 0, len(times), t)
+    if exact:
+        return states[j]
+    return [a + w * (b - a) for a, b in zip(states[j - 1], states[j])]
 
 
 def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float,
@@ -151,7 +169,7 @@ def innovation_filter_step(y, v, u, cutoff_hz: float, dt: float) -> tuple:
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (predictor_step, _low_pass, innovation_filter_step)
+LEAVES = (history_position, predictor_step, _low_pass, innovation_filter_step)
 _NO_BIAS = (0.0, 0.0, 0.0, 0.0)
 
 

@@ -20,7 +20,8 @@ The setpoint differencing rule is :func:`sitl_vehicle.onboard.differencing_inter
 the offline loop uses: rates always given, no sender stamps).
 
 What stays here is the loop's bookkeeping, on arrays: the link queues, the
-predictor's history and its interpolation, Python's Gaussian noise, and the
+predictor's history (looked up by :func:`gcs.control.predictor.history_position`),
+Python's Gaussian noise, and the
 open-loop (``fsa``) prediction, which the reference
 evaluates with numpy (:class:`gcs.control.predictor.OpenLoopPredictor`) and
 this module as a loop with numpy's pairwise summation, bit for bit.
@@ -83,7 +84,7 @@ from numba.extending import register_jitable
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
 from gcs.control.backstepping import smooth_backstepping
 from gcs.control.controller import shape_command
-from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, innovation_filter_step, predictor_step
+from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innovation_filter_step, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.sim import offline
@@ -477,26 +478,14 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                         h_head += 1
                 # e_p(t_m - tau) = s(t_m) - a_p(t_m - tau), the prediction made for the measurement's time
                 err = raw if filtered else inj
-                tq = t_m - tau
-                if tq <= hist_t[h_head]:
+                jh, w, exact = history_position(hist_t, h_head, h_tail, t_m - tau)
+                if exact:
                     for j in range(8):
-                        err[j] = ci_s[j] - hist_s[h_head, j]
-                elif tq >= hist_t[h_tail - 1]:
-                    for j in range(8):
-                        err[j] = ci_s[j] - hist_s[h_tail - 1, j]
+                        err[j] = ci_s[j] - hist_s[jh, j]
                 else:
-                    lo, hi = h_head, h_tail  # bisect_right
-                    while lo < hi:
-                        mid = (lo + hi) // 2
-                        if tq < hist_t[mid]:
-                            hi = mid
-                        else:
-                            lo = mid + 1
-                    t0, t1 = hist_t[lo - 1], hist_t[lo]
-                    w = (tq - t0) / (t1 - t0) if t1 > t0 else 1.0
                     for j in range(8):
-                        a0 = hist_s[lo - 1, j]
-                        err[j] = ci_s[j] - (a0 + w * (hist_s[lo, j] - a0))
+                        a0 = hist_s[jh - 1, j]
+                        err[j] = ci_s[j] - (a0 + w * (hist_s[jh, j] - a0))
                 for j in range(8):
                     fed[j] = ap[j]
                 k = ground.k
