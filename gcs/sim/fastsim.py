@@ -88,7 +88,7 @@ from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innov
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.sim import offline
-from gcs.sim.offline import SimulationConfig, SimulationResult, series_row
+from gcs.sim.offline import SimulationConfig, SimulationResult, measured_reduced_state, series_row
 from sitl_vehicle import dynamics, onboard
 from sitl_vehicle.dynamics import CRASH_NONE, RigidBody, crash_reason, plant_step, rigid_body
 from sitl_vehicle.onboard import (
@@ -324,6 +324,31 @@ def _open_loop_predict(
 
 
 @njit(cache=True)
+def _add_python_noise(meas: np.ndarray, sigma_pos: float, sigma_vel: float, uniforms: np.ndarray, n_uniform: int,
+                      gauss_next: float, has_gauss_next: bool) -> tuple:
+    """What ``offline._ReferenceLoop.measure`` adds: random.Random.gauss (Box-Muller in pairs) on the uniforms.
+
+    Positions (z, x, y) get sigma_pos [m], velocities (dz, dx, dy) sigma_vel [m/s], in that order.
+    Returns the stream's new (position, cached second normal, whether it is cached).
+    """
+    for q in range(6):
+        if has_gauss_next:
+            z = gauss_next
+            has_gauss_next = False
+        else:
+            x2pi = uniforms[n_uniform] * _TWOPI
+            g2rad = math.sqrt(-2.0 * math.log(1.0 - uniforms[n_uniform + 1]))
+            n_uniform += 2
+            z = math.cos(x2pi) * g2rad
+            gauss_next = math.sin(x2pi) * g2rad
+            has_gauss_next = True
+        j = (0, 4, 5, 2, 6, 7)[q]
+        sigma = sigma_pos if q < 3 else sigma_vel
+        meas[j] += 0.0 + z * sigma  # rng.gauss(0.0, sigma) = 0.0 + z sigma
+    return n_uniform, gauss_next, has_gauss_next
+
+
+@njit(cache=True)
 def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTimes, plant: RigidBody,
             believed: OnboardBody, gains: AttitudeGains, uniforms: np.ndarray, jitter_u: np.ndarray,
             rows: np.ndarray) -> tuple:
@@ -400,24 +425,12 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     for i in range(run.steps):
         t = i * dt
         if i % run.every == 0:
-            # measured_reduced_state: (z, psi, dz, dpsi, x, y, dx, dy)
-            meas[0], meas[1], meas[2], meas[3] = x[2], x[8], x[5], x[11]
-            meas[4], meas[5], meas[6], meas[7] = x[0], x[1], x[3], x[4]
+            measured = measured_reduced_state(x)  # (z, psi, dz, dpsi, x, y, dx, dy)
+            for j in range(8):
+                meas[j] = measured[j]
             if run.noisy:
-                for q in range(6):
-                    if has_gauss_next:
-                        z = gauss_next
-                        has_gauss_next = False
-                    else:
-                        x2pi = uniforms[n_uniform] * _TWOPI
-                        g2rad = math.sqrt(-2.0 * math.log(1.0 - uniforms[n_uniform + 1]))
-                        n_uniform += 2
-                        z = math.cos(x2pi) * g2rad
-                        gauss_next = math.sin(x2pi) * g2rad
-                        has_gauss_next = True
-                    j = (0, 4, 5, 2, 6, 7)[q]
-                    sigma = link.noise_pos_m if q < 3 else link.noise_vel_m_s
-                    meas[j] += 0.0 + z * sigma
+                n_uniform, gauss_next, has_gauss_next = _add_python_noise(
+                    meas, link.noise_pos_m, link.noise_vel_m_s, uniforms, n_uniform, gauss_next, has_gauss_next)
             # downlink
             dl_t[dl_tail] = t + link.down_delay_s
             for j in range(8):

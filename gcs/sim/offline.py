@@ -182,10 +182,6 @@ def series_row(t: float, state, desired_now, fed, roll_cmd: float, pitch_cmd: fl
     )
 
 
-#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (series_row,)
-
-
 def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.controller.AttitudeCommand
     """The vehicle-side view of a ground command (the wire, without MAVLink)."""
     return AttitudeTarget(
@@ -198,9 +194,13 @@ def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.co
     )
 
 
-def measured_reduced_state(state: list[float]) -> list[float]:
-    """The paper's measured states (z, psi, dz, dpsi, x, y, dx, dy) from the full state."""
-    return [state[2], state[8], state[5], state[11], state[0], state[1], state[3], state[4]]
+def measured_reduced_state(state) -> tuple:
+    """The paper's measured states (z, psi, dz, dpsi, x, y, dx, dy) from the full state (leaf function)."""
+    return (state[2], state[8], state[5], state[11], state[0], state[1], state[3], state[4])
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (series_row, measured_reduced_state)
 
 
 #: The failure text when the ground's law hits Assumption 5 (the vehicle's own reasons: dynamics.crash_reason).
@@ -247,7 +247,7 @@ class _ReferenceLoop:
 
     def measure(self) -> list[float]:
         """The reduced state as the vehicle reports it (with the configured Gaussian noise)."""
-        measured = measured_reduced_state(self.state)
+        measured = list(measured_reduced_state(self.state))
         if self.noisy:
             cfg, rng = self.config, self.rng
             for j in (0, 4, 5):
