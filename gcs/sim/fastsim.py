@@ -349,6 +349,88 @@ def _add_python_noise(meas: np.ndarray, sigma_pos: float, sigma_vel: float, unif
 
 
 @njit(cache=True)
+def _downlink(t: float, delay_s: float, meas: np.ndarray, dl_t: np.ndarray, dl_s: np.ndarray, head: int, tail: int,
+              received: np.ndarray, received_t: float, first: bool) -> tuple:
+    """Queue this tick's measurement (arriving delay_s later) and take the latest that has arrived by t.
+
+    ``received`` (8) and ``received_t`` keep the measurement in use: the latest arrival, on the first
+    tick the measurement itself.  Returns (head, tail, received_t).
+    """
+    dl_t[tail] = t + delay_s
+    for j in range(8):
+        dl_s[tail, j] = meas[j]
+    tail += 1
+    latest = -1
+    while head < tail and dl_t[head] <= t + 1e-9:
+        latest = head
+        head += 1
+    if latest >= 0:
+        received_t = dl_t[latest]
+        for j in range(8):
+            received[j] = dl_s[latest, j]
+    elif first:
+        received_t = t
+        for j in range(8):
+            received[j] = meas[j]
+    return head, tail, received_t
+
+
+@njit(cache=True)
+def _deliver(t: float, ul_t: np.ndarray, ul_c: np.ndarray, head: int, tail: int, ref: np.ndarray, ref_has: bool,
+             ref_at: float, gap_s: float) -> tuple:
+    """The vehicle takes the setpoints that have arrived by t (AttitudeReference.receive, rates given, unstamped).
+
+    ``ul_c`` rows: roll, pitch, yaw, 3 Euler rates, thrust_accel, yaw_accel; ``ref``: angles,
+    rates, accels (3 each), thrust_accel, yaw_accel.  Returns (head, ref_has, ref_at).
+    """
+    while head < tail and ul_t[head] <= t + 1e-9:
+        c = ul_c[head]
+        head += 1
+        dt, fresh, same_instant = differencing_interval(ref_has, t - ref_at, False, 0.0, gap_s)
+        for j in range(3):
+            if fresh:
+                acc = (c[3 + j] - ref[3 + j]) / dt
+            elif same_instant:
+                acc = ref[6 + j]  # a second setpoint in the same instant keeps the accelerations
+            else:
+                acc = 0.0
+            ref[6 + j] = acc
+            ref[j] = c[j]
+            ref[3 + j] = c[3 + j]
+        ref[9], ref[10] = c[6], c[7]
+        ref_at = t
+        ref_has = True
+    return head, ref_has, ref_at
+
+
+@njit(cache=True)
+def _remember(t: float, ap: tuple, hist_t: np.ndarray, hist_s: np.ndarray, head: int, tail: int,
+              keep_from: float) -> tuple:
+    """Append the prediction a_p(t) to the history, forgetting what is older than keep_from; (head, tail)."""
+    hist_t[tail] = t
+    for j in range(8):
+        hist_s[tail, j] = ap[j]
+    tail += 1
+    while tail - head > 2 and hist_t[head + 1] < keep_from:  # StatePredictor keeps a second of slack
+        head += 1
+    return head, tail
+
+
+@njit(cache=True)
+def _prediction_error(s: np.ndarray, t_query: float, hist_t: np.ndarray, hist_s: np.ndarray, head: int, tail: int,
+                      out: np.ndarray) -> None:
+    """out = s - a_p(t_query), the prediction interpolated in the history (StatePredictor.prediction_at)."""
+    jh, w, exact = history_position(hist_t, head, tail, t_query)
+    if exact:
+        for j in range(8):
+            out[j] = s[j] - hist_s[jh, j]
+    else:
+        for j in range(8):
+            a0 = hist_s[jh - 1, j]
+            out[j] = s[j] - (a0 + w * (hist_s[jh, j] - a0))
+
+
+@njit(cache=True)
 def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTimes, plant: RigidBody,
             believed: OnboardBody, gains: AttitudeGains, uniforms: np.ndarray, jitter_u: np.ndarray,
             rows: np.ndarray) -> tuple:
@@ -431,23 +513,8 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             if run.noisy:
                 n_uniform, gauss_next, has_gauss_next = _add_python_noise(
                     meas, link.noise_pos_m, link.noise_vel_m_s, uniforms, n_uniform, gauss_next, has_gauss_next)
-            # downlink
-            dl_t[dl_tail] = t + link.down_delay_s
-            for j in range(8):
-                dl_s[dl_tail, j] = meas[j]
-            dl_tail += 1
-            latest = -1
-            while dl_head < dl_tail and dl_t[dl_head] <= t + 1e-9:
-                latest = dl_head
-                dl_head += 1
-            if latest >= 0:
-                ci_t = dl_t[latest]
-                for j in range(8):
-                    ci_s[j] = dl_s[latest, j]
-            elif i == 0:
-                ci_t = t
-                for j in range(8):
-                    ci_s[j] = meas[j]
+            dl_head, dl_tail, ci_t = _downlink(t, link.down_delay_s, meas, dl_t, dl_s, dl_head, dl_tail, ci_s, ci_t,
+                                               i == 0)
             t_m = ci_t - link.stamp_offset_s  # 0 with measure_delay: stamped by arrival
             # ---- GroundController.update(t, ci_s, measured_time=t_m)
             if not has_last_t:  # reset: seed the prediction with the measurement
@@ -482,23 +549,9 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                             inj[j] = inj_f[j]
                             inj_rate[j] = rate_f[j]
                     p_time += dtc
-                    hist_t[h_tail] = p_time
-                    for j in range(8):
-                        hist_s[h_tail, j] = ap[j]
-                    h_tail += 1
-                    keep_from = p_time - tau - 1.0  # a second of slack for late measurements
-                    while h_tail - h_head > 2 and hist_t[h_head + 1] < keep_from:
-                        h_head += 1
+                    h_head, h_tail = _remember(p_time, ap, hist_t, hist_s, h_head, h_tail, p_time - tau - 1.0)
                 # e_p(t_m - tau) = s(t_m) - a_p(t_m - tau), the prediction made for the measurement's time
-                err = raw if filtered else inj
-                jh, w, exact = history_position(hist_t, h_head, h_tail, t_m - tau)
-                if exact:
-                    for j in range(8):
-                        err[j] = ci_s[j] - hist_s[jh, j]
-                else:
-                    for j in range(8):
-                        a0 = hist_s[jh - 1, j]
-                        err[j] = ci_s[j] - (a0 + w * (hist_s[jh, j] - a0))
+                _prediction_error(ci_s, t_m - tau, hist_t, hist_s, h_head, h_tail, raw if filtered else inj)
                 for j in range(8):
                     fed[j] = ap[j]
                 k = ground.k
@@ -558,24 +611,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             for j in range(len(r)):
                 rows[row, j] = r[j]
             row += 1
-        # the vehicle takes the setpoints that have arrived (AttitudeReference.receive with the rates given)
-        while ul_head < ul_tail and ul_t[ul_head] <= t + 1e-9:
-            c = ul_c[ul_head]
-            ul_head += 1
-            dtr, fresh, same_instant = differencing_interval(ref_has, t - ref_at, False, 0.0, gap)
-            for j in range(3):
-                if fresh:
-                    acc = (c[3 + j] - ref[3 + j]) / dtr
-                elif same_instant:
-                    acc = ref[6 + j]  # a second setpoint in the same instant keeps the accelerations
-                else:
-                    acc = 0.0
-                ref[6 + j] = acc
-                ref[j] = c[j]
-                ref[3 + j] = c[3 + j]
-            ref[9], ref[10] = c[6], c[7]
-            ref_at = t
-            ref_has = True
+        ul_head, ref_has, ref_at = _deliver(t, ul_t, ul_c, ul_head, ul_tail, ref, ref_has, ref_at, gap)
         if ref_has:
             angles, rates, accels = (ref[0], ref[1], ref[2]), (ref[3], ref[4], ref[5]), (ref[6], ref[7], ref[8])
             if link.attitude_tc_s > 0.0:  # FirstOrderShaping (beyond the paper)
