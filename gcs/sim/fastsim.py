@@ -15,11 +15,14 @@ tuples, listed in each module's ``LEAVES``):
 * mission (17): :func:`gcs.control.trajectory.lemniscate_setpoint`;
 * the time-series row (columns: :data:`gcs.report.metrics.COLUMNS`): :func:`gcs.sim.offline.series_row`.
 
+The setpoint differencing rule is :func:`sitl_vehicle.onboard.differencing_interval`
+(the kernel takes the subset of :class:`sitl_vehicle.onboard.AttitudeReference`
+the offline loop uses: rates always given, no sender stamps).
+
 What stays here is the loop's bookkeeping, on arrays: the link queues, the
-predictor's history and its interpolation, the onboard setpoint
-differencing (the subset of :class:`sitl_vehicle.onboard.AttitudeReference`
-the offline loop uses: rates always given, no sender stamps), Python's
-Gaussian noise, and the open-loop (``fsa``) prediction, which the reference
+predictor's history (looked up by :func:`gcs.control.predictor.history_position`),
+Python's Gaussian noise, and the
+open-loop (``fsa``) prediction, which the reference
 evaluates with numpy (:class:`gcs.control.predictor.OpenLoopPredictor`) and
 this module as a loop with numpy's pairwise summation, bit for bit.
 
@@ -81,14 +84,22 @@ from numba.extending import register_jitable
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
 from gcs.control.backstepping import smooth_backstepping
 from gcs.control.controller import shape_command
-from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, predictor_step
+from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innovation_filter_step, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.sim import offline
-from gcs.sim.offline import SimulationConfig, SimulationResult, series_row
+from gcs.sim.offline import SimulationConfig, SimulationResult, measured_reduced_state, series_row
 from sitl_vehicle import dynamics, onboard
 from sitl_vehicle.dynamics import CRASH_NONE, RigidBody, crash_reason, plant_step, rigid_body
-from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_gains, attitude_law, first_order_lag, onboard_body
+from sitl_vehicle.onboard import (
+    AttitudeGains,
+    OnboardBody,
+    attitude_gains,
+    attitude_law,
+    differencing_interval,
+    first_order_lag,
+    onboard_body,
+)
 
 #: The modules whose leaf functions the kernel compiles.
 LEAF_MODULES = (reduced_model, trajectory, predictor, backstepping, controller, dynamics, onboard, offline)
@@ -144,6 +155,7 @@ class GroundPlan(NamedTuple):
     b: tuple  # b_1..b_8 of eq. (15)
     c: tuple  # c_1..c_8 of eq. (15)
     bias_gains: tuple  # l for (z, psi, x, y) (zeros without bias estimation)
+    filter_hz: float  # cut-off of the injection's low-pass [Hz] (0: the paper's predictor)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -312,6 +324,113 @@ def _open_loop_predict(
 
 
 @njit(cache=True)
+def _add_python_noise(meas: np.ndarray, sigma_pos: float, sigma_vel: float, uniforms: np.ndarray, n_uniform: int,
+                      gauss_next: float, has_gauss_next: bool) -> tuple:
+    """What ``offline._ReferenceLoop.measure`` adds: random.Random.gauss (Box-Muller in pairs) on the uniforms.
+
+    Positions (z, x, y) get sigma_pos [m], velocities (dz, dx, dy) sigma_vel [m/s], in that order.
+    Returns the stream's new (position, cached second normal, whether it is cached).
+    """
+    for q in range(6):
+        if has_gauss_next:
+            z = gauss_next
+            has_gauss_next = False
+        else:
+            x2pi = uniforms[n_uniform] * _TWOPI
+            g2rad = math.sqrt(-2.0 * math.log(1.0 - uniforms[n_uniform + 1]))
+            n_uniform += 2
+            z = math.cos(x2pi) * g2rad
+            gauss_next = math.sin(x2pi) * g2rad
+            has_gauss_next = True
+        j = (0, 4, 5, 2, 6, 7)[q]
+        sigma = sigma_pos if q < 3 else sigma_vel
+        meas[j] += 0.0 + z * sigma  # rng.gauss(0.0, sigma) = 0.0 + z sigma
+    return n_uniform, gauss_next, has_gauss_next
+
+
+@njit(cache=True)
+def _downlink(t: float, delay_s: float, meas: np.ndarray, dl_t: np.ndarray, dl_s: np.ndarray, head: int, tail: int,
+              received: np.ndarray, received_t: float, first: bool) -> tuple:
+    """Queue this tick's measurement (arriving delay_s later) and take the latest that has arrived by t.
+
+    ``received`` (8) and ``received_t`` keep the measurement in use: the latest arrival, on the first
+    tick the measurement itself.  Returns (head, tail, received_t).
+    """
+    dl_t[tail] = t + delay_s
+    for j in range(8):
+        dl_s[tail, j] = meas[j]
+    tail += 1
+    latest = -1
+    while head < tail and dl_t[head] <= t + 1e-9:
+        latest = head
+        head += 1
+    if latest >= 0:
+        received_t = dl_t[latest]
+        for j in range(8):
+            received[j] = dl_s[latest, j]
+    elif first:
+        received_t = t
+        for j in range(8):
+            received[j] = meas[j]
+    return head, tail, received_t
+
+
+@njit(cache=True)
+def _deliver(t: float, ul_t: np.ndarray, ul_c: np.ndarray, head: int, tail: int, ref: np.ndarray, ref_has: bool,
+             ref_at: float, gap_s: float) -> tuple:
+    """The vehicle takes the setpoints that have arrived by t (AttitudeReference.receive, rates given, unstamped).
+
+    ``ul_c`` rows: roll, pitch, yaw, 3 Euler rates, thrust_accel, yaw_accel; ``ref``: angles,
+    rates, accels (3 each), thrust_accel, yaw_accel.  Returns (head, ref_has, ref_at).
+    """
+    while head < tail and ul_t[head] <= t + 1e-9:
+        c = ul_c[head]
+        head += 1
+        dt, fresh, same_instant = differencing_interval(ref_has, t - ref_at, False, 0.0, gap_s)
+        for j in range(3):
+            if fresh:
+                acc = (c[3 + j] - ref[3 + j]) / dt
+            elif same_instant:
+                acc = ref[6 + j]  # a second setpoint in the same instant keeps the accelerations
+            else:
+                acc = 0.0
+            ref[6 + j] = acc
+            ref[j] = c[j]
+            ref[3 + j] = c[3 + j]
+        ref[9], ref[10] = c[6], c[7]
+        ref_at = t
+        ref_has = True
+    return head, ref_has, ref_at
+
+
+@njit(cache=True)
+def _remember(t: float, ap: tuple, hist_t: np.ndarray, hist_s: np.ndarray, head: int, tail: int,
+              keep_from: float) -> tuple:
+    """Append the prediction a_p(t) to the history, forgetting what is older than keep_from; (head, tail)."""
+    hist_t[tail] = t
+    for j in range(8):
+        hist_s[tail, j] = ap[j]
+    tail += 1
+    while tail - head > 2 and hist_t[head + 1] < keep_from:  # StatePredictor keeps a second of slack
+        head += 1
+    return head, tail
+
+
+@njit(cache=True)
+def _prediction_error(s: np.ndarray, t_query: float, hist_t: np.ndarray, hist_s: np.ndarray, head: int, tail: int,
+                      out: np.ndarray) -> None:
+    """out = s - a_p(t_query), the prediction interpolated in the history (StatePredictor.prediction_at)."""
+    jh, w, exact = history_position(hist_t, head, tail, t_query)
+    if exact:
+        for j in range(8):
+            out[j] = s[j] - hist_s[jh, j]
+    else:
+        for j in range(8):
+            a0 = hist_s[jh - 1, j]
+            out[j] = s[j] - (a0 + w * (hist_s[jh, j] - a0))
+
+
+@njit(cache=True)
 def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTimes, plant: RigidBody,
             believed: OnboardBody, gains: AttitudeGains, uniforms: np.ndarray, jitter_u: np.ndarray,
             rows: np.ndarray) -> tuple:
@@ -354,6 +473,9 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     inj = np.zeros(8)
+    filtered = ground.filter_hz > 0.0
+    raw = np.zeros(8)  # with the low-pass: the unfiltered e_p(t_m - tau) ...
+    inj_rate = np.zeros(8)  # ... and the filter's rate state
     bias = (0.0, 0.0, 0.0, 0.0)  # estimated acceleration bias (z, psi, x, y), beyond the paper
     p_att = (0.0, 0.0)  # predicted (roll, pitch) of the lagging vehicle, beyond the paper
     p_time = 0.0
@@ -385,41 +507,14 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     for i in range(run.steps):
         t = i * dt
         if i % run.every == 0:
-            # measured_reduced_state: (z, psi, dz, dpsi, x, y, dx, dy)
-            meas[0], meas[1], meas[2], meas[3] = x[2], x[8], x[5], x[11]
-            meas[4], meas[5], meas[6], meas[7] = x[0], x[1], x[3], x[4]
-            if run.noisy:
-                for q in range(6):
-                    if has_gauss_next:
-                        z = gauss_next
-                        has_gauss_next = False
-                    else:
-                        x2pi = uniforms[n_uniform] * _TWOPI
-                        g2rad = math.sqrt(-2.0 * math.log(1.0 - uniforms[n_uniform + 1]))
-                        n_uniform += 2
-                        z = math.cos(x2pi) * g2rad
-                        gauss_next = math.sin(x2pi) * g2rad
-                        has_gauss_next = True
-                    j = (0, 4, 5, 2, 6, 7)[q]
-                    sigma = link.noise_pos_m if q < 3 else link.noise_vel_m_s
-                    meas[j] += 0.0 + z * sigma
-            # downlink
-            dl_t[dl_tail] = t + link.down_delay_s
+            measured = measured_reduced_state(x)  # (z, psi, dz, dpsi, x, y, dx, dy)
             for j in range(8):
-                dl_s[dl_tail, j] = meas[j]
-            dl_tail += 1
-            latest = -1
-            while dl_head < dl_tail and dl_t[dl_head] <= t + 1e-9:
-                latest = dl_head
-                dl_head += 1
-            if latest >= 0:
-                ci_t = dl_t[latest]
-                for j in range(8):
-                    ci_s[j] = dl_s[latest, j]
-            elif i == 0:
-                ci_t = t
-                for j in range(8):
-                    ci_s[j] = meas[j]
+                meas[j] = measured[j]
+            if run.noisy:
+                n_uniform, gauss_next, has_gauss_next = _add_python_noise(
+                    meas, link.noise_pos_m, link.noise_vel_m_s, uniforms, n_uniform, gauss_next, has_gauss_next)
+            dl_head, dl_tail, ci_t = _downlink(t, link.down_delay_s, meas, dl_t, dl_s, dl_head, dl_tail, ci_s, ci_t,
+                                               i == 0)
             t_m = ci_t - link.stamp_offset_s  # 0 with measure_delay: stamped by arrival
             # ---- GroundController.update(t, ci_s, measured_time=t_m)
             if not has_last_t:  # reset: seed the prediction with the measurement
@@ -427,6 +522,8 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                 ap = (ci_s[0], ci_s[1], ci_s[2], ci_s[3], ci_s[4], ci_s[5], ci_s[6], ci_s[7])
                 for j in range(8):
                     inj[j] = 0.0
+                    raw[j] = 0.0
+                    inj_rate[j] = 0.0
                     hist_s[0, j] = ci_s[j]
                 bias = (0.0, 0.0, 0.0, 0.0)
                 p_att = (0.0, 0.0)
@@ -446,35 +543,15 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     ap, bias, p_att = predictor_step(  # eq. (7)
                         ap, inj, bias, lu0, lu1, lu2, lu3, p_att[0], p_att[1], ground.k, ground.predictor_lag_s,
                         g_c, dtc, run.has_bias, ground.bias_gains)
+                    if filtered:  # the injection's low-pass (beyond the paper), toward the raw error held
+                        inj_f, rate_f = innovation_filter_step(inj, inj_rate, raw, ground.filter_hz, dtc)
+                        for j in range(8):
+                            inj[j] = inj_f[j]
+                            inj_rate[j] = rate_f[j]
                     p_time += dtc
-                    hist_t[h_tail] = p_time
-                    for j in range(8):
-                        hist_s[h_tail, j] = ap[j]
-                    h_tail += 1
-                    keep_from = p_time - tau - 1.0  # a second of slack for late measurements
-                    while h_tail - h_head > 2 and hist_t[h_head + 1] < keep_from:
-                        h_head += 1
+                    h_head, h_tail = _remember(p_time, ap, hist_t, hist_s, h_head, h_tail, p_time - tau - 1.0)
                 # e_p(t_m - tau) = s(t_m) - a_p(t_m - tau), the prediction made for the measurement's time
-                tq = t_m - tau
-                if tq <= hist_t[h_head]:
-                    for j in range(8):
-                        inj[j] = ci_s[j] - hist_s[h_head, j]
-                elif tq >= hist_t[h_tail - 1]:
-                    for j in range(8):
-                        inj[j] = ci_s[j] - hist_s[h_tail - 1, j]
-                else:
-                    lo, hi = h_head, h_tail  # bisect_right
-                    while lo < hi:
-                        mid = (lo + hi) // 2
-                        if tq < hist_t[mid]:
-                            hi = mid
-                        else:
-                            lo = mid + 1
-                    t0, t1 = hist_t[lo - 1], hist_t[lo]
-                    w = (tq - t0) / (t1 - t0) if t1 > t0 else 1.0
-                    for j in range(8):
-                        a0 = hist_s[lo - 1, j]
-                        inj[j] = ci_s[j] - (a0 + w * (hist_s[lo, j] - a0))
+                _prediction_error(ci_s, t_m - tau, hist_t, hist_s, h_head, h_tail, raw if filtered else inj)
                 for j in range(8):
                     fed[j] = ap[j]
                 k = ground.k
@@ -534,25 +611,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             for j in range(len(r)):
                 rows[row, j] = r[j]
             row += 1
-        # the vehicle takes the setpoints that have arrived (AttitudeReference.receive with the rates given)
-        while ul_head < ul_tail and ul_t[ul_head] <= t + 1e-9:
-            c = ul_c[ul_head]
-            ul_head += 1
-            dtr = t - ref_at
-            fresh = ref_has and 1e-5 < dtr <= gap
-            for j in range(3):
-                if fresh:
-                    acc = (c[3 + j] - ref[3 + j]) / dtr
-                elif ref_has and dtr <= 1e-5:
-                    acc = ref[6 + j]  # a second setpoint in the same instant keeps the accelerations
-                else:
-                    acc = 0.0
-                ref[6 + j] = acc
-                ref[j] = c[j]
-                ref[3 + j] = c[3 + j]
-            ref[9], ref[10] = c[6], c[7]
-            ref_at = t
-            ref_has = True
+        ul_head, ref_has, ref_at = _deliver(t, ul_t, ul_c, ul_head, ul_tail, ref, ref_has, ref_at, gap)
         if ref_has:
             angles, rates, accels = (ref[0], ref[1], ref[2]), (ref[3], ref[4], ref[5]), (ref[6], ref[7], ref[8])
             if link.attitude_tc_s > 0.0:  # FirstOrderShaping (beyond the paper)
@@ -603,6 +662,7 @@ MODELLED_FIELDS = {
         "jitter_s",
         "measure_delay",
         "attitude_tc_s",
+        "measurement_stamps",
         "seed",
         "vehicle",
         "onboard",
@@ -618,6 +678,7 @@ MODELLED_FIELDS = {
         "estimate_bias",
         "bias_gains",
         "attitude_lag_s",
+        "measurement_filter_hz",
     },
     "SafetyLimits": {"max_tilt_rad", "max_up_accel_m_s2"},
     "BacksteppingGains": {"b", "c"},
@@ -721,7 +782,8 @@ def pack(config: SimulationConfig) -> KernelArgs:
         run=RunPlan(steps, every, fed_mode, ctrl.yaw_mode == "paper", bool(noisy), bool(has_bias)),
         link=LinkPlan(*_floats((
             dt, config.plant_delay_s, config.downlink_delay_s, config.noise_pos_m, config.noise_vel_m_s,
-            0.0 if config.measure_delay else config.downlink_delay_s, config.jitter_s, config.attitude_tc_s,
+            0.0 if config.measure_delay or config.measurement_stamps == "arrival" else config.downlink_delay_s,
+            config.jitter_s, config.attitude_tc_s,
             config.onboard.derivative_gap_s,
         ))),
         ground=GroundPlan(
@@ -732,6 +794,7 @@ def pack(config: SimulationConfig) -> KernelArgs:
             b=_floats(ctrl.gains.b),
             c=_floats(ctrl.gains.c),
             bias_gains=_floats(bias_gains if has_bias else (0.0,) * 4),
+            filter_hz=float(ctrl.measurement_filter_hz if fed_mode == FED_PREDICTOR else 0.0),
         ),
         mission=MissionTimes(*_floats(mission)),
         plant=RigidBody(*_floats(rigid_body(config.vehicle.with_mass_error(config.mass_error)))),

@@ -5,9 +5,13 @@ loop (2)-(3) at the same rate, the ground law (15) whose outputs reach the
 vehicle tau seconds later, and the predictor (7) feeding the law.  The
 ground side is :class:`gcs.control.controller.GroundController`, the vehicle side
 :mod:`sitl_vehicle.dynamics` and :mod:`sitl_vehicle.onboard`: the same
-objects the MAVLink processes use.
+objects the MAVLink processes use.  The vehicle's step is
+:func:`sitl_vehicle.dynamics.plant_step` (eq. 1 by RK4, ground contact, crash
+checks), the one the emulated vehicle and the compiled engine
+(:mod:`gcs.sim.fastsim`) take too; each control tick's row of the time
+series is :func:`series_row` (columns: :data:`gcs.report.metrics.COLUMNS`).
 
-This module is the only part of ``gcs`` that imports ``sitl_vehicle``.
+Together with :mod:`gcs.sim.fastsim`, the only part of ``gcs`` that imports ``sitl_vehicle``.
 """
 
 from __future__ import annotations
@@ -178,10 +182,6 @@ def series_row(t: float, state, desired_now, fed, roll_cmd: float, pitch_cmd: fl
     )
 
 
-#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (series_row,)
-
-
 def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.controller.AttitudeCommand
     """The vehicle-side view of a ground command (the wire, without MAVLink)."""
     return AttitudeTarget(
@@ -194,9 +194,13 @@ def target_from_command(cmd) -> AttitudeTarget:  # noqa: ANN001 - gcs.control.co
     )
 
 
-def measured_reduced_state(state: list[float]) -> list[float]:
-    """The paper's measured states (z, psi, dz, dpsi, x, y, dx, dy) from the full state."""
-    return [state[2], state[8], state[5], state[11], state[0], state[1], state[3], state[4]]
+def measured_reduced_state(state) -> tuple:
+    """The paper's measured states (z, psi, dz, dpsi, x, y, dx, dy) from the full state (leaf function)."""
+    return (state[2], state[8], state[5], state[11], state[0], state[1], state[3], state[4])
+
+
+#: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
+LEAVES = (series_row, measured_reduced_state)
 
 
 #: The failure text when the ground's law hits Assumption 5 (the vehicle's own reasons: dynamics.crash_reason).
@@ -243,7 +247,7 @@ class _ReferenceLoop:
 
     def measure(self) -> list[float]:
         """The reduced state as the vehicle reports it (with the configured Gaussian noise)."""
-        measured = measured_reduced_state(self.state)
+        measured = list(measured_reduced_state(self.state))
         if self.noisy:
             cfg, rng = self.config, self.rng
             for j in (0, 4, 5):
