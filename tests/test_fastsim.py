@@ -248,16 +248,36 @@ def test_sweep_cli_batch(tmp_path, capsys):
     assert "Monte Carlo: 4 scenarios" in (out / "batch.md").read_text()
 
 
-def test_simulate_cli_engine_fast(tmp_path, capsys):
+def test_simulate_cli_engines(tmp_path, capsys):
+    """The default (auto) is the compiled engine where it models the run; reference on request; the same result."""
     out = tmp_path / "sim"
     args = ["simulate", "--duration", "1", "--no-figures", "--quiet", "--out", str(out)]
-    assert main([*args, "--engine", "fast"]) == 0
-    fast = json.loads((out / "summary.json").read_text())
-    assert fast["engine"] == "fast"
     assert main(args) == 0
+    auto = json.loads((out / "summary.json").read_text())
+    assert auto["engine"] == "fast"
+    assert main([*args, "--engine", "reference"]) == 0
     ref = json.loads((out / "summary.json").read_text())
     assert ref["engine"] == "reference"
-    assert math.isclose(fast["max_tilt_deg"], ref["max_tilt_deg"], rel_tol=1e-12)
+    assert math.isclose(auto["max_tilt_deg"], ref["max_tilt_deg"], rel_tol=1e-12)
+    assert auto["rms_position_error_m"] == ref["rms_position_error_m"]
+
+
+def test_simulate_cli_auto_falls_back_with_a_note_and_fast_refuses(tmp_path, capsys, monkeypatch):
+    """A configuration the compiled engine does not model: auto says so in one line and runs the reference."""
+    from gcs.sim import fastsim
+
+    def refuse(config):  # noqa: ANN001
+        raise NotImplementedError("gcs.sim.fastsim does not model X.y = 1")
+
+    monkeypatch.setattr(fastsim, "check_modelled", refuse)
+    out = tmp_path / "sim"
+    args = ["simulate", "--duration", "0.5", "--no-figures", "--out", str(out)]
+    assert main(args) == 0
+    assert json.loads((out / "summary.json").read_text())["engine"] == "reference"
+    err = capsys.readouterr().err
+    assert "gcs: note: the reference engine runs this configuration (gcs.sim.fastsim does not model X.y = 1)" in err
+    assert main([*args, "--engine", "fast"]) == 2
+    assert "gcs: error: --engine fast: gcs.sim.fastsim does not model X.y = 1" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------- the full mission

@@ -58,10 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true", help="no progress display")
     sim.add_argument(
         "--engine",
-        choices=("reference", "fast"),
-        default="reference",
-        help="reference: the scalar Python path; fast: the compiled twin (gcs.sim.fastsim, same results) "
-        "(default reference)",
+        choices=("auto", "reference", "fast"),
+        default="auto",
+        help="auto: the compiled engine (gcs.sim.fastsim, the same results to the bit) whenever it models the "
+        "configuration, else the reference path with a one-line note; reference: the scalar Python path; "
+        "fast: the compiled engine or an error (default auto)",
     )
     add_vehicle_options(sim)
 

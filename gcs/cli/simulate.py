@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from gcs.cli.options import Progress, simulation_config
@@ -25,18 +26,43 @@ def identified_lag(series, columns, delay_s: float, window: tuple[float, float] 
     return None if est is None else est.as_dict()
 
 
+def choose_engine(config, requested: str, quiet: bool = False):  # noqa: ANN001, ANN201 - (simulate, name)
+    """The simulate function for ``--engine`` and its name (``fast`` or ``reference``).
+
+    ``auto`` takes the compiled engine whenever it models the configuration and says in one line why not
+    otherwise; the first use on a machine compiles it (a progress line says so), later runs load numba's
+    cache.  ``fast`` raises ``ValueError`` (one line) for a configuration it does not model.
+    """
+    if requested == "reference":
+        from gcs.sim.offline import simulate
+
+        return simulate, "reference"
+    try:
+        from gcs.sim import fastsim
+
+        fastsim.check_modelled(config)
+    except (ImportError, NotImplementedError) as exc:
+        if requested == "fast":
+            raise ValueError(f"--engine fast: {exc}") from None
+        if not quiet:
+            print(f"gcs: note: the reference engine runs this configuration ({exc})", file=sys.stderr)
+        from gcs.sim.offline import simulate
+
+        return simulate, "reference"
+    if not quiet and not fastsim.kernel_cached():
+        print("gcs: compiling the fast engine (first run on this machine, ~10-20 s; cached for later runs)",
+              file=sys.stderr, flush=True)
+    return fastsim.simulate, "fast"
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``gcs simulate``: one offline run, results into --out."""
-    from gcs.sim.offline import COLUMNS, config_summary
-
-    if args.engine == "fast":
-        from gcs.sim.fastsim import simulate
-    else:
-        from gcs.sim.offline import simulate
     from gcs.report.results import write_figures, write_json, write_series
+    from gcs.sim.offline import COLUMNS, config_summary
 
     toml = load_toml(args.config)
     config = simulation_config(args, toml)
+    simulate, engine = choose_engine(config, args.engine, args.quiet)
     out = Path(args.out or "runs/simulate")
     out.mkdir(parents=True, exist_ok=True)
     label = f"simulate {config.controller.scheme} tau={config.controller.tau:g}s"
@@ -45,7 +71,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary.update(result.metrics.as_dict())
     summary["sim_wall_s"] = result.sim_wall_s
     summary["identified_attitude_lag"] = identified_lag(result.series, COLUMNS, config.plant_delay_s)
-    summary["engine"] = args.engine
+    summary["engine"] = engine
     summary["realtime_factor"] = result.series[-1, 0] / result.sim_wall_s if result.series.size else None
     summary.update(result.counters)
     write_series(out / "timeseries.csv", result.series, COLUMNS)

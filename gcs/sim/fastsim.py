@@ -847,6 +847,16 @@ def _drop_stale_cache() -> None:
         pass
 
 
+def kernel_cached() -> bool:
+    """Whether the kernel is compiled in this process or numba's on-disk cache holds it (no compile ahead)."""
+    if JIT_SECONDS is not None or _kernel.signatures:
+        return True
+    try:
+        return Path(_kernel._cache._cache_file._index_path).exists()
+    except AttributeError:  # another numba's internals: assume a compile
+        return False
+
+
 def warm_up() -> float:
     """Compile the kernel (or load it from numba's cache) for every scheme; return the seconds it took.
 
