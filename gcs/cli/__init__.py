@@ -82,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(batch.csv, batch.md, batch.png)",
     )
     sweep.add_argument("--seed", type=int, default=0, help="seed of the --batch scenarios (default 0)")
+    sweep.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                       help="run the --batch scenarios on this Dask distributed scheduler (pip install '.[cluster]'; "
+                       "its workers need this project installed); default: local worker processes (--jobs)")
+    sweep.add_argument("--resume", action="store_true",
+                       help="--batch: keep the scenarios already in OUT/batch-progress.csv (same plan), "
+                       "run the rest")
 
     from gcs.sim import compare  # the robustness comparison (beyond the paper)
 

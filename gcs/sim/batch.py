@@ -180,6 +180,7 @@ def simulate_batch(
     progress: ProgressFn | None = None,
     workers: int = 2,
     keep_series: bool = False,
+    on_results: Callable[[list[tuple[int, Any]]], None] | None = None,
 ) -> list[dict[str, Any]] | list[SimulationResult]:
     """Run every configuration on the compiled path (:func:`gcs.sim.fastsim.simulate`).
 
@@ -195,6 +196,8 @@ def simulate_batch(
     keep_series : bool
         Return full :class:`~gcs.sim.offline.SimulationResult` objects (time series
         included: 50 s at 1 kHz is 8 MB each) instead of metric rows.
+    on_results : callable, optional
+        Called with ``(position, value)`` pairs as each chunk finishes (for output written as it comes).
 
     Returns
     -------
@@ -213,8 +216,11 @@ def simulate_batch(
     workers = max(1, min(int(workers), total)) if total else 1
     if workers == 1:
         for n, item in enumerate(items, start=1):
-            for index, value in _run_chunk([item], keep_series):
+            chunk_results = _run_chunk([item], keep_series)
+            for index, value in chunk_results:
                 results[index] = value
+            if on_results is not None:
+                on_results(chunk_results)
             if progress is not None:
                 progress(n, total)
         return results
@@ -226,9 +232,12 @@ def simulate_batch(
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
-                for index, value in fut.result():
+                chunk_results = fut.result()
+                for index, value in chunk_results:
                     results[index] = value
                     done += 1
+                if on_results is not None:
+                    on_results(chunk_results)
             if progress is not None:
                 progress(done, total)
     return results

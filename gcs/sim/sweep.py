@@ -111,6 +111,7 @@ def _plot_sweep(rows: list[dict], path: Path) -> None:
 
 
 def _run_batch(args: argparse.Namespace, schemes: list[str], out: Path) -> int:
+    """``--batch N``: N random scenarios, locally or on a Dask cluster (``--scheduler``), resumable (``--resume``)."""
     from gcs.sim.batch import (
         ProgressBar,
         markdown_summary,
@@ -119,26 +120,51 @@ def _run_batch(args: argparse.Namespace, schemes: list[str], out: Path) -> int:
         simulate_batch,
         write_csv,
     )
+    from gcs.sim.cluster import ProgressFile, plan_of, simulate_on_cluster
 
     n = int(args.batch)
     if n < 1:
         raise ConfigError(f"--batch needs a positive number of scenarios, got {n}")
+    scheduler = getattr(args, "scheduler", None)
     configs = random_scenarios(
         n, seed=args.seed, duration_s=args.duration, schemes=schemes, control_rate_hz=args.control_rate
     )
+    done = ProgressFile(out, plan_of(n, args.seed, args.duration, schemes, args.control_rate),
+                        resume=getattr(args, "resume", False))
+    todo = [(i, c) for i, c in enumerate(configs) if i not in done.rows]
+    if len(todo) < n:
+        print(f"sweep: resuming: {n - len(todo)} of {n} scenarios already in {out}/", file=sys.stderr)
+    bar = ProgressBar(f"batch {n}")
     wall0 = time.perf_counter()
-    rows = simulate_batch(configs, progress=ProgressBar(f"batch {n}"), workers=max(1, args.jobs))
+    where = f"{max(1, args.jobs)} worker(s)"
+
+    def add(rows: list[dict]) -> None:
+        done.add(rows)
+        bar(len(done.rows), n)
+
+    if todo and scheduler:
+        workers = simulate_on_cluster(todo, scheduler, add)
+        where = f"the Dask cluster at {scheduler} ({workers} worker(s))"
+    elif todo:
+        positions = [i for i, _ in todo]
+
+        def add_local(pairs: list[tuple[int, dict]]) -> None:
+            add([{**row, "index": positions[k]} for k, row in pairs])
+
+        simulate_batch([c for _, c in todo], workers=max(1, args.jobs), on_results=add_local)
     wall = time.perf_counter() - wall0
+    rows = [done.rows[i] for i in range(n)]
     write_csv(rows, out / "batch.csv")
     table = markdown_summary(rows)
     header = (
         f"## Monte Carlo: {n} scenarios, seed {args.seed}, {args.duration:g} s missions\n\n"
-        f"{wall:.1f} s wall on {max(1, args.jobs)} worker(s), {wall / n:.3f} s per mission.\n\n"
+        f"{wall:.1f} s wall on {where} for the {len(todo)} run now, "
+        f"{wall / max(1, len(todo)):.3f} s per mission.\n\n"
     )
     (out / "batch.md").write_text(header + table)
     plot_monte_carlo(rows, out / "batch.png")
     print(header + table)
-    print(f"wrote {out}/batch.csv, batch.md, batch.png")
+    print(f"wrote {out}/batch.csv, batch.md, batch.png ({out}/batch-progress.csv as they finished)")
     return 0
 
 
