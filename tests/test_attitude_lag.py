@@ -10,10 +10,7 @@
 from __future__ import annotations
 
 import math
-import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,12 +23,14 @@ from gcs.control.stability import paper_predictor_gain
 from gcs.report.metrics import COLUMNS
 from gcs.sim.offline import SimulationConfig, simulate
 from sitl_vehicle.onboard import ATTITUDE_RESPONSES, AttitudeReference, AttitudeTarget, FirstOrderShaping
+from tests.support import deadline, quat_from_euler, vehicle
 
 G = 9.81
 
 
 # ------------------------------------------------------------------ the shaping stage itself
 @pytest.mark.parametrize("tc", [ATTITUDE_RESPONSES["ardupilot"], ATTITUDE_RESPONSES["px4"]])
+@pytest.mark.unit
 def test_first_order_shaping_step_response(tc: float) -> None:
     ref = AttitudeReference()
     ref.receive(0.0, AttitudeTarget(0.1, -0.2, 0.3, (0.0, 0.0, 0.0), 0.0))
@@ -54,11 +53,7 @@ def test_first_order_shaping_step_response(tc: float) -> None:
 # ------------------------------------------------------------------ in the SITL process
 def _step_response(response: str) -> tuple[np.ndarray, np.ndarray]:
     """Hover, then a 10 deg pitch step by SET_ATTITUDE_TARGET; ATTITUDE (time_boot_ms, pitch) after it."""
-    sys.path.insert(0, str(Path(__file__).parent))
-    os.environ["MAVLINK20"] = "1"
-    from test_sitl import deadline, quat_from_euler, sitl  # the SITL test harness
-
-    with deadline(40), sitl("--attitude-response", response, "--param", "GUID_OPTIONS=8") as v:
+    with deadline(40), vehicle("--attitude-response", response, "--param", "GUID_OPTIONS=8") as (_, v):
         v.guided_armed()
         v.fly(1.0, thrust=0.6)  # off the ground
         v.fly(0.5, thrust=0.5)  # hover thrust
@@ -84,6 +79,8 @@ def _first_order_fit(t: np.ndarray, pitch: np.ndarray, final: float, lo: float =
     return -1.0 / slope
 
 
+@pytest.mark.process
+@pytest.mark.realtime
 def test_sitl_attitude_step_follows_the_first_order_shaping() -> None:
     t, pitch = _step_response("ardupilot")
     assert pitch[-1] == pytest.approx(10.0, abs=0.3)
@@ -149,6 +146,7 @@ def prediction_error(model_lag_s: float, plant_lag_s: float = 0.15, tau: float =
     return np.array(times), np.array(errors)
 
 
+@pytest.mark.sim
 def test_lag_aware_predictor_converges_and_the_paper_predictor_does_not() -> None:
     t, aware = prediction_error(model_lag_s=0.15)
     _, paper = prediction_error(model_lag_s=0.0)
@@ -168,6 +166,7 @@ def test_lag_aware_predictor_converges_and_the_paper_predictor_does_not() -> Non
         assert np.max(np.abs(e[late][:, :4])) < 1e-9
 
 
+@pytest.mark.sim
 def test_lag_aware_prediction_error_shrinks_with_the_tick() -> None:
     _, coarse = prediction_error(model_lag_s=0.15, duration=4.0, dt=2e-3, substeps=4)
     _, fine = prediction_error(model_lag_s=0.15, duration=4.0, dt=1e-3, substeps=4)
@@ -193,6 +192,7 @@ def _identify(result, window: tuple[float, float]):  # noqa: ANN001, ANN202
 
 @pytest.mark.parametrize("response", ["ardupilot", "px4"])
 @pytest.mark.parametrize("lag_aware", [False, True])
+@pytest.mark.sim
 def test_identify_attitude_lag_recovers_the_time_constant(response: str, lag_aware: bool) -> None:
     tc = ATTITUDE_RESPONSES[response]
     result = _flight(tc, attitude_lag_s=tc if lag_aware else 0.0)
@@ -204,6 +204,7 @@ def test_identify_attitude_lag_recovers_the_time_constant(response: str, lag_awa
     assert est.samples > 1000
 
 
+@pytest.mark.unit
 def test_identify_attitude_lag_refuses_unexcited_data() -> None:
     result = _flight(0.15, duration=4.5)  # take-off only: level commands
     assert _identify(result, (0.0, 4.5)) is None

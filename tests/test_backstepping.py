@@ -6,12 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from reference_plant import G, rk4
 
 from gcs.control.backstepping import ASSUMPTION5_MARGIN_M_S2, BacksteppingGains, backstepping_control
 from gcs.control.controller import ControllerConfig, GroundController
 from gcs.control.reduced_model import inputs_from_attitude
 from gcs.control.trajectory import LemniscateMission
+from tests.support.plant import G, rk4
+
+pytestmark = pytest.mark.unit
 
 MISSION = LemniscateMission()
 #: Distinct gains so that an index mix-up cannot hide.

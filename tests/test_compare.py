@@ -26,6 +26,7 @@ from gcs.sim.compare import (
 )
 
 
+@pytest.mark.sim
 def test_compare_tiny_run_writes_table_csv_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "cmp"
     code = main(["compare", "--duration", "7", "--conditions", "nominal,mass+20", "--schemes", "paper,extended",
@@ -55,6 +56,7 @@ def test_compare_tiny_run_writes_table_csv_json_and_plot(tmp_path: Path, capsys:
     assert by[("mass+20", "extended")]["estimate_bias"] and by[("mass+20", "extended")]["measure_delay"]
 
 
+@pytest.mark.unit
 def test_markdown_marks_diverged_runs() -> None:
     rows = [
         {"condition": "noise", "scheme": "paper", "bounded": False, "diverged_at_s": 1.21, "duration_s": 50.0,
@@ -72,6 +74,7 @@ def test_markdown_marks_diverged_runs() -> None:
     (["--jobs", "0"], "--jobs must be >= 1"),
     (["--duration", "-1"], None),
 ])
+@pytest.mark.process
 def test_bad_options_exit_2_with_one_line(args: list[str], message: str | None, tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "gcs", "compare", "--out", str(tmp_path / "x"), *args],
                           capture_output=True, text=True, timeout=60)
@@ -82,6 +85,7 @@ def test_bad_options_exit_2_with_one_line(args: list[str], message: str | None, 
         assert len(lines) == 1 and message in lines[0], proc.stderr
 
 
+@pytest.mark.unit
 def test_configurations_of_the_schemes() -> None:
     ardu = CONDITIONS["ardupilot"]
     ext = controller_for(ardu, "extended")
@@ -99,6 +103,7 @@ def test_configurations_of_the_schemes() -> None:
     assert [c for c, v in CONDITIONS.items() if v.realtime] == ["nominal", "updown", "mass+20", "ardupilot"]
 
 
+@pytest.mark.unit
 def test_realtime_command_lines_are_valid_demo_invocations(tmp_path: Path) -> None:
     parser = build_parser()
     for cond in ("nominal", "updown", "mass+20", "ardupilot", "noise"):
@@ -117,6 +122,7 @@ def test_realtime_command_lines_are_valid_demo_invocations(tmp_path: Path) -> No
     assert args.mass_error == 0.2 and not args.attitude_lag
 
 
+@pytest.mark.unit
 def test_observed_error_and_clock_shift_on_a_synthetic_flight() -> None:
     """A vehicle exactly on the mission, 0.1 s early: zero error as seen 0.1 s late, shift 0.1 s."""
     mission = LemniscateMission()
@@ -136,6 +142,8 @@ def test_observed_error_and_clock_shift_on_a_synthetic_flight() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.process
+@pytest.mark.realtime
 def test_compare_realtime_one_flight(tmp_path: Path) -> None:
     """One short flight through the three processes (gcs demo)."""
     out = tmp_path / "rt"

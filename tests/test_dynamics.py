@@ -37,6 +37,8 @@ from sitl_vehicle.onboard import (
 )
 from sitl_vehicle.params import OnboardGains, VehicleParams
 
+pytestmark = pytest.mark.unit
+
 G = 9.81
 #: Distinct principal moments so that swapped axes cannot cancel out.
 ASYMMETRIC = VehicleParams(ixx=0.011, iyy=0.017, izz=0.029)

@@ -24,6 +24,8 @@ from gcs.sim import fastsim
 from gcs.sim.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
 from gcs.sim.offline import SimulationConfig, SimulationResult, simulate
 
+pytestmark = pytest.mark.sim
+
 #: Agreement asked of every column of the series (m, rad, m/s^2, deg).
 ATOL = 1e-9
 

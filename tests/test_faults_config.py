@@ -13,18 +13,18 @@ from __future__ import annotations
 import re
 import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from faults_harness import ROOT, free_udp_port, processes, start_link, start_sitl
 
-PROGRAMS = {"gcs": ["-m", "gcs", "fly"], "sitl_vehicle": ["-m", "sitl_vehicle"], "link": ["-m", "link"]}
+from tests.support import free_udp_port, processes, run_module, start_link, start_sitl
+
+PROGRAMS = {"gcs": ["gcs", "fly"], "sitl_vehicle": ["sitl_vehicle"], "link": ["link"]}
 
 
 def _run(program: str, *args: str, timeout: float = 40.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, *PROGRAMS[program], *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout, stdin=subprocess.DEVNULL)
+    module, *sub = PROGRAMS[program]
+    return run_module(module, *sub, *args, timeout=timeout)
 
 
 def _assert_clean_failure(proc: subprocess.CompletedProcess[str], *needles: str) -> None:
@@ -50,6 +50,7 @@ def bad_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.mark.parametrize("program", ["gcs", "sitl_vehicle"])
 @pytest.mark.parametrize("which", ["missing", "directory", "binary", "broken"])
+@pytest.mark.process
 def test_missing_or_unreadable_config_file(program: str, which: str, bad_files: dict[str, Path],
                                            tmp_path: Path) -> None:
     path = bad_files[which]
@@ -61,6 +62,7 @@ def test_missing_or_unreadable_config_file(program: str, which: str, bad_files: 
 
 @pytest.mark.parametrize("program", ["gcs", "sitl_vehicle"])
 @pytest.mark.parametrize("which", ["missing", "empty_key"])
+@pytest.mark.process
 def test_bad_signing_key_file(program: str, which: str, bad_files: dict[str, Path], tmp_path: Path) -> None:
     path = bad_files[which]
     proc = _run(program, "--signing-key-file", str(path), *(["--out", str(tmp_path)] if program == "gcs" else []))
@@ -76,11 +78,13 @@ def test_bad_signing_key_file(program: str, which: str, bad_files: dict[str, Pat
     ("link", ["--vehicle", "udpout:127.0.0.1:0"], "--vehicle"),
     ("link", ["--blackout", "soon"], "--blackout"),
 ])
+@pytest.mark.process
 def test_unknown_connection_string(program: str, args: list[str], needle: str, tmp_path: Path) -> None:
     proc = _run(program, *args, *(["--out", str(tmp_path)] if program == "gcs" else []))
     _assert_clean_failure(proc, needle)
 
 
+@pytest.mark.process
 def test_unstable_predictor_gains(tmp_path: Path) -> None:
     proc = _run("gcs", "--tau", "0.2", "--k", "8", "--out", str(tmp_path))
     assert proc.returncode == 2
@@ -88,6 +92,7 @@ def test_unstable_predictor_gains(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("program", ["gcs", "sitl_vehicle", "link"])
+@pytest.mark.process
 def test_port_in_use(program: str, tmp_path: Path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -100,6 +105,7 @@ def test_port_in_use(program: str, tmp_path: Path) -> None:
     assert "in use" in proc.stderr, proc.stderr
 
 
+@pytest.mark.process
 def test_silent_and_unreachable_endpoints_are_named(tmp_path: Path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:  # bound, never answers
         silent.bind(("127.0.0.1", 0))
@@ -115,14 +121,15 @@ def test_silent_and_unreachable_endpoints_are_named(tmp_path: Path) -> None:
     assert "warning" in proc.stderr and "not a loopback address" in proc.stderr
 
 
+@pytest.mark.process
+@pytest.mark.realtime
 def test_tau_contradicted_by_the_measured_round_trip(tmp_path: Path) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     with processes() as procs:
         procs.append(start_sitl(vehicle_port))
         procs.append(start_link(ground_port, vehicle_port, "--uplink-delay", "0.1"))
-        proc = subprocess.run(
-            [sys.executable, "-m", "gcs", "fly", "--connect", f"udpout:127.0.0.1:{ground_port}", "--tau", "0.3",
-             "--duration", "1", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        proc = run_module("gcs", "fly", "--connect", f"udpout:127.0.0.1:{ground_port}", "--tau", "0.3",
+                          "--duration", "1", "--out", str(tmp_path), timeout=60)
     assert "Traceback" not in proc.stderr
     m = re.search(r"warning: configured tau (\d+\.\d) ms but the measured round trip is (\d+\.\d) ms", proc.stderr)
     assert m is not None, proc.stderr
@@ -130,6 +137,7 @@ def test_tau_contradicted_by_the_measured_round_trip(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- exposure
+@pytest.mark.unit
 def test_loopback_by_default() -> None:
     from gcs.cli import build_parser
     from gcs.flight.mavlink_client import VehicleClient
@@ -148,6 +156,7 @@ def test_loopback_by_default() -> None:
         client.close()
 
 
+@pytest.mark.process
 def test_binding_elsewhere_is_explicit_and_warned(tmp_path: Path) -> None:
     port = free_udp_port()
     with processes() as procs:

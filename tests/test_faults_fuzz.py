@@ -1,6 +1,6 @@
 """Bad datagrams: each program's UDP port fuzzed with >= 100,000 hostile datagrams while it works.
 
-Kinds (see :func:`faults_harness.fuzz_datagrams`): random bytes, truncated and
+Kinds (see :func:`tests.support.fuzz.fuzz_datagrams`): random bytes, truncated and
 concatenated frames, bad CRCs, MAVLink 1 frames, unknown message ids,
 oversized datagrams, refused setpoints (NaN and +-inf anywhere, non-unit
 quaternions, thrust outside [0, 1], tilt >= 90 deg), commands with NaN/inf,
@@ -21,18 +21,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import (
-    FUZZ_KINDS,
-    Observer,
-    free_udp_port,
-    fuzz_datagrams,
-    processes,
-    send_paced,
-    start_fly,
-    start_link,
-    start_sitl,
-    summary_counters,
-)
+
+from tests.support import MavClient, free_udp_port, processes, start_fly, start_link, start_sitl, summary_counters
+from tests.support.fuzz import FUZZ_KINDS, Relay, fuzz_datagrams, send_paced
 
 N_FUZZ = 100_000
 M_TIMESYNC_TIMEOUT = 1.0
@@ -42,34 +33,35 @@ RSS_MARGIN_KB = 4096
 RSS_SECOND_HALF_KB = 1024
 RSS_MID = 0.5
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.process, pytest.mark.slow]
 
 
-def _timesync_rtt(obs: Observer, tag: int, timeout: float = M_TIMESYNC_TIMEOUT) -> float | None:
+def _timesync_rtt(obs: MavClient, tag: int, timeout: float = M_TIMESYNC_TIMEOUT) -> float | None:
     """Round trip of one TIMESYNC to the vehicle [s], or None if unanswered."""
     sent = time.monotonic()
-    obs.conn.mav.timesync_send(0, tag)
-    got = obs.pump(timeout, until=lambda: getattr(obs.latest.get("TIMESYNC"), "ts1", None) == tag)
+    obs.master.mav.timesync_send(0, tag)
+    got = obs.pump_until(timeout, lambda: getattr(obs.latest.get("TIMESYNC"), "ts1", None) == tag)
     return time.monotonic() - sent if got else None
 
 
-def _hover(obs: Observer, thrust: float) -> None:
-    obs.conn.mav.set_attitude_target_send(0, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, thrust)
+def _hover(obs: MavClient, thrust: float) -> None:
+    obs.master.mav.set_attitude_target_send(0, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, thrust)
 
 
-def _fly(obs: Observer, seconds: float, thrust: float) -> None:
+def _fly(obs: MavClient, seconds: float, thrust: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         _hover(obs, thrust)
         obs.pump(0.02)
 
 
+@pytest.mark.realtime
 def test_fuzz_vehicle_port_while_hovering() -> None:
     port = free_udp_port()
     with processes() as procs:
         sitl = start_sitl(port)
         procs.append(sitl)
-        obs = Observer(port, source_system=255)
+        obs = MavClient(port, source_system=255, keepalive=True)
         obs.pump(0.3)
         assert obs.command(176, 1, 20).result == 0  # DO_SET_MODE GUIDED_NOGPS
         assert obs.command(400, 1).result == 0  # arm
@@ -141,7 +133,7 @@ def test_fuzz_vehicle_port_while_hovering() -> None:
     assert any("Bad packet" in text for _, text in obs.texts)
     assert any("rejected: tilt beyond 90 deg" in text for _, text in obs.texts), obs.texts[-20:]
     assert len(texts) < 12 * (fuzz_s + 5), len(texts)
-    assert any("sitl_vehicle: rejected:" in line and "bad_packet=+" in line for _, line in sitl.lines)
+    assert any("sitl_vehicle: rejected:" in line and "bad_packet=+" in line for line in sitl.lines)
     # memory does not grow
     assert rss_warm is not None and rss_end - rss_warm < RSS_MARGIN_KB, (rss_warm, rss_end)
     assert rss_mid is not None and rss_end - rss_mid < RSS_SECOND_HALF_KB, (rss_mid, rss_end)  # flat: no leak
@@ -236,9 +228,8 @@ def test_fuzz_link_both_ports(tmp_path: Path) -> None:
     assert rss_mid is not None and rss_end - rss_mid < RSS_SECOND_HALF_KB, (rss_mid, rss_end)  # flat: no leak
 
 
+@pytest.mark.realtime
 def test_fuzz_ground_station_port_while_flying(tmp_path: Path) -> None:
-    from faults_harness import Relay
-
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     out = tmp_path / "fly"
     with processes() as procs:

@@ -18,20 +18,25 @@ import signal
 import time
 from pathlib import Path
 
-from faults_harness import Observer, free_udp_port, processes, start_fly, start_link, start_sitl, summary_counters
+import pytest
+
+from tests.support import MavClient, free_udp_port, processes, start_fly, start_link, start_sitl, summary_counters
+
+pytestmark = pytest.mark.process
 
 GUID_TIMEOUT_S = 1.0
 UPLINK_S = 0.1
 TELEMETRY_TIMEOUT_S = 1.0
 
 
-def _level_after(obs: Observer, t0: float, t1: float) -> float:
+def _level_after(obs: MavClient, t0: float, t1: float) -> float:
     """Largest |roll| or |pitch| [deg] the vehicle reported between t0 and t1."""
     values = [max(abs(m.roll), abs(m.pitch)) for t, m in obs.attitudes if t0 <= t <= t1]
     assert values, "no ATTITUDE in the window"
     return math.degrees(max(values))
 
 
+@pytest.mark.realtime
 def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     out = tmp_path / "fly"
@@ -44,14 +49,14 @@ def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> 
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "40",
                         "--telemetry-timeout", str(TELEMETRY_TIMEOUT_S))
         procs.append(gcs)
-        obs = Observer(vehicle_port)
+        obs = MavClient(vehicle_port, keepalive=True)
         gcs.wait_line("armed in", 30.0)
         obs.pump(6.5)  # take-off and the lemniscate under way
         z_before = obs.latest["LOCAL_POSITION_NED"].z
         assert z_before < -0.8
         t_black = time.monotonic()
         link.signal(signal.SIGUSR1)  # blackout, both directions
-        obs.pump(4.0, until=lambda: obs.text_time("setpoint timeout", t_black) is not None)
+        obs.pump_until(4.0, lambda: obs.text_time("setpoint timeout", t_black) is not None)
         t_failsafe = obs.text_time("setpoint timeout", t_black)
         assert t_failsafe is not None, obs.texts
         i_fs = len(obs.positions)
@@ -92,6 +97,7 @@ def test_blackout_vehicle_fails_safe_and_gcs_stops_streaming(tmp_path: Path) -> 
     assert doc["blackout"]["dropped"]["uplink"] > 50 and doc["blackout"]["dropped"]["downlink"] > 500
 
 
+@pytest.mark.realtime
 def test_telemetry_loss_gcs_stops_streaming_and_requests_land(tmp_path: Path) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     out = tmp_path / "fly"
@@ -104,13 +110,13 @@ def test_telemetry_loss_gcs_stops_streaming_and_requests_land(tmp_path: Path) ->
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "40",
                         "--telemetry-timeout", str(TELEMETRY_TIMEOUT_S))
         procs.append(gcs)
-        obs = Observer(vehicle_port)
+        obs = MavClient(vehicle_port, keepalive=True)
         gcs.wait_line("armed in", 30.0)
         obs.pump(6.0)
         assert obs.latest["LOCAL_POSITION_NED"].z < -0.8
         t_black = time.monotonic()
         link.signal(signal.SIGUSR1)  # telemetry stops; commands still get through
-        landed = obs.pump(12.0, until=lambda: obs.text_time("isarming", t_black) is not None)
+        landed = obs.pump_until(12.0, lambda: obs.text_time("isarming", t_black) is not None)
         obs.pump(0.5)
         z_end = obs.latest["LOCAL_POSITION_NED"].z
         t_lost, _ = gcs.wait_line("telemetry lost", 1.0)
@@ -146,7 +152,7 @@ def test_link_blackout_window_drops_everything_then_recovers(tmp_path: Path) -> 
         link = start_link(ground_port, sink.getsockname()[1], "--uplink-delay", "0", "--blackout", "1.0:1.0",
                           "--stats-json", str(stats))
         procs.append(link)
-        t_ready = link.lines[-1][0]  # the ready line: blackout from 1 to 2 s after start-up
+        t_ready = link.stamped[-1][0]  # the ready line: blackout from 1 to 2 s after start-up
         src = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         got: list[tuple[float, float]] = []  # (sent, received) relative to the ready line
         while time.monotonic() - t_ready < 3.0:

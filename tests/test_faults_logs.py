@@ -15,13 +15,25 @@ import json
 import math
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from faults_harness import ROOT, Observer, free_udp_port, processes, start_fly, start_link, start_sitl, tlog_messages
+import pytest
+
+from tests.support import (
+    PY,
+    MavClient,
+    Proc,
+    free_udp_port,
+    processes,
+    start_fly,
+    start_link,
+    start_sitl,
+    tlog_messages,
+)
+
+pytestmark = [pytest.mark.process, pytest.mark.realtime]
 
 GUID_TIMEOUT_S = 1.5
 UPLINK_S = 0.1
@@ -36,7 +48,7 @@ def test_sigkill_mid_flight_leaves_readable_logs_and_the_vehicle_fails_safe(tmp_
         procs.append(start_link(ground_port, vehicle_port, "--uplink-delay", str(UPLINK_S)))
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "40")
         procs.append(gcs)
-        obs = Observer(vehicle_port)
+        obs = MavClient(vehicle_port, keepalive=True)
         gcs.wait_line("armed in", 30.0)
         obs.pump(6.3)
         kill_wall = time.time()
@@ -92,8 +104,8 @@ def _children(pid: int) -> dict[int, str]:
 
 def test_demo_stops_everything_when_the_vehicle_dies(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    demo = subprocess.Popen([sys.executable, "-m", "gcs", "demo", "--duration", "40", "--no-offline", "--quiet",
-                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    demo = Proc([PY, "-m", "gcs", "demo", "--duration", "40", "--no-offline", "--quiet", "--out", str(out)],
+                name="gcs demo")
     try:
         deadline = time.monotonic() + 40
         series = out / "timeseries.csv"
@@ -108,12 +120,11 @@ def test_demo_stops_everything_when_the_vehicle_dies(tmp_path: Path) -> None:
         assert len(vehicle) == 1, kids
         t_kill = time.monotonic()
         os.kill(vehicle[0], signal.SIGKILL)
-        stdout, stderr = demo.communicate(timeout=30)
+        demo.wait(30)
         took = time.monotonic() - t_kill
     finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+        demo.kill()
+    stderr = demo.text()  # (stdout merged)
     print(f"\ndemo exited {demo.returncode} {took:.1f} s after the kill: "
           f"{[ln for ln in stderr.splitlines() if 'demo:' in ln]}")
     assert demo.returncode == 4

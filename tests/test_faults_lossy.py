@@ -12,26 +12,27 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from faults_harness import ROOT, Observer, free_udp_port, processes, start_link, start_sitl, summary_counters
+
+from tests.support import MavClient, free_udp_port, processes, run_demo, start_link, start_sitl, summary_counters
+
+pytestmark = pytest.mark.process
 
 LOSSY = ("--loss", "0.05", "--jitter", "0.02", "--duplicate", "0.01")
 
 
 def _demo(out: Path, *extra: str, timeout: float = 300.0) -> dict:
-    proc = subprocess.run([sys.executable, "-m", "gcs", "demo", "--out", str(out), "--quiet", *extra],
-                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    proc = run_demo(out, *extra, timeout=timeout)
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     summary["returncode"] = proc.returncode
     return summary
 
 
+@pytest.mark.realtime
 def test_lossy_link_short_mission_next_to_the_clean_one(tmp_path: Path) -> None:
     clean = _demo(tmp_path / "clean", "--duration", "14", "--no-offline")
     lossy = _demo(tmp_path / "lossy", "--duration", "14", "--no-offline", *LOSSY)
@@ -52,6 +53,7 @@ def test_lossy_link_short_mission_next_to_the_clean_one(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_lossy_link_full_mission(tmp_path: Path) -> None:
     lossy = _demo(tmp_path / "lossy", *LOSSY)
     print(f"\n50 s mission through the lossy link: RMS {lossy['rms_position_error_m'] * 1000:.3f} mm, max "
@@ -69,13 +71,13 @@ def test_duplicated_commands_are_acknowledged_each_and_applied_once() -> None:
         sitl = start_sitl(vehicle_port)
         procs.append(sitl)
         procs.append(start_link(ground_port, vehicle_port, "--uplink-delay", "0.02", "--uplink-duplicate", "1.0"))
-        gcs = Observer(ground_port, source_system=255)  # through the link
+        gcs = MavClient(ground_port, source_system=255, keepalive=True)  # through the link
         gcs.pump(0.5)
 
         def twice(command: int, *params: float) -> list[int]:
             sent = time.monotonic()
-            gcs.conn.mav.command_long_send(1, 1, command, 0, *params, *([0.0] * (7 - len(params))))
-            gcs.pump(1.0, until=lambda: len([a for t, a in gcs.acks if t >= sent and a.command == command]) >= 2)
+            gcs.master.mav.command_long_send(1, 1, command, 0, *params, *([0.0] * (7 - len(params))))
+            gcs.pump_until(1.0, lambda: len([a for t, a in gcs.acks if t >= sent and a.command == command]) >= 2)
             gcs.pump(0.2)
             return [a.result for t, a in gcs.acks if t >= sent and a.command == command]
 
@@ -84,8 +86,8 @@ def test_duplicated_commands_are_acknowledged_each_and_applied_once() -> None:
         assert twice(400, 1) == [0, 0]  # arm
         assert twice(400, 1) == [0, 0]
         sent = time.monotonic()
-        gcs.conn.mav.set_mode_send(1, 1, 20)  # the SET_MODE message, acknowledged as command 11
-        gcs.pump(1.0, until=lambda: len([a for t, a in gcs.acks if t >= sent and a.command == 11]) >= 2)
+        gcs.master.mav.set_mode_send(1, 1, 20)  # the SET_MODE message, acknowledged as command 11
+        gcs.pump_until(1.0, lambda: len([a for t, a in gcs.acks if t >= sent and a.command == 11]) >= 2)
         assert [a.result for t, a in gcs.acks if t >= sent and a.command == 11] == [0, 0]
         assert twice(400, 0) == [0, 0]  # disarm on the ground
         hb = gcs.latest["HEARTBEAT"]

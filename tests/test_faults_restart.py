@@ -23,8 +23,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from faults_harness import (
-    Observer,
+import pytest
+
+from tests.support import (
+    MavClient,
     free_udp_port,
     processes,
     start_fly,
@@ -33,6 +35,8 @@ from faults_harness import (
     summary_counters,
     tlog_messages,
 )
+
+pytestmark = [pytest.mark.process, pytest.mark.realtime]
 
 GUID_TIMEOUT_S = 1.0
 
@@ -75,7 +79,7 @@ def test_link_restart_then_gcs_restarts_hold_and_resume(tmp_path: Path) -> None:
         procs.append(link)
         a = start_fly(connect, tmp_path / "a", "--duration", "60")
         procs.append(a)
-        obs = Observer(vehicle_port)
+        obs = MavClient(vehicle_port, keepalive=True)
         a.wait_line("armed in", 30.0)
         obs.pump(6.0)
         # --- 1. the link restarts under a flying vehicle

@@ -20,8 +20,12 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from faults_harness import (
-    Observer,
+from pymavlink import mavutil
+
+from gcs.protocol import signing as gcs_signing
+from sitl_vehicle import signing as sitl_signing
+from tests.support import (
+    MavClient,
     free_udp_port,
     processes,
     start_fly,
@@ -30,10 +34,6 @@ from faults_harness import (
     summary_counters,
     tlog_messages,
 )
-from pymavlink import mavutil
-
-from gcs.protocol import signing as gcs_signing
-from sitl_vehicle import signing as sitl_signing
 
 PASSPHRASE = "correct horse battery staple"
 KEY = hashlib.sha256(PASSPHRASE.encode()).digest()
@@ -41,6 +41,7 @@ M = mavutil.mavlink
 
 
 @pytest.mark.parametrize("module", [gcs_signing, sitl_signing])
+@pytest.mark.unit
 def test_key_conventions(module: object, tmp_path: Path) -> None:
     assert module.key_from_text(PASSPHRASE + "\n") == KEY  # MAVProxy: sha256(passphrase)
     assert module.key_from_text(KEY.hex().upper()) == KEY  # 64 hex digits: the key itself
@@ -92,6 +93,7 @@ def _sender(key: bytes | None, sysid: int = 255, timestamp: int | None = None) -
     return mav
 
 
+@pytest.mark.unit
 def test_guard_refuses_unsigned_bad_replayed_and_is_not_locked_out_by_forgeries() -> None:
     mav, guard = _signed_parser(KEY)
     good = _sender(KEY)
@@ -165,6 +167,8 @@ def _raw_frames(tlog: Path, mtype: str) -> list[bytes]:
     return [f for f in frames if f[0] == 0xFD and f[2] & 1]  # MAVLink 2, signed
 
 
+@pytest.mark.process
+@pytest.mark.realtime
 def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path: Path) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     key_file = tmp_path / "vehicle.key"
@@ -176,7 +180,8 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
         sitl = start_sitl(vehicle_port, "--signing-key-file", str(key_file), "--param", "GUID_TIMEOUT=1")
         procs.append(sitl)
         procs.append(start_link(ground_port, vehicle_port, "--uplink-delay", "0.1"))
-        obs = Observer(vehicle_port, source_system=251, key=KEY)  # a signed observer on the vehicle's port
+        # a signed observer on the vehicle's port
+        obs = MavClient(vehicle_port, source_system=251, key=KEY, keepalive=True)
         strangers = [_Attacker(vehicle_port, None), _Attacker(vehicle_port, hashlib.sha256(b"wrong").digest())]
         # before the flight: nobody without the key can arm or switch mode
         for _ in range(10):
@@ -235,6 +240,7 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
     assert "signing on (key from" in sitl.text()
 
 
+@pytest.mark.unit
 def test_demo_key_file_is_private(tmp_path: Path) -> None:
     from gcs.cli.demo import write_key_file
 

@@ -15,7 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_harness import free_udp_port, processes, start_fly, start_link, start_sitl
+
+from tests.support import free_udp_port, processes, start_fly, start_link, start_sitl
+
+pytestmark = [pytest.mark.process, pytest.mark.realtime]
 
 LAPS = int(os.environ.get("SOAK_LAPS", "14"))  # 5 + 40 * 14 + 5 s = 9.5 min of mission
 LAP_S = 40.0

@@ -10,6 +10,8 @@ from gcs.control.trajectory import LemniscateMission
 from gcs.report import figures
 from gcs.sim.offline import COLUMNS, SimulationConfig, simulate
 
+pytestmark = pytest.mark.sim
+
 MIN_BYTES = 20_000  # a blank 1200 x 960 PNG is a few kB
 
 

@@ -12,10 +12,13 @@ import json
 from pathlib import Path
 
 import pytest
-from interop_support import Client, free_udp_port, run_gcs, running, start_sitl
-from test_system import no_stray_processes, run_demo
+
+from tests.support import MavClient, free_udp_port, no_stray_processes, run_demo, run_module, running, start_sitl
+
+pytestmark = pytest.mark.process
 
 
+@pytest.mark.realtime
 def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: Path) -> None:
     out = tmp_path / "fleet"
     proc = run_demo(out, "--vehicles", "3", "--spacing", "4", "--duration", "12", "--no-offline", timeout=240)
@@ -50,17 +53,17 @@ def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: P
 
 
 def test_fleet_with_a_silent_vehicle_takes_off_nobody(tmp_path: Path) -> None:
-    sitl, url = start_sitl()
-    port = int(url.rsplit(":", 1)[1])
+    sitl = start_sitl()
+    port = sitl.port
     silent = free_udp_port()
     with running(sitl):
-        proc = run_gcs("fly", "--connect", f"udpout:127.0.0.1:{port}", "--connect", f"udpout:127.0.0.1:{silent}",
-                       "--connect-timeout", "3", "--quiet", "--out", str(tmp_path / "fly"),
-                       timeout=90)
+        proc = run_module("gcs", "fly", "--connect", f"udpout:127.0.0.1:{port}",
+                          "--connect", f"udpout:127.0.0.1:{silent}", "--connect-timeout", "3", "--quiet",
+                          "--out", str(tmp_path / "fly"), timeout=90)
         assert proc.returncode == 1, proc.stdout + proc.stderr
         assert "vehicle 2:" in proc.stderr and str(silent) in proc.stderr, proc.stderr
         assert "none took off" in proc.stderr
-        client = Client(url)
+        client = MavClient(port)
         try:
             beat = client.recv("HEARTBEAT", 3.0)
             assert not beat.base_mode & 128  # vehicle 1 was armed for the flight, then disarmed again
@@ -69,13 +72,14 @@ def test_fleet_with_a_silent_vehicle_takes_off_nobody(tmp_path: Path) -> None:
 
 
 def test_the_same_vehicle_twice_is_refused(tmp_path: Path) -> None:
-    proc = run_gcs("fly", "--connect", "udpout:127.0.0.1:14999", "--connect", "udpout:127.0.0.1:14999",
+    proc = run_module("gcs", "fly", "--connect", "udpout:127.0.0.1:14999", "--connect", "udpout:127.0.0.1:14999",
                    "--out", str(tmp_path / "fly"), timeout=30)
     assert proc.returncode == 2
     assert "the same --connect given twice" in proc.stderr
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_ten_vehicles_fly_the_whole_mission_on_time(tmp_path: Path) -> None:
     """The issue's target: N >= 10 from one ground station at 100 Hz, all bounded, the ticks on time."""
     out = tmp_path / "fleet10"

@@ -11,10 +11,13 @@ from __future__ import annotations
 import threading
 import time
 
-from interop_support import deadline, free_udp_port
+import pytest
 from pymavlink import mavutil
 
 from gcs.flight.mavlink_client import GCS_SYSTEM_ID, VehicleClient
+from tests.support import deadline, free_udp_port
+
+pytestmark = pytest.mark.unit
 
 mavlink = mavutil.mavlink
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

@@ -16,14 +16,18 @@ from __future__ import annotations
 import struct
 
 import pytest
-from interop_support import Client, M, deadline, free_tcp_port, run_gcs, running, start_sitl
+
+from tests.support import M, MavClient, deadline, free_tcp_port, run_module, running, start_sitl
+
+pytestmark = pytest.mark.process
 
 CMAC = (-35.363261, 149.165230, 584.0)
 
 
 def test_pymavlink_helpers_modes_arming_and_parameters() -> None:
-    sitl, url = start_sitl("ardupilot")
-    client = Client(url)
+    sitl = start_sitl(autopilot="ardupilot")
+    url = sitl.url
+    client = MavClient(url)
     with running(sitl):
         master = client.master
         with deadline(20):
@@ -64,8 +68,9 @@ def test_pymavlink_helpers_modes_arming_and_parameters() -> None:
 
 
 def test_global_position_home_extended_state_and_ftp_nak() -> None:
-    sitl, url = start_sitl("ardupilot")
-    client = Client(url)
+    sitl = start_sitl(autopilot="ardupilot")
+    url = sitl.url
+    client = MavClient(url)
     with running(sitl):
         gpi = client.recv("GLOBAL_POSITION_INT", 5.0)
         assert gpi is not None
@@ -89,24 +94,26 @@ def test_global_position_home_extended_state_and_ftp_nak() -> None:
         assert reply.target_system == 255 and reply.target_component == 190
 
 
+@pytest.mark.realtime
 def test_tcp_endpoint_like_ardupilot_sitl_and_gcs_over_tcp(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
     url = f"tcpin:127.0.0.1:{free_tcp_port()}"
-    sitl, _ = start_sitl("ardupilot", url)
+    sitl = start_sitl(url=url)
     with running(sitl):
-        client = Client(url)  # pymavlink tcp:
+        client = MavClient(url)  # pymavlink tcp:
         with deadline(15):
             assert client.master.wait_heartbeat(timeout=5) is not None
         assert client.param("MOT_THST_HOVER") == pytest.approx(0.5)
         assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 20).result == M.MAV_RESULT_ACCEPTED
         client.close()
-        again = Client(url)  # the listener takes the next client after the first one left
+        again = MavClient(url)  # the listener takes the next client after the first one left
         assert again.heartbeat(lambda m: m.custom_mode == 20) is not None
         pos = again.position()
         assert pos is not None and pos.z == 0.0
         assert again.command(M.MAV_CMD_DO_SET_MODE, 1, 0).result == M.MAV_RESULT_ACCEPTED
         again.close()
         out = tmp_path / "fly"
-        proc = run_gcs(
+        proc = run_module(
+            "gcs",
             "fly",
             "--connect",
             url.replace("tcpin:", "tcp:"),
@@ -120,14 +127,17 @@ def test_tcp_endpoint_like_ardupilot_sitl_and_gcs_over_tcp(tmp_path) -> None:  #
         )
         assert proc.returncode == 0, proc.stdout + proc.stderr
         assert "bounded" in proc.stdout
-    assert sitl.proc.returncode == 0, sitl.text
+    assert sitl.returncode == 0, sitl.text()
 
 
+@pytest.mark.realtime
 def test_gcs_sets_guid_options_or_refuses(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
-    sitl, url = start_sitl("ardupilot")  # GUID_OPTIONS = 0: thrust would mean a climb rate
+    sitl = start_sitl(autopilot="ardupilot")
+    url = sitl.url  # GUID_OPTIONS = 0: thrust would mean a climb rate
     connect = url.replace("udpin:", "udpout:")
     with running(sitl):
-        refused = run_gcs(
+        refused = run_module(
+            "gcs",
             "fly",
             "--connect",
             connect,
@@ -142,9 +152,10 @@ def test_gcs_sets_guid_options_or_refuses(tmp_path) -> None:  # noqa: ANN001 - p
         )
         assert refused.returncode == 1
         assert "GUID_OPTIONS=0: thrust would mean a climb rate" in refused.stderr
-        client = Client(url)
+        client = MavClient(url)
         assert client.param("GUID_OPTIONS") == 0  # untouched
-        wrong = run_gcs(
+        wrong = run_module(
+            "gcs",
             "fly",
             "--connect",
             connect,
@@ -157,7 +168,7 @@ def test_gcs_sets_guid_options_or_refuses(tmp_path) -> None:  # noqa: ANN001 - p
             "--quiet",
         )
         assert wrong.returncode == 1 and "HEARTBEAT says autopilot 3" in wrong.stderr
-        flown = run_gcs("fly", "--connect", connect, "--duration", "3", "--out", str(tmp_path / "set"))
+        flown = run_module("gcs", "fly", "--connect", connect, "--duration", "3", "--out", str(tmp_path / "set"))
         assert flown.returncode == 0, flown.stdout + flown.stderr
         assert "set GUID_OPTIONS 0 -> 8 (thrust as thrust)" in flown.stderr
         assert "autopilot ardupilot" in flown.stderr  # auto-detected from HEARTBEAT autopilot 3

@@ -27,18 +27,19 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from interop_support import (  # noqa: E402
+from tests.support import (
     PY,
-    ROOT,
-    Client,
     M,
+    MavClient,
     Proc,
     free_udp_port,
+    run_module,
     running,
     start_link,
     start_sitl,
 )
+
+pytestmark = pytest.mark.process
 
 MAVSDK_TIMEOUT_S = 60.0
 
@@ -46,8 +47,8 @@ MAVSDK_TIMEOUT_S = 60.0
 # ---------------------------------------------------------------------------- MAVProxy
 def test_mavproxy_connects_fetches_parameters_and_commands_take_effect(tmp_path: Path) -> None:
     pytest.importorskip("MAVProxy", reason="MAVProxy not installed (pip install '.[test]')")
-    sitl, url = start_sitl("ardupilot")
-    port = url.rsplit(":", 1)[1]
+    sitl = start_sitl(autopilot="ardupilot")
+    url, port = sitl.url, sitl.port
     mavproxy = Proc(
         [
             PY,
@@ -68,7 +69,7 @@ def test_mavproxy_connects_fetches_parameters_and_commands_take_effect(tmp_path:
         mavproxy.wait_for(lambda ln: "Received" in ln and "parameters" in ln, 30.0)
         received = [ln for ln in mavproxy.lines if "Received" in ln and "parameters" in ln][-1]
         assert "(ftp)" not in received  # the FTP NAK made it fall back to PARAM_REQUEST_LIST
-        observer = Client(url)
+        observer = MavClient(url)
         count = None
         observer.master.mav.param_request_list_send(1, 1)
         msg = observer.recv("PARAM_VALUE", 3.0)
@@ -93,7 +94,7 @@ def test_mavproxy_connects_fetches_parameters_and_commands_take_effect(tmp_path:
         mavproxy.send_line("disarm")
         mavproxy.wait_for("DISARMED", 10.0)
         observer.close()
-    assert sitl.proc.returncode == 0, sitl.text
+    assert sitl.returncode == 0, sitl.text()
 
 
 # ---------------------------------------------------------------------------- MAVSDK
@@ -162,9 +163,7 @@ def _mavsdk_scenario(connection_url: str) -> dict:
 
 
 def _run_mavsdk(connection_url: str) -> dict:
-    proc = subprocess.run(
-        [PY, __file__, "mavsdk", connection_url], cwd=ROOT, capture_output=True, text=True, timeout=MAVSDK_TIMEOUT_S
-    )
+    proc = run_module("tests.test_interop_clients", "mavsdk", connection_url, timeout=MAVSDK_TIMEOUT_S)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads(lines[-1][len("RESULT ") :])
@@ -207,32 +206,35 @@ def _check_mavsdk(result: dict) -> None:
     assert result["landed_state"] == 1  # ON_GROUND (EXTENDED_SYS_STATE)
 
 
+@pytest.mark.realtime
 def test_mavsdk_offboard_attitude_against_px4_flavour() -> None:
     pytest.importorskip("mavsdk", reason="mavsdk not installed (pip install '.[test]')")
     reason = _mavsdk_runs()
     if reason:
         pytest.skip(reason)
-    sitl, url = start_sitl("px4", None, "--param", "COM_DISARM_LAND=0.5", "--param", "MPC_LAND_SPEED=1.5")
+    sitl = start_sitl(None, "--param", "COM_DISARM_LAND=0.5", "--param", "MPC_LAND_SPEED=1.5", autopilot="px4")
+    url = sitl.url
     with running(sitl):
         result = _run_mavsdk(url.replace("udpin:", "udpout://"))
     _check_mavsdk(result)
-    assert sitl.proc.returncode == 0, sitl.text
+    assert sitl.returncode == 0, sitl.text()
 
 
+@pytest.mark.realtime
 def test_mavsdk_through_the_link_with_0_1_s_each_way() -> None:
     pytest.importorskip("mavsdk", reason="mavsdk not installed (pip install '.[test]')")
     reason = _mavsdk_runs()
     if reason:
         pytest.skip(reason)
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
-    sitl, _ = start_sitl(
-        "px4", f"udpin:127.0.0.1:{vehicle_port}", "--param", "COM_DISARM_LAND=0.5", "--param", "MPC_LAND_SPEED=1.5"
+    sitl = start_sitl(
+        vehicle_port, "--param", "COM_DISARM_LAND=0.5", "--param", "MPC_LAND_SPEED=1.5", autopilot="px4"
     )
-    link = start_link(ground_port, vehicle_port, 0.1, 0.1)
+    link = start_link(ground_port, vehicle_port, "--uplink-delay", "0.1", "--downlink-delay", "0.1")
     with running(sitl, link):
         result = _run_mavsdk(f"udpout://127.0.0.1:{ground_port}")
     _check_mavsdk(result)
-    assert sitl.proc.returncode == 0 and link.proc.returncode == 0, sitl.text + link.text
+    assert sitl.returncode == 0 and link.returncode == 0, sitl.text() + link.text()
 
 
 if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "mavsdk":

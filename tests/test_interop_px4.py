@@ -19,25 +19,28 @@ import time
 
 import numpy as np
 import pytest
-from interop_support import (
+from pymavlink import mavutil
+
+from tests.support import (
     PX4_LAND,
     PX4_LOITER,
     PX4_OFFBOARD,
-    Client,
     M,
+    MavClient,
     deadline,
     quat_from_euler,
-    run_gcs,
+    run_module,
     running,
     start_sitl,
 )
-from pymavlink import mavutil
+
+pytestmark = [pytest.mark.process, pytest.mark.realtime]
 
 ZURICH = (47.397742, 8.545594, 488.0)
 TEMPORARILY_REJECTED = 1
 
 
-def settle(client: Client, seconds: float, z_ref: float) -> None:
+def settle(client: MavClient, seconds: float, z_ref: float) -> None:
     """Stream level setpoints with a small vertical PD on the reported position (stop drifting up or down)."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -50,8 +53,9 @@ def settle(client: Client, seconds: float, z_ref: float) -> None:
 
 
 def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
-    sitl, url = start_sitl("px4", None, "--param", "COM_DISARM_LAND=0.5")
-    client = Client(url)
+    sitl = start_sitl(None, "--param", "COM_DISARM_LAND=0.5", autopilot="px4")
+    url = sitl.url
+    client = MavClient(url)
     with running(sitl):
         with deadline(15):
             hb = client.master.wait_heartbeat(timeout=5)
@@ -107,7 +111,7 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         before = client.position()
         hb = client.heartbeat(lambda m: m.custom_mode == PX4_LOITER, timeout=4.0)
         assert hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert "Failsafe: offboard lost, hold" in client.texts
+        assert "Failsafe: offboard lost, hold" in [text for _, text in client.texts]
         client.pump(3.0)
         held = client.position()
         client.pump(1.0)
@@ -122,7 +126,8 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         assert gpi.relative_alt == pytest.approx(-held.z * 1000, abs=150)
         # a ground station started now refuses to take over a vehicle flying in another mode
         connect = url.replace("udpin:", "udpout:")
-        refused = run_gcs("fly", "--connect", connect, "--duration", "3", "--out", str(tmp_path / "fly"), "--quiet")
+        refused = run_module("gcs", "fly", "--connect", connect, "--duration", "3", "--out", str(tmp_path / "fly"),
+                             "--quiet")
         assert refused.returncode == 1
         assert "wrong mode: the vehicle is flying in LOITER" in refused.stderr
         client.pump(1.0)  # what arrived meanwhile
@@ -134,12 +139,13 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         assert hb is not None and hb.custom_mode == PX4_LAND
         assert client.position().z == 0.0
         client.close()
-    assert sitl.proc.returncode == 0, sitl.text
+    assert sitl.returncode == 0, sitl.text()
 
 
 def test_gcs_flies_the_mission_against_px4_through_the_link(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
     out = tmp_path / "demo"
-    proc = run_gcs(
+    proc = run_module(
+        "gcs",
         "demo", "--autopilot", "px4", "--duration", "14", "--no-offline", "--out", str(out), "--quiet", timeout=150.0
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -13,10 +13,6 @@ import re
 import select
 import signal
 import socket
-import struct
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,9 +24,9 @@ import pytest
 from link.config import ConfigError, DirectionConfig, parse_endpoint
 from link.lane import Lane
 from link.stats import Histogram
+from tests.support import LinkProc, free_udp_port, run_module, udp_socket
+from tests.support.datagrams import SEQ, median, recv_all, round_trip, send_seqs
 
-READY = re.compile(r"^link: ground (udp(?:in|out)):([\d.]+):(\d+) <-> vehicle (udp(?:in|out)):([\d.]+):(\d+)")
-SEQ = struct.Struct("!Id")  # sequence number, send time (time.monotonic)
 JSON_DIRECTION_KEYS = {
     "packets_in", "packets_out", "bytes_in", "bytes_out", "dropped", "duplicated",
     "reordered", "delay_ms", "delay_error_ms",
@@ -38,89 +34,10 @@ JSON_DIRECTION_KEYS = {
 
 
 # --------------------------------------------------------------------------- helpers
-def udp_socket(port: int = 0) -> socket.socket:
-    """A UDP socket bound to 127.0.0.1 with a large receive buffer."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
-    s.bind(("127.0.0.1", port))
-    return s
-
-
-def free_port() -> int:
-    """A currently free UDP port on 127.0.0.1."""
-    with udp_socket() as s:
-        return s.getsockname()[1]
-
-
-class LinkProcess:
-    """A running ``python -m link`` with its stderr collected by a thread."""
-
-    #: The startup line that says the link is ready (its groups are read by the address properties).
-    ready_pattern = READY
-
-    def __init__(self, args: list[str], stats_json: Path | None) -> None:
-        cmd = [sys.executable, "-m", "link", *args]
-        if stats_json is not None:
-            cmd += ["--stats-json", str(stats_json)]
-        self.stats_json = stats_json
-        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
-        self.lines: list[str] = []
-        self.ready = self._wait_ready()
-        self._reader = threading.Thread(target=self._collect, daemon=True)
-        self._reader.start()
-
-    def _wait_ready(self, timeout: float = 15.0) -> re.Match[str]:
-        assert self.proc.stderr is not None
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not select.select([self.proc.stderr], [], [], 0.1)[0]:
-                continue
-            line = self.proc.stderr.readline()
-            if not line:
-                break
-            self.lines.append(line.rstrip("\n"))
-            m = self.ready_pattern.match(line)
-            if m:
-                return m
-        self.proc.kill()
-        raise AssertionError(f"link did not start: {self.lines}")
-
-    def _collect(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
-
-    @property
-    def ground_addr(self) -> tuple[str, int]:
-        """Where the ground station sends (the proxy's ground udpin address)."""
-        return self.ready.group(2), int(self.ready.group(3))
-
-    @property
-    def vehicle_addr(self) -> tuple[str, int]:
-        """The proxy's vehicle-side address as printed on the startup line."""
-        return self.ready.group(5), int(self.ready.group(6))
-
-    def stop(self, sig: int = signal.SIGTERM) -> dict[str, Any] | None:
-        """Stop with *sig*, assert a clean exit and return the JSON document."""
-        self.proc.send_signal(sig)
-        rc = self.proc.wait(timeout=10)
-        self._reader.join(timeout=5)
-        assert rc == 0, self.lines
-        assert not any("Traceback" in line for line in self.lines), self.lines
-        if self.stats_json is None:
-            return None
-        return json.loads(self.stats_json.read_text())
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=5)
-
-
 @contextmanager
 def link(
     tmp_path: Path, *args: str, vehicle_port: int | None = None, ground: str | None = None
-) -> Iterator[LinkProcess]:
+) -> Iterator[LinkProc]:
     """Run a link whose vehicle side sends to *vehicle_port*."""
     argv = [
         "--ground", ground or "udpin:127.0.0.1:0",
@@ -129,69 +46,11 @@ def link(
     ]
     if vehicle_port is not None:
         argv = ["--vehicle", f"udpout:127.0.0.1:{vehicle_port}", *argv]
-    proc = LinkProcess(argv, tmp_path / "stats.json")
+    proc = LinkProc(argv, tmp_path / "stats.json")
     try:
         yield proc
     finally:
         proc.kill()
-
-
-def recv_all(sock: socket.socket, idle: float = 0.3, limit: float = 10.0) -> list[bytes]:
-    """Receive datagrams until none arrived for *idle* seconds."""
-    out: list[bytes] = []
-    deadline = time.monotonic() + limit
-    while time.monotonic() < deadline and select.select([sock], [], [], idle)[0]:
-        out.append(sock.recv(65536))
-    return out
-
-
-def send_seqs(ground: socket.socket, dest: tuple[str, int], vehicle: socket.socket,
-              count: int, burst: int = 50, pause: float = 0.003) -> list[int]:
-    """Send *count* numbered datagrams in bursts; return the seqs the vehicle got."""
-    got: list[int] = []
-    for start in range(0, count, burst):
-        for seq in range(start, min(start + burst, count)):
-            ground.sendto(SEQ.pack(seq, time.monotonic()), dest)
-        time.sleep(pause)
-        while select.select([vehicle], [], [], 0)[0]:
-            got.append(SEQ.unpack(vehicle.recv(65536)[: SEQ.size])[0])
-    got += [SEQ.unpack(d[: SEQ.size])[0] for d in recv_all(vehicle)]
-    return got
-
-
-def round_trip(ground: socket.socket, dest: tuple[str, int], vehicle: socket.socket,
-               rate: float, seconds: float) -> tuple[list[float], list[float]]:
-    """Ground sends at *rate*/s, the vehicle echoes; return uplink/downlink delays (s)."""
-    up: list[float] = []
-    down: list[float] = []
-    period = 1.0 / rate
-    start = time.monotonic()
-    end = start + seconds
-    next_send, seq = start, 0
-    while True:
-        now = time.monotonic()
-        if now >= end + 0.5:
-            break
-        while now < end and next_send <= now:
-            ground.sendto(SEQ.pack(seq, time.monotonic()), dest)
-            seq += 1
-            next_send += period
-        for s in select.select([ground, vehicle], [], [], 0.002)[0]:
-            data, src = s.recvfrom(65536)
-            t = time.monotonic()
-            if s is vehicle:
-                _seq, t0 = SEQ.unpack(data[: SEQ.size])
-                up.append(t - t0)
-                vehicle.sendto(data[: SEQ.size] + struct.pack("!d", t), src)
-            else:
-                down.append(t - struct.unpack_from("!d", data, SEQ.size)[0])
-    return up, down
-
-
-def median(values: list[float]) -> float:
-    """Median of a non-empty list."""
-    v = sorted(values)
-    return v[len(v) // 2]
 
 
 # --------------------------------------------------------------------------- unit tests
@@ -203,6 +62,7 @@ def median(values: list[float]) -> float:
         ("udp:0.0.0.0:0", ("udpin", "0.0.0.0", 0)),
     ],
 )
+@pytest.mark.unit
 def test_parse_endpoint_valid(text: str, expected: tuple[str, str, int]) -> None:
     ep = parse_endpoint(text, "ground")
     assert (ep.mode, ep.ip, ep.port) == expected
@@ -213,11 +73,13 @@ def test_parse_endpoint_valid(text: str, expected: tuple[str, str, int]) -> None
     ["tcp:127.0.0.1:1", "udpin:127.0.0.1", "udpin::14550", "udpout:127.0.0.1:0",
      "udpin:127.0.0.1:65536", "udpin:127.0.0.1:x", "udpout:no-such-host.invalid:1"],
 )
+@pytest.mark.unit
 def test_parse_endpoint_invalid(text: str) -> None:
     with pytest.raises(ConfigError):
         parse_endpoint(text, "vehicle")
 
 
+@pytest.mark.unit
 def test_histogram_percentiles() -> None:
     h = Histogram(-0.002, 0.05)
     values = [i * 1e-5 for i in range(1000)]  # 0 .. 9.99 ms
@@ -239,6 +101,7 @@ def _lane(cfg: DirectionConfig, fifo: bool, seed: int = 1) -> Lane:
     return lane
 
 
+@pytest.mark.unit
 def test_lane_fifo_and_seeded_randomness() -> None:
     cfg = DirectionConfig(delay=0.05, jitter=0.02, loss=0.2, duplicate=0.1)
     a, b, c = _lane(cfg, True), _lane(cfg, True), _lane(cfg, False)
@@ -271,34 +134,33 @@ def test_lane_fifo_and_seeded_randomness() -> None:
         ["--ground", "udpin:127.0.0.1:0", "--stats-json", "/nonexistent-dir/x/stats.json"],
     ],
 )
+@pytest.mark.process
 def test_bad_arguments_exit_2_with_one_line(args: list[str]) -> None:
-    res = subprocess.run([sys.executable, "-m", "link", *args], capture_output=True,
-                         text=True, timeout=30)
+    res = run_module("link", *args, timeout=30)
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("link: error:"), res.stderr
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.process
 def test_port_in_use_exit_2() -> None:
     with udp_socket() as busy:
         port = busy.getsockname()[1]
-        res = subprocess.run(
-            [sys.executable, "-m", "link", "--ground", f"udpin:127.0.0.1:{port}"],
-            capture_output=True, text=True, timeout=30,
-        )
+        res = run_module("link", "--ground", f"udpin:127.0.0.1:{port}", timeout=30)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "in use" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
 
 
 # --------------------------------------------------------------------------- integration
+@pytest.mark.process
 def test_delays_match_settings_and_json(tmp_path: Path) -> None:
     with udp_socket() as vehicle, udp_socket() as ground:
         with link(tmp_path, "--uplink-delay", "0.1", "--downlink-delay", "0.05",
                   vehicle_port=vehicle.getsockname()[1]) as lk:
             up, down = round_trip(ground, lk.ground_addr, vehicle, rate=300, seconds=1.5)
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert len(up) >= 400 and len(down) >= 400
     assert abs(median(up) - 0.100) < 0.002
     assert abs(median(down) - 0.050) < 0.002
@@ -322,11 +184,12 @@ def _loss_run(tmp_path: Path, seed: str) -> tuple[list[int], dict[str, Any]]:
         with link(tmp_path, "--uplink-delay", "0", "--loss", "0.25", "--seed", seed,
                   vehicle_port=vehicle.getsockname()[1]) as lk:
             got = send_seqs(ground, lk.ground_addr, vehicle, 2000)
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert doc is not None
     return got, doc
 
 
+@pytest.mark.process
 def test_loss_fraction_and_repeatable_with_seed(tmp_path: Path) -> None:
     first, doc = _loss_run(tmp_path, "7")
     second, _ = _loss_run(tmp_path, "7")
@@ -338,12 +201,13 @@ def test_loss_fraction_and_repeatable_with_seed(tmp_path: Path) -> None:
     assert first != other
 
 
+@pytest.mark.process
 def test_duplicates(tmp_path: Path) -> None:
     with udp_socket() as vehicle, udp_socket() as ground:
         with link(tmp_path, "--uplink-delay", "0", "--duplicate", "0.3",
                   vehicle_port=vehicle.getsockname()[1]) as lk:
             got = send_seqs(ground, lk.ground_addr, vehicle, 1000)
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert doc is not None
     assert set(got) == set(range(1000))
     extra = len(got) - 1000
@@ -353,13 +217,14 @@ def test_duplicates(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("reorder", [False, True])
+@pytest.mark.process
 def test_fifo_kept_with_jitter_unless_reorder(tmp_path: Path, reorder: bool) -> None:
     extra = ["--reorder"] if reorder else []
     with udp_socket() as vehicle, udp_socket() as ground:
         with link(tmp_path, "--uplink-delay", "0.02", "--jitter", "0.01", *extra,
                   vehicle_port=vehicle.getsockname()[1]) as lk:
             got = send_seqs(ground, lk.ground_addr, vehicle, 300, burst=2, pause=0.001)
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert doc is not None
     assert sorted(got) == list(range(300))
     if reorder:
@@ -370,14 +235,16 @@ def test_fifo_kept_with_jitter_unless_reorder(tmp_path: Path, reorder: bool) -> 
         assert doc["uplink"]["reordered"] == 0
 
 
+@pytest.mark.process
 def test_sigint_also_clean(tmp_path: Path) -> None:
     with udp_socket() as vehicle:
         with link(tmp_path, vehicle_port=vehicle.getsockname()[1]) as lk:
-            doc = lk.stop(signal.SIGINT)
+            doc = lk.stop_clean(signal.SIGINT)
     assert doc is not None and doc["final"] is True
     assert any("uplink:" in line for line in lk.lines)  # final summary printed
 
 
+@pytest.mark.process
 def test_garbage_oversized_and_empty_datagrams_are_forwarded(tmp_path: Path) -> None:
     payloads = [b"", os.urandom(65507), b"\xfd\xff" + os.urandom(30), b"\xfe" * 300]
     payloads += [os.urandom(n) for n in range(1, 200, 7)]
@@ -389,13 +256,14 @@ def test_garbage_oversized_and_empty_datagrams_are_forwarded(tmp_path: Path) -> 
                 time.sleep(0.001)
             got = recv_all(vehicle)
             assert lk.proc.poll() is None
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert got == payloads
     assert doc is not None and doc["uplink"]["bytes_out"] == sum(map(len, payloads))
 
 
+@pytest.mark.process
 def test_vehicle_not_up_yet(tmp_path: Path) -> None:
-    port = free_port()
+    port = free_udp_port()
     with udp_socket() as ground:
         with link(tmp_path, "--uplink-delay", "0", vehicle_port=port) as lk:
             for i in range(50):  # nobody listens: ICMP port unreachable
@@ -404,11 +272,12 @@ def test_vehicle_not_up_yet(tmp_path: Path) -> None:
             assert lk.proc.poll() is None
             with udp_socket(port) as vehicle:
                 got = send_seqs(ground, lk.ground_addr, vehicle, 50)
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert sorted(got) == list(range(50))
     assert doc is not None and doc["uplink"]["packets_in"] == 100
 
 
+@pytest.mark.process
 def test_ground_udpout_vehicle_udpin(tmp_path: Path) -> None:
     with udp_socket() as ground, udp_socket() as vehicle:
         gport = ground.getsockname()[1]
@@ -422,17 +291,19 @@ def test_ground_udpout_vehicle_udpin(tmp_path: Path) -> None:
             ground.sendto(b"command", link_ground_side)  # uplink to the learned vehicle
             assert select.select([vehicle], [], [], 2.0)[0]
             assert vehicle.recv(65536) == b"command"
-            lk.stop()
+            lk.stop_clean()
 
 
+@pytest.mark.process
 def test_non_loopback_bind_warns(tmp_path: Path) -> None:
     with udp_socket() as vehicle:
         with link(tmp_path, vehicle_port=vehicle.getsockname()[1],
                   ground="udpin:0.0.0.0:0") as lk:
-            lk.stop()
+            lk.stop_clean()
     assert any("binding to 0.0.0.0: reachable from the network" in line for line in lk.lines)
 
 
+@pytest.mark.process
 def test_periodic_summary_and_json_refresh(tmp_path: Path) -> None:
     with udp_socket() as vehicle, udp_socket() as ground:
         with link(tmp_path, "--stats-interval", "0.2", "--uplink-delay", "0.01",
@@ -440,13 +311,14 @@ def test_periodic_summary_and_json_refresh(tmp_path: Path) -> None:
             send_seqs(ground, lk.ground_addr, vehicle, 100, burst=10, pause=0.01)
             time.sleep(1.3)
             live = json.loads((tmp_path / "stats.json").read_text())
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert live["final"] is False and live["uplink"]["packets_out"] == 100
     periodic = [line for line in lk.lines if re.match(r"link: \d+s uplink", line)]
     assert len(periodic) >= 2
     assert doc is not None and doc["final"] is True
 
 
+@pytest.mark.process
 def test_mavlink_message_counts(tmp_path: Path) -> None:
     from pymavlink.dialects.v20 import ardupilotmega as dialect
 
@@ -461,6 +333,6 @@ def test_mavlink_message_counts(tmp_path: Path) -> None:
                 ground.sendto(f, lk.ground_addr)
                 time.sleep(0.002)
             assert recv_all(vehicle) == frames
-            doc = lk.stop()
+            doc = lk.stop_clean()
     assert doc is not None
     assert doc["uplink"]["messages"] == {"COMMAND_LONG": 5, "HEARTBEAT": 20}

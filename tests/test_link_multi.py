@@ -7,23 +7,23 @@ helpers (sockets, the process wrapper, datagram format) come from ``test_link``.
 from __future__ import annotations
 
 import json
-import random
 import re
 import select
 import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from test_link import LinkProcess, free_port, median, recv_all, send_seqs, udp_socket
 
 from link.config import ConfigError, LinkConfig, numbered_path, parse_endpoint, replicate_links
 from link.multi import LinkGroup
 from link.proxy import LinkProxy
+from tests.support import LinkProc, free_udp_port, free_udp_ports, run_module, udp_socket
+from tests.support.datagrams import median, recv_all, send_seqs
+from tests.support.procs import MULTI_LINK_READY
 
 #: Datagram of these tests: link index, sequence number, send time (time.monotonic, s).
 TAGGED = struct.Struct("!IId")
@@ -36,46 +36,6 @@ DELAY_TOLERANCE = 0.005
 
 
 # --------------------------------------------------------------------------- helpers
-def port_block(count: int, hold: bool) -> tuple[int, list[socket.socket]]:
-    """Find *count* consecutive free UDP ports on 127.0.0.1.
-
-    Parameters
-    ----------
-    count : int
-        Number of ports.
-    hold : bool
-        Keep the sockets bound (returned) instead of closing them.
-
-    Returns
-    -------
-    tuple
-        The first port and the bound sockets (empty unless *hold*).
-    """
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000 - count)
-        socks: list[socket.socket] = []
-        try:
-            for k in range(count):
-                socks.append(udp_socket(base + k))
-        except OSError:
-            for s in socks:
-                s.close()
-            continue
-        if not hold:
-            for s in socks:
-                s.close()
-            socks = []
-        return base, socks
-    raise AssertionError("no block of free ports found")
-
-
-class MultiLinkProcess(LinkProcess):
-    """A ``python -m link --links N`` process (its startup line lists the port ranges)."""
-
-    ready_pattern = re.compile(r"^link: (\d+) links, ground (\S+) <-> vehicle (\S+), ")
-
-
 def exchange(grounds: list[socket.socket], vehicles: list[socket.socket], gport: int,
              count: int) -> tuple[list[list[float]], list[list[float]]]:
     """Every link's ground sends *count* tagged datagrams, its vehicle echoes each one.
@@ -118,8 +78,7 @@ def exchange(grounds: list[socket.socket], vehicles: list[socket.socket], gport:
 
 def run_link(*args: str) -> subprocess.CompletedProcess[str]:
     """Run ``python -m link ARGS`` to completion (for the bad-input cases)."""
-    return subprocess.run([sys.executable, "-m", "link", *args], capture_output=True, text=True,
-                          timeout=30)
+    return run_module("link", *args, timeout=30)
 
 
 def assert_usage_error(res: subprocess.CompletedProcess[str], fragment: str) -> None:
@@ -132,6 +91,7 @@ def assert_usage_error(res: subprocess.CompletedProcess[str], fragment: str) -> 
 
 
 # --------------------------------------------------------------------------- unit tests
+@pytest.mark.unit
 def test_replicate_links_ports_seeds_and_files() -> None:
     base = LinkConfig(ground=parse_endpoint("udpin:127.0.0.1:14550", "ground"),
                       vehicle=parse_endpoint("udpout:127.0.0.1:14600", "vehicle"),
@@ -148,13 +108,14 @@ def test_replicate_links_ports_seeds_and_files() -> None:
         replicate_links(base, 51)  # ground 14550..14600 reaches the vehicle port 14600
 
 
+@pytest.mark.unit
 def test_failed_open_closes_the_links_already_bound() -> None:
-    base, held = port_block(3, hold=True)
+    base, held = free_udp_ports(3, hold=True)
     held[0].close()
     held[1].close()  # the third port stays busy
     try:
         cfg = LinkConfig(ground=parse_endpoint(f"udpin:127.0.0.1:{base}", "ground"),
-                         vehicle=parse_endpoint(f"udpout:127.0.0.1:{free_port()}", "vehicle"))
+                         vehicle=parse_endpoint(f"udpout:127.0.0.1:{free_udp_port()}", "vehicle"))
         links = [LinkProxy(c, log=lambda _line: None) for c in replicate_links(cfg, 3)]
         group = LinkGroup(links)
         with pytest.raises(ConfigError, match="in use"):
@@ -176,12 +137,14 @@ def test_failed_open_closes_the_links_already_bound() -> None:
         (["--links", "2", "--vehicle", "udpout:127.0.0.1:65535"], "65535"),
     ],
 )
+@pytest.mark.process
 def test_bad_link_count_or_port_overflow_exit_2(args: list[str], fragment: str) -> None:
     assert_usage_error(run_link(*args), fragment)
 
 
+@pytest.mark.process
 def test_port_in_use_in_a_later_link_exit_2() -> None:
-    base, held = port_block(3, hold=True)
+    base, held = free_udp_ports(3, hold=True)
     held[0].close()
     held[1].close()
     try:
@@ -193,16 +156,17 @@ def test_port_in_use_in_a_later_link_exit_2() -> None:
 
 
 # --------------------------------------------------------------------------- integration
+@pytest.mark.process
 def test_three_links_isolated_delays_and_stats(tmp_path: Path) -> None:
-    gport, _ = port_block(LINKS, hold=False)
-    vport, vehicles = port_block(LINKS, hold=True)
+    gport, _ = free_udp_ports(LINKS, hold=False)
+    vport, vehicles = free_udp_ports(LINKS, hold=True)
     grounds = [udp_socket() for _ in range(LINKS)]
     stats = tmp_path / "stats.json"
-    lk = MultiLinkProcess(
+    lk = LinkProc(
         ["--links", str(LINKS), "--ground", f"udpin:127.0.0.1:{gport}",
          "--vehicle", f"udpout:127.0.0.1:{vport}", "--uplink-delay", str(UPLINK_S),
          "--downlink-delay", str(DOWNLINK_S), "--stats-json", str(stats), "--stats-interval", "0.3"],
-        None,
+        None, ready_pattern=MULTI_LINK_READY,
     )
     try:
         assert lk.ready.group(1) == str(LINKS)
@@ -212,7 +176,7 @@ def test_three_links_isolated_delays_and_stats(tmp_path: Path) -> None:
         time.sleep(0.4)  # one periodic report
         lk.proc.send_signal(signal.SIGUSR1)  # blackout on, on every link
         time.sleep(0.2)
-        lk.stop(signal.SIGINT)
+        lk.stop_clean(signal.SIGINT)
     finally:
         lk.kill()
         for s in [*grounds, *vehicles]:
@@ -239,25 +203,26 @@ def test_three_links_isolated_delays_and_stats(tmp_path: Path) -> None:
         assert any(line.startswith(f"{label} blackout on") for line in lk.lines)
 
 
+@pytest.mark.process
 def test_link_k_uses_seed_plus_k() -> None:
     """Link 2 of ``--seed 5 --links 2`` drops exactly what a single link with seed 6 drops."""
     args = ["--uplink-delay", "0", "--loss", "0.3", "--stats-interval", "0"]
-    gport, _ = port_block(2, hold=False)
-    vport, vehicles = port_block(2, hold=True)
+    gport, _ = free_udp_ports(2, hold=False)
+    vport, vehicles = free_udp_ports(2, hold=True)
     with udp_socket() as ground:
-        multi = MultiLinkProcess(["--links", "2", "--seed", "5", "--ground", f"udpin:127.0.0.1:{gport}",
-                                  "--vehicle", f"udpout:127.0.0.1:{vport}", *args], None)
+        multi = LinkProc(["--links", "2", "--seed", "5", "--ground", f"udpin:127.0.0.1:{gport}",
+                          "--vehicle", f"udpout:127.0.0.1:{vport}", *args], None, ready_pattern=MULTI_LINK_READY)
         try:
             got_multi = send_seqs(ground, ("127.0.0.1", gport + 1), vehicles[1], 300)
             assert recv_all(vehicles[0], idle=0.1) == []  # nothing crossed to link 1
-            multi.stop()
+            multi.stop_clean()
         finally:
             multi.kill()
-        single = LinkProcess(["--seed", "6", "--ground", "udpin:127.0.0.1:0",
-                              "--vehicle", f"udpout:127.0.0.1:{vport + 1}", *args], None)
+        single = LinkProc(["--seed", "6", "--ground", "udpin:127.0.0.1:0",
+                           "--vehicle", f"udpout:127.0.0.1:{vport + 1}", *args], None)
         try:
             got_single = send_seqs(ground, single.ground_addr, vehicles[1], 300)
-            single.stop()
+            single.stop_clean()
         finally:
             single.kill()
             for s in vehicles:

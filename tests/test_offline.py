@@ -56,6 +56,7 @@ def short_runs():
 
 # ---------------------------------------------------------------- the full paper run
 @pytest.mark.slow
+@pytest.mark.sim
 def test_paper_scheme_tracks_in_the_millimetre_range(paper_full):
     """Section 5.2: tracking errors stay close to zero over [5, 45] s (assert RMS < 5 mm)."""
     m = paper_full.metrics
@@ -72,6 +73,7 @@ def test_paper_scheme_tracks_in_the_millimetre_range(paper_full):
 
 
 @pytest.mark.slow
+@pytest.mark.sim
 def test_paper_scheme_prediction_error_is_small(paper_full):
     """e_q_xi: prediction made at t - tau for t against the actual position at t."""
     m = paper_full.metrics
@@ -87,6 +89,7 @@ def test_paper_scheme_prediction_error_is_small(paper_full):
 
 
 @pytest.mark.slow
+@pytest.mark.sim
 def test_paper_run_takes_off_flies_the_mission_and_lands(paper_full):
     s = paper_full.series
     t, z = col(s, "t"), col(s, "z")
@@ -102,12 +105,14 @@ def test_paper_run_takes_off_flies_the_mission_and_lands(paper_full):
 
 
 # ---------------------------------------------------------------- scheme comparison (short mission)
+@pytest.mark.sim
 def test_short_paper_run_tracks(short_runs):
     _, m = short_runs["paper"]
     assert m.bounded
     assert m.rms_position_error_m < 5e-3
 
 
+@pytest.mark.sim
 def test_ignoring_the_delay_fails(short_runs):
     """Scheme ``none`` at tau = 0.1: unbounded, or an error at least 20x the paper scheme's."""
     _, paper = short_runs["paper"]
@@ -115,6 +120,7 @@ def test_ignoring_the_delay_fails(short_runs):
     assert (not none.bounded) or none.rms_position_error_m >= 20.0 * paper.rms_position_error_m
 
 
+@pytest.mark.sim
 def test_delay_free_lower_bound_is_no_worse_than_the_paper_scheme(short_runs):
     _, paper = short_runs["paper"]
     result, ideal = short_runs["ideal"]
@@ -123,6 +129,7 @@ def test_delay_free_lower_bound_is_no_worse_than_the_paper_scheme(short_runs):
     assert ideal.rms_position_error_m <= paper.rms_position_error_m
 
 
+@pytest.mark.sim
 def test_predicted_column_is_the_state_tau_ahead(short_runs):
     """Row t of x_p, y_p, z_p, psi_p is the prediction for t + tau (what Fig. 4 shifts by tau)."""
     result, _ = short_runs["paper"]
@@ -137,6 +144,7 @@ def test_predicted_column_is_the_state_tau_ahead(short_runs):
         assert np.max(np.abs(pred - ahead)) < 0.05 * np.max(np.abs(ahead - now)), name
 
 
+@pytest.mark.sim
 def test_series_layout(short_runs):
     result, _ = short_runs["ideal"]
     s = result.series
@@ -151,6 +159,7 @@ def test_series_layout(short_runs):
 
 
 @pytest.mark.parametrize("scheme", ["paper", "fsa"])
+@pytest.mark.sim
 def test_predicting_schemes_compensate_a_downlink_delay_too(scheme):
     """Measurements 30 ms old on arrival: both predictors start from the measurement's time, so
     the tracking stays sub-millimetre (the fsa prediction used to start from 'now': ~15 mm)."""
@@ -165,6 +174,7 @@ def test_predicting_schemes_compensate_a_downlink_delay_too(scheme):
 
 
 # ---------------------------------------------------------------- refusals
+@pytest.mark.unit
 def test_unstable_predictor_gains_are_refused():
     with pytest.raises(UnstablePredictorGains, match="Lemma 3"):
         SimulationConfig(controller=ControllerConfig(scheme="paper", tau=TAU, predictor_gains=(20.0,) * 8))
@@ -172,6 +182,7 @@ def test_unstable_predictor_gains_are_refused():
         ControllerConfig(scheme="paper", tau=0.2, predictor_gains=(1.0,) * 7 + (8.0,))
 
 
+@pytest.mark.unit
 def test_bad_simulation_settings_are_refused():
     with pytest.raises(ValueError):
         SimulationConfig(duration_s=0.0)

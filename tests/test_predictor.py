@@ -10,12 +10,14 @@ import math
 
 import numpy as np
 import pytest
-from reference_plant import G, rk4
 
 import gcs.control.predictor as predictor_module
 from gcs.control.predictor import OpenLoopPredictor, StatePredictor
 from gcs.control.reduced_model import g_matrix
 from gcs.control.stability import UnstablePredictorGains, decay_rate, paper_predictor_gain, simulate_error_channel
+from tests.support.plant import G, rk4
+
+pytestmark = pytest.mark.unit
 
 HOVER = ((0.0, 0.0), (0.0, 0.0))
 

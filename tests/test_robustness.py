@@ -55,6 +55,7 @@ def _characteristic(tau: float, k: float, l: float, lam: complex) -> complex:
 
 
 @pytest.mark.parametrize("tau", [0.02, 0.1, 0.5])
+@pytest.mark.unit
 def test_bias_channel_roots_are_roots_and_default_gain_is_stable(tau: float) -> None:
     k = paper_predictor_gain(tau)
     l = default_bias_gain(k)
@@ -70,6 +71,7 @@ def test_bias_channel_roots_are_roots_and_default_gain_is_stable(tau: float) -> 
     check_bias_gains(tau, (k,) * 4, (l,) * 4)  # accepted
 
 
+@pytest.mark.unit
 def test_bias_gain_above_the_limit_is_refused_with_a_clear_message() -> None:
     l = 3.0 * K * K
     roots = bias_channel_roots(TAU, K, l)
@@ -114,6 +116,7 @@ def envelope_rate(t: np.ndarray, e: np.ndarray, period: float, t_from: float, t_
     return 0.5 * slope
 
 
+@pytest.mark.sim
 def test_error_system_converges_for_the_default_and_diverges_for_a_large_gain() -> None:
     l_ok = default_bias_gain(K)
     root = bias_channel_roots(TAU, K, l_ok)[0]
@@ -130,6 +133,7 @@ def test_error_system_converges_for_the_default_and_diverges_for_a_large_gain() 
 
 
 # ------------------------------------------------------------------ measurement filter: its stability condition
+@pytest.mark.unit
 def test_innovation_filter_condition() -> None:
     # a fast filter leaves the unfiltered spectrum (eq. 10) in place
     k = 0.2 / TAU
@@ -156,6 +160,7 @@ def test_innovation_filter_condition() -> None:
 
 
 # ------------------------------------------------------------------ mass (hover-thrust) error
+@pytest.mark.sim
 def test_mass_error_offset_of_the_paper_and_bias_estimation(nominal) -> None:  # noqa: ANN001
     ref = nominal.metrics.rms_position_error_m
     for err in (0.2, -0.2):
@@ -175,6 +180,7 @@ def test_mass_error_offset_of_the_paper_and_bias_estimation(nominal) -> None:  #
               f"bias estimation {bias.metrics.rms_position_error_m * 1000:.4f} mm; nominal {ref * 1000:.4f} mm")
 
 
+@pytest.mark.sim
 def test_extended_scheme_with_mass_error_within_2x_of_nominal(nominal) -> None:  # noqa: ANN001
     row = run_offline("mass+20", "extended", SHORT, engine="reference")
     assert row["bounded"] and row["estimate_bias"] and row["measure_delay"]
@@ -183,6 +189,7 @@ def test_extended_scheme_with_mass_error_within_2x_of_nominal(nominal) -> None: 
 
 # ------------------------------------------------------------------ configured vs actual delay
 @pytest.mark.parametrize("actual", [0.05, 0.15])
+@pytest.mark.sim
 def test_measured_delay_recovers_a_50_percent_mismatch(nominal, actual: float) -> None:  # noqa: ANN001
     ref = nominal.metrics.rms_position_error_m
     wrong = run(uplink_delay_s=actual).metrics.rms_position_error_m
@@ -195,6 +202,7 @@ def test_measured_delay_recovers_a_50_percent_mismatch(nominal, actual: float) -
 
 
 # ------------------------------------------------------------------ up/down split
+@pytest.mark.sim
 def test_up_down_split_is_the_same_loop_as_one_way() -> None:
     """0.1 s up + 0.1 s down vs 0.2 s up: with the horizon = measured round trip and telemetry stamped
     by arrival (what a ground station can do), the vehicle flies the same path, 0.1 s earlier on the
@@ -214,6 +222,7 @@ def test_up_down_split_is_the_same_loop_as_one_way() -> None:
     assert split.metrics.rms_position_error_m > 100 * seen
 
 
+@pytest.mark.sim
 def test_up_down_split_in_the_compare_rows() -> None:
     split = run_offline("updown", "extended", SHORT)
     oneway = run_offline("oneway", "extended", SHORT)
@@ -222,6 +231,7 @@ def test_up_down_split_in_the_compare_rows() -> None:
     assert paper["rms_observed_error_m"] > 20 * split["rms_observed_error_m"]
 
 
+@pytest.mark.unit
 def test_arrival_stamps_option() -> None:
     cfg = simulation_for(CONDITIONS["updown"], "paper", 6.0)
     assert cfg.measurement_stamps == "arrival" and not cfg.measure_delay
@@ -231,6 +241,7 @@ def test_arrival_stamps_option() -> None:
 
 
 # ------------------------------------------------------------------ noise
+@pytest.mark.sim
 def test_position_noise_diverges_without_and_is_bounded_with_the_measurement_filter(nominal) -> None:  # noqa: ANN001
     raw = run(duration=6.0, noise_pos_m=0.01)
     assert not raw.metrics.bounded and raw.metrics.diverged_at_s < 3.0

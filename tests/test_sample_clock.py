@@ -5,7 +5,11 @@ from __future__ import annotations
 import random
 from collections import deque
 
+import pytest
+
 from gcs.flight.mavlink_client import SampleClock
+
+pytestmark = pytest.mark.unit
 
 
 def test_offset_is_the_minimum_transit_over_the_window_and_resets_on_reboot() -> None:

@@ -9,201 +9,32 @@ from __future__ import annotations
 
 import math
 import os
-import queue
 import signal
 import socket
-import subprocess
-import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
-os.environ["MAVLINK20"] = "1"
+import pytest
 
-import pytest  # noqa: E402
-from interop_support import deadline, free_udp_port, quat_from_euler  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
+from tests.support import (
+    ALL_RATES_IGNORED,
+    M,
+    MavClient,
+    deadline,
+    free_udp_port,
+    quat_from_euler,
+    run_module,
+    start_sitl,
+)
+from tests.support import vehicle as sitl
 
-M = mavutil.mavlink
-STARTUP_TIMEOUT_S = 15.0
-HOVER_ATTITUDE = (1.0, 0.0, 0.0, 0.0)
-ALL_RATES_IGNORED = 7
-
-
-class Sitl:
-    """A running vehicle process plus a pymavlink ground-station endpoint."""
-
-    def __init__(self, *args: str, port: int | None = None, bind: str = "127.0.0.1") -> None:
-        self.port = port or free_udp_port()
-        cmd = [sys.executable, "-m", "sitl_vehicle", "--mavlink", f"udpin:{bind}:{self.port}",
-               "--status-interval", "0", *args]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.stderr_lines: list[str] = []
-        self._lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=self._read_stderr, daemon=True).start()
-        self.startup_line = self.wait_line("sitl_vehicle: ardupilot", STARTUP_TIMEOUT_S)
-        time.sleep(0.01)  # let the reader thread collect any earlier lines
-        self.master = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{self.port}", source_system=255, source_component=190,
-            dialect="ardupilotmega")
-        self.master.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.texts: list[Any] = []
-        self.latest: dict[str, Any] = {}
-        self.master.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        # the vehicle learns our address from that datagram; ask for a HEARTBEAT now
-        # rather than waiting up to a second for the 1 Hz one
-        self.master.mav.command_long_send(0, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0)
-        hb = self.master.wait_heartbeat(timeout=5)
-        assert hb is not None, "no HEARTBEAT from the vehicle"
-        self.first_heartbeat = hb
-
-    def _read_stderr(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.stderr_lines.append(line)
-            self._lines.put(line)
-
-    def wait_line(self, prefix: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                line = self._lines.get(timeout=0.1)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    break
-                continue
-            if line.startswith(prefix):
-                return line
-        raise AssertionError(f"no line {prefix!r} on stderr; got {self.stderr_lines!r}")
-
-    # -- receiving
-    def _note(self, msg: Any) -> None:
-        mtype = msg.get_type()
-        self.latest[mtype] = msg
-        if mtype == "STATUSTEXT":
-            self.texts.append(msg)
-
-    def recv(self, mtype: str | list[str], timeout: float = 3.0,
-             cond: Any = None) -> Any:
-        """Next message of a type (optionally satisfying ``cond``), noting all others."""
-        types = {mtype} if isinstance(mtype, str) else set(mtype)
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            msg = self.master.recv_match(blocking=True, timeout=min(left, 0.2))
-            if msg is None:
-                continue
-            self._note(msg)
-            if msg.get_type() in types and (cond is None or cond(msg)):
-                return msg
-
-    def pump(self, seconds: float) -> list[Any]:
-        """Receive everything for ``seconds``; returns the messages."""
-        out = []
-        deadline = time.monotonic() + seconds
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return out
-            msg = self.master.recv_match(blocking=True, timeout=min(left, 0.05))
-            if msg is not None:
-                self._note(msg)
-                out.append(msg)
-
-    def text_matching(self, needle: str, timeout: float = 3.0) -> Any:
-        """A STATUSTEXT containing ``needle`` (already seen or arriving within timeout)."""
-        for t in self.texts:
-            if needle in t.text:
-                return t
-        return self.recv("STATUSTEXT", timeout, cond=lambda m: needle in m.text)
-
-    # -- sending
-    def command(self, command: int, *params: float, target: int = 1, timeout: float = 3.0) -> Any:
-        p = list(params) + [0.0] * (7 - len(params))
-        self.master.mav.command_long_send(target, 1, command, 0, *p)
-        return self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == command)
-
-    def set_mode(self, mode: int) -> Any:
-        return self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
-
-    def arm(self) -> Any:
-        return self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-
-    def heartbeat(self, cond: Any = None, timeout: float = 3.0) -> Any:
-        """A HEARTBEAT (satisfying ``cond``), requested every 0.2 s with REQUEST_MESSAGE."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            self.master.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0)
-            hb = self.recv("HEARTBEAT", min(0.2, max(end - time.monotonic(), 0.01)), cond=cond)
-            if hb is not None:
-                return hb
-        return None
-
-    def set_param(self, name: str, value: float) -> Any:
-        self.master.param_set_send(name, value)
-        return self.recv("PARAM_VALUE", 3.0, cond=lambda m: m.param_id == name)
-
-    def setpoint(self, q: Any = HOVER_ATTITUDE, thrust: float = 0.5, type_mask: int = ALL_RATES_IGNORED,
-                 rates: tuple[float, float, float] = (0.0, 0.0, 0.0), target: int = 1) -> None:
-        self.master.mav.set_attitude_target_send(0, target, 1, type_mask, list(q), *rates, thrust)
-
-    def fly(self, seconds: float, q: Any = HOVER_ATTITUDE, thrust: float = 0.5,
-            rate_hz: float = 50.0) -> None:
-        """Send one setpoint at ``rate_hz`` for ``seconds``, receiving meanwhile."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.setpoint(q, thrust)
-            self.pump(min(1.0 / rate_hz, max(end - time.monotonic(), 0.0)))
-
-    def position(self) -> Any:
-        """A fresh LOCAL_POSITION_NED."""
-        return self.recv("LOCAL_POSITION_NED", 2.0)
-
-    def guided_armed(self, *extra_params: tuple[str, float]) -> None:
-        for name, value in extra_params:
-            assert self.set_param(name, value).param_value == pytest.approx(value)
-        assert self.set_mode(20).result == M.MAV_RESULT_ACCEPTED
-        assert self.arm().result == M.MAV_RESULT_ACCEPTED
-
-    def close(self) -> int:
-        """SIGTERM the process; returns its exit status."""
-        try:
-            self.master.close()
-        except OSError:
-            pass
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise
-
-
-@contextmanager
-def sitl(*args: str) -> Iterator[Sitl]:
-    """A vehicle for one test; asserts it exits 0 on SIGTERM."""
-    vehicle = Sitl(*args)
-    ok = False
-    try:
-        yield vehicle
-        ok = True
-    finally:
-        rc = vehicle.close()
-        if ok:
-            assert rc == 0, "".join(vehicle.stderr_lines)
-            assert not any("Traceback" in line for line in vehicle.stderr_lines), vehicle.stderr_lines
+pytestmark = pytest.mark.process
 
 
 # ---------------------------------------------------------------------------- identity & commands
 def test_startup_heartbeat_modes_and_arming() -> None:
-    with sitl() as v:
-        assert v.startup_line.strip() == f"sitl_vehicle: ardupilot sysid 1 on udpin:127.0.0.1:{v.port}"
+    with sitl() as (p, v):
+        assert p.ready_line == f"sitl_vehicle: ardupilot sysid 1 on udpin:127.0.0.1:{p.port}"
         hb = v.first_heartbeat
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
         assert hb.type == M.MAV_TYPE_QUADROTOR and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -252,7 +83,7 @@ def test_startup_heartbeat_modes_and_arming() -> None:
 
 
 def test_streams_message_interval_and_timesync() -> None:
-    with sitl() as v:
+    with sitl() as (p, v):
         msgs = v.pump(2.0)
         counts: dict[str, int] = {}
         for m in msgs:
@@ -302,7 +133,7 @@ def test_streams_message_interval_and_timesync() -> None:
 
 
 def test_parameters() -> None:
-    with sitl("--param", "WPNAV_SPEED_UP=300", "--mass-error", "0.1") as v:
+    with sitl("--param", "WPNAV_SPEED_UP=300", "--mass-error", "0.1") as (p, v):
         v.master.param_fetch_all()
         values: dict[str, Any] = {}
         deadline_t = time.monotonic() + 5
@@ -347,7 +178,7 @@ def _send_raw(port: int, data: bytes) -> None:
 
 
 def test_setpoint_rejections_and_garbage() -> None:
-    with sitl() as v:
+    with sitl() as (p, v):
         v.setpoint()  # STABILIZE: ignored
         assert v.text_matching("ignored: mode STABILIZE") is not None
         assert v.set_mode(20).result == M.MAV_RESULT_ACCEPTED
@@ -369,8 +200,8 @@ def test_setpoint_rejections_and_garbage() -> None:
         bad_crc = bytearray(good)
         bad_crc[-1] ^= 0xFF
         for junk in (b"\x00" * 7, os.urandom(300), good[:9], bytes(bad_crc), b"\xfd\xff" + b"\x01" * 20):
-            _send_raw(v.port, junk)
-            v.master.port.sendto(junk, ("127.0.0.1", v.port))
+            _send_raw(p.port, junk)
+            v.master.port.sendto(junk, ("127.0.0.1", p.port))
         v.master.mav.timesync_send(0, 77)
         assert v.recv("TIMESYNC", cond=lambda m: m.ts1 == 77) is not None
         status = v.recv("SYS_STATUS", 2.0, cond=lambda m: m.errors_comm > 0)
@@ -381,8 +212,9 @@ def test_setpoint_rejections_and_garbage() -> None:
         assert v.heartbeat().base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+@pytest.mark.realtime
 def test_thrust_as_thrust_climbs_and_holds() -> None:
-    with sitl("--param", "GUID_OPTIONS=8") as v:
+    with sitl("--param", "GUID_OPTIONS=8") as (p, v):
         v.master.param_fetch_one("MOT_THST_HOVER")
         hover = v.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MOT_THST_HOVER").param_value
         assert hover == pytest.approx(0.5)
@@ -403,8 +235,9 @@ def test_thrust_as_thrust_climbs_and_holds() -> None:
         assert target.thrust == pytest.approx(hover, abs=1e-3)
 
 
+@pytest.mark.realtime
 def test_climb_rate_mode_holds_and_climbs() -> None:
-    with sitl() as v:
+    with sitl() as (p, v):
         v.guided_armed()
         v.fly(0.3, thrust=0.5)  # climb rate 0 on the ground: motors idle
         pos = v.position()
@@ -421,8 +254,9 @@ def test_climb_rate_mode_holds_and_climbs() -> None:
         assert p1.z < -1.5
 
 
+@pytest.mark.realtime
 def test_failsafe_levels_and_holds_altitude() -> None:
-    with sitl("--param", "GUID_TIMEOUT=1", "--param", "WPNAV_ACCEL_Z=250") as v:
+    with sitl("--param", "GUID_TIMEOUT=1", "--param", "WPNAV_ACCEL_Z=250") as (p, v):
         v.guided_armed()
         v.fly(1.5, q=quat_from_euler(math.radians(10), 0.0, 0.0), thrust=0.75)
         pos = v.position()
@@ -440,8 +274,9 @@ def test_failsafe_levels_and_holds_altitude() -> None:
         assert hb.custom_mode == 20 and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+@pytest.mark.realtime
 def test_crash_detection_tilt_and_impact() -> None:
-    with sitl("--param", "ANGLE_MAX=9000") as v:
+    with sitl("--param", "ANGLE_MAX=9000") as (p, v):
         v.guided_armed()
         v.fly(1.2, thrust=0.75)
         assert v.position().z < -0.5
@@ -455,18 +290,19 @@ def test_crash_detection_tilt_and_impact() -> None:
         assert v.recv("TIMESYNC", cond=lambda m: m.ts1 == 5) is not None
         # it falls, lands disarmed; re-arm, climb, cut the thrust: impact crash
         assert v.recv("LOCAL_POSITION_NED", 5.0, cond=lambda m: m.z == 0.0) is not None
-        v.texts.clear()
+        v.forget_texts()
         v.guided_armed(("GUID_OPTIONS", 8))
         assert v.heartbeat().system_status == M.MAV_STATE_ACTIVE
         v.fly(1.0, thrust=0.65)
         assert v.position().z < -1.0
         v.setpoint(thrust=0.0)  # free fall from about 1.5 m (GUID_TIMEOUT is 3 s)
         crash = v.text_matching("Crash:", timeout=3.0)
-        assert crash is not None and "impact" in crash.text, [t.text for t in v.texts]
+        assert crash is not None and "impact" in crash.text, [text for _, text in v.texts]
 
 
+@pytest.mark.realtime
 def test_land_mode_descends_and_disarms() -> None:
-    with sitl("--param", "LAND_SPEED=100", "--param", "WPNAV_ACCEL_Z=400") as v:
+    with sitl("--param", "LAND_SPEED=100", "--param", "WPNAV_ACCEL_Z=400") as (p, v):
         v.guided_armed()
         v.fly(1.5, thrust=0.75)
         assert v.set_mode(9).result == M.MAV_RESULT_ACCEPTED
@@ -480,9 +316,8 @@ def test_land_mode_descends_and_disarms() -> None:
 
 
 # ---------------------------------------------------------------------------- process behaviour
-def _run(*args: str, timeout: float = 20) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "sitl_vehicle", *args], capture_output=True,
-                          text=True, timeout=timeout)
+def _run(*args: str, timeout: float = 20) -> Any:
+    return run_module("sitl_vehicle", *args, timeout=timeout)
 
 
 @pytest.mark.parametrize("args", [
@@ -511,28 +346,30 @@ def test_port_in_use_and_sigint(tmp_path: Any) -> None:
         assert r.returncode == 2 and "port in use" in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
     # a non-loopback bind works but warns
-    v = Sitl(port=free_udp_port(), bind="0.0.0.0")
-    assert any("warning" in line and "not a loopback" in line for line in v.stderr_lines)
-    assert v.close() == 0
+    v = start_sitl(url=f"udpin:0.0.0.0:{free_udp_port()}")
+    assert any("warning" in line and "not a loopback" in line for line in v.lines)
+    assert v.stop() == 0
     config = tmp_path / "v.toml"
     config.write_text('sysid = 7\nstream_rate_hz = 20\n[vehicle]\nmass_kg = 1.5\n'
                       '[params]\nGUID_OPTIONS = 8\n')
-    v = Sitl("--config", str(config))
+    v = start_sitl(None, "--config", str(config))
+    client = MavClient(v.port)
     try:
-        assert v.first_heartbeat.get_srcSystem() == 7
-        v.master.mav.param_request_read_send(7, 1, b"GUID_OPTIONS", -1)
-        assert v.recv("PARAM_VALUE").param_value == 8
-        v.master.mav.param_request_read_send(7, 1, b"MOT_THST_HOVER", -1)
-        hover = v.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MOT_THST_HOVER").param_value
+        assert client.heartbeat(target=0).get_srcSystem() == 7
+        client.master.mav.param_request_read_send(7, 1, b"GUID_OPTIONS", -1)
+        assert client.recv("PARAM_VALUE").param_value == 8
+        client.master.mav.param_request_read_send(7, 1, b"MOT_THST_HOVER", -1)
+        hover = client.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MOT_THST_HOVER").param_value
         assert hover == pytest.approx(0.75)
         # a stopped process resynchronises instead of replaying the missed steps
-        v.proc.send_signal(signal.SIGSTOP)
+        v.signal(signal.SIGSTOP)
         time.sleep(0.8)
-        v.proc.send_signal(signal.SIGCONT)
-        v.pump(0.3)
-        v.proc.send_signal(signal.SIGINT)
-        assert v.proc.wait(timeout=10) == 0
-        summary = v.wait_line("sitl_vehicle: exit:", 5)
+        v.signal(signal.SIGCONT)
+        client.pump(0.3)
+        v.signal(signal.SIGINT)
+        assert v.wait(10) == 0
+        _, summary = v.wait_line("sitl_vehicle: exit:", 5)
         assert "resyncs=1 " in summary, summary
     finally:
-        v.close()
+        client.close()
+        v.stop()

@@ -11,13 +11,11 @@ from __future__ import annotations
 import math
 import signal
 import socket
-import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
 import pytest
-from interop_support import PY, ROOT, STARTUP_TIMEOUT_S, Client, M, Proc, deadline
 
 from sitl_vehicle.autopilot import Autopilot
 from sitl_vehicle.cli import _build_servers, _open_all, settings_from_args, vehicle_urls
@@ -25,33 +23,11 @@ from sitl_vehicle.flavour import ARDUPILOT
 from sitl_vehicle.fleet import SitlFleet
 from sitl_vehicle.paramtable import ParamTable
 from sitl_vehicle.server import StartupError
+from tests.support import M, MavClient, deadline, free_udp_ports, run_module, start_sitl
 
 GUIDED_NOGPS = 20
 #: Tolerance on the reported start positions [m].
 POSITION_TOL_M = 0.05
-
-
-def free_udp_ports(n: int) -> int:
-    """The first of ``n`` consecutive UDP ports on 127.0.0.1 that nobody is bound to right now."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65536:
-            continue
-        probes: list[socket.socket] = []
-        try:
-            for i in range(n):
-                probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                probes.append(probe)
-                probe.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for probe in probes:
-                probe.close()
-    raise RuntimeError(f"no {n} consecutive free UDP ports")
 
 
 class FakeClock:
@@ -77,8 +53,9 @@ def fleet_servers(*args: str) -> Iterator[list[Any]]:
 
 
 # ---------------------------------------------------------------------------- in process
+@pytest.mark.unit
 def test_step_due_runs_what_is_due_and_the_fleet_shares_it() -> None:
-    base = free_udp_ports(2)
+    base, _ = free_udp_ports(2)
     with fleet_servers("--vehicles", "2", "--mavlink", f"udpin:127.0.0.1:{base}") as servers:
         clock = FakeClock(0.0)
         for server in servers:  # drive both by hand from one origin
@@ -99,8 +76,9 @@ def test_step_due_runs_what_is_due_and_the_fleet_shares_it() -> None:
         assert fleet.step_due() == 0
 
 
+@pytest.mark.unit
 def test_fleet_vehicles_get_ports_sysids_seeds_positions_and_one_origin() -> None:
-    base = free_udp_ports(3)
+    base, _ = free_udp_ports(3)
     args = ("--vehicles", "3", "--mavlink", f"udpin:127.0.0.1:{base}", "--sysid", "5", "--seed", "2",
             "--spacing", "4", "--param", "GUID_TIMEOUT=2")
     assert vehicle_urls(settings_from_args(list(args))) == [f"udpin:127.0.0.1:{base + i}" for i in range(3)]
@@ -116,8 +94,9 @@ def test_fleet_vehicles_get_ports_sysids_seeds_positions_and_one_origin() -> Non
         assert single.config.label == "sitl_vehicle" and single.ap.state[1] == 0.0
 
 
+@pytest.mark.unit
 def test_port_in_use_closes_the_ports_already_opened() -> None:
-    base = free_udp_ports(3)
+    base, _ = free_udp_ports(3)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
         blocker.bind(("127.0.0.1", base + 2))
         settings = settings_from_args(["--vehicles", "3", "--mavlink", f"udpin:127.0.0.1:{base}"])
@@ -128,6 +107,7 @@ def test_port_in_use_closes_the_ports_already_opened() -> None:
             again.bind(("127.0.0.1", base + i))
 
 
+@pytest.mark.unit
 def test_place_sets_the_start_and_a_nonfinite_reset_returns_there() -> None:
     ap = Autopilot(ARDUPILOT, ParamTable())
     ap.place(0.0, 8.0)
@@ -142,6 +122,7 @@ def test_place_sets_the_start_and_a_nonfinite_reset_returns_there() -> None:
         ap.place(0.0, math.nan)
 
 
+@pytest.mark.unit
 def test_home_position_is_each_vehicles_own_start_spot() -> None:
     from sitl_vehicle import globalpos
 
@@ -163,57 +144,39 @@ def test_home_position_is_each_vehicles_own_start_spot() -> None:
 
 
 # ---------------------------------------------------------------------------- a real process
-def _heartbeat(client: Client, sysid: int, cond: Any = None, timeout: float = 3.0) -> Any:
-    """A HEARTBEAT of vehicle ``sysid`` (satisfying ``cond``), asked for with REQUEST_MESSAGE."""
-    for _ in range(int(timeout / 0.3)):
-        client.master.mav.command_long_send(sysid, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0)
-        hb = client.recv("HEARTBEAT", 0.3, cond=lambda m: m.get_srcSystem() == sysid and (cond is None or cond(m)))
-        if hb is not None:
-            return hb
-    return None
-
-
-def _command(client: Client, sysid: int, command: int, *params: float) -> Any:
-    """COMMAND_LONG to vehicle ``sysid`` and its COMMAND_ACK (None if none came)."""
-    p = list(params) + [0.0] * (7 - len(params))
-    client.master.mav.command_long_send(sysid, 1, command, 0, *p)
-    return client.recv("COMMAND_ACK", 3.0, cond=lambda m: m.command == command and m.get_srcSystem() == sysid)
-
-
 def _armed(hb: Any) -> bool:
     return bool(hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
 
 
+@pytest.mark.process
 def test_three_vehicles_in_one_process() -> None:
-    base = free_udp_ports(3)
-    proc = Proc([PY, "-m", "sitl_vehicle", "--vehicles", "3", "--mavlink", f"udpin:127.0.0.1:{base}",
-                 "--sysid", "5", "--spacing", "4", "--quiet"])
-    clients: list[Client] = []
+    base, _ = free_udp_ports(3)
+    proc = start_sitl(base, "--vehicles", "3", "--sysid", "5", "--spacing", "4", "--quiet")
+    clients: list[MavClient] = []
     try:
-        line = proc.wait_for("sitl_vehicle: ardupilot sysid", STARTUP_TIMEOUT_S)
+        line = proc.ready_line
         assert line == (f"sitl_vehicle: ardupilot sysid 5..7 on udpin:127.0.0.1:{base}..{base + 2} "
                         "(3 vehicles, 4 m apart east)")
-        clients = [Client(f"udpin:127.0.0.1:{base + i}") for i in range(3)]
+        clients = [MavClient(f"udpin:127.0.0.1:{base + i}") for i in range(3)]
         with deadline(15):
             for i, client in enumerate(clients):
-                hb = _heartbeat(client, 5 + i)
+                hb = client.heartbeat(target=5 + i, timeout=3.0)
                 assert hb is not None and hb.get_srcComponent() == 1 and not _armed(hb)
                 pos = client.recv("LOCAL_POSITION_NED", 2.0)
                 assert pos is not None and pos.get_srcSystem() == 5 + i
                 assert abs(pos.x) < POSITION_TOL_M and abs(pos.y - 4.0 * i) < POSITION_TOL_M, pos
             middle = clients[1]
-            ack = _command(middle, 6, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED_NOGPS)
+            ack = middle.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED_NOGPS, target=6)
             assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-            ack = _command(middle, 6, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            ack = middle.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=6)
             assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-            hb = _heartbeat(middle, 6, cond=_armed)
+            hb = middle.heartbeat(_armed, timeout=3.0, target=6)
             assert hb is not None and hb.custom_mode == GUIDED_NOGPS
             for i in (0, 2):
-                hb = _heartbeat(clients[i], 5 + i)
+                hb = clients[i].heartbeat(target=5 + i, timeout=3.0)
                 assert hb is not None and not _armed(hb) and hb.custom_mode == 0, hb
-        proc.proc.send_signal(signal.SIGINT)
-        assert proc.proc.wait(timeout=10) == 0, proc.text
-        assert "Traceback" not in proc.text, proc.text
+        assert proc.stop(10.0, signal.SIGINT) == 0, proc.text()
+        assert "Traceback" not in proc.text(), proc.text()
     finally:
         for client in clients:
             client.close()
@@ -226,8 +189,9 @@ def test_three_vehicles_in_one_process() -> None:
     ["--vehicles", "2", "--mavlink", "tcpin:127.0.0.1:5760"],
     ["--spacing", "nan"],
 ])
+@pytest.mark.process
 def test_bad_fleet_options_exit_2_with_one_line(args: list[str]) -> None:
-    r = subprocess.run([PY, "-m", "sitl_vehicle", *args], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    r = run_module("sitl_vehicle", *args, timeout=30)
     assert r.returncode == 2, r
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sitl_vehicle: error:"), r.stderr

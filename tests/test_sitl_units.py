@@ -31,6 +31,8 @@ from sitl_vehicle.wire import (
     quaternion_to_euler,
 )
 
+pytestmark = pytest.mark.unit
+
 DT = 1e-3
 
 

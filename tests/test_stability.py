@@ -21,6 +21,8 @@ from gcs.control.stability import (
     spectrum,
 )
 
+pytestmark = pytest.mark.unit
+
 
 def characteristic(lam: complex, tau: float, k: float) -> complex:
     """One factor of beta(lambda) in the proof of Lemma 3."""

@@ -9,46 +9,23 @@ of the lemniscate); the full 50 s missions are marked slow (CI runs them).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from tests.support import no_stray_processes, run_demo, run_module, tlog_messages
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_demo(out: Path, *extra: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
-    """``python -m gcs demo`` with the given options, results into ``out``."""
-    return subprocess.run(
-        [sys.executable, "-m", "gcs", "demo", "--out", str(out), "--quiet", *extra],
-        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-    )
+pytestmark = pytest.mark.process
 
 
 def tlog_message_types(path: Path) -> dict[str, int]:
     """Count the messages pymavlink reads back from a .tlog."""
-    log = mavutil.mavlink_connection(str(path))
-    counts: dict[str, int] = {}
-    while True:
-        msg = log.recv_match()
-        if msg is None:
-            break
-        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
-    return counts
+    return dict(Counter(msg.get_type() for _, msg in tlog_messages(path)))
 
 
-def no_stray_processes(out: Path) -> bool:
-    """No process is still running with this run's output directory on its command line."""
-    found = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
-    return found.stdout.strip() == ""
-
-
+@pytest.mark.realtime
 def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = run_demo(out, "--duration", "14")
@@ -90,34 +67,32 @@ def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
 
 
 def test_fly_refuses_unstable_gains_before_connecting(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "gcs", "fly", "--tau", "0.1", "--k", "16", "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    proc = run_module(
+        "gcs", "fly", "--tau", "0.1", "--k", "16", "--out", str(tmp_path), timeout=30,
     )
     assert proc.returncode == 2
     assert "Lemma 3" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_fly_times_out_on_a_silent_endpoint(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "gcs", "fly", "--connect", "udpout:127.0.0.1:9", "--connect-timeout", "2",
-         "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    proc = run_module(
+        "gcs", "fly", "--connect", "udpout:127.0.0.1:9", "--connect-timeout", "2",
+         "--out", str(tmp_path), timeout=30,
     )
     assert proc.returncode != 0
     assert "udpout:127.0.0.1:9" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_fly_rejects_an_unknown_connection_string(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "gcs", "fly", "--connect", "carrier-pigeon:1", "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    proc = run_module(
+        "gcs", "fly", "--connect", "carrier-pigeon:1", "--out", str(tmp_path), timeout=30,
     )
     assert proc.returncode != 0
     assert "connection string" in proc.stderr and "Traceback" not in proc.stderr
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_full_mission_real_time_within_twice_offline(tmp_path: Path) -> None:
     out = tmp_path / "full"
     proc = run_demo(out, timeout=300)
@@ -129,6 +104,7 @@ def test_full_mission_real_time_within_twice_offline(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_no_prediction_visibly_fails(tmp_path: Path) -> None:
     """tau = 0.1 s without prediction: the vehicle's lean limit keeps it in the air, but it does not track."""
     out = tmp_path / "none"
@@ -141,6 +117,7 @@ def test_no_prediction_visibly_fails(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_flight_that_blows_up_ends_cleanly(tmp_path: Path) -> None:
     """Without prediction and without the autopilot's lean limit (the paper's model has none) the flight
     diverges: the SITL reports the crash, the GCS stops and writes its files, nothing is left running."""

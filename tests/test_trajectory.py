@@ -9,6 +9,8 @@ import pytest
 
 from gcs.control.trajectory import MAX_ORDER, LemniscateMission, smoothstep
 
+pytestmark = pytest.mark.unit
+
 MISSION = LemniscateMission()
 
 

@@ -1,13 +1,15 @@
-"""Speed benchmark of the offline closed loop (run it directly; not collected by pytest).
+"""Speed benchmark of the offline closed loop (run it from the repository root; not collected by pytest).
 
 Usage
 -----
 ::
 
-    python tests/bench/bench_sim.py                 # (a) single missions and (b) 1000 random missions
-    python tests/bench/bench_sim.py --n 200         # smaller batch
-    python tests/bench/bench_sim.py --skip-batch    # only (a)
-    python tests/bench/bench_sim.py --skip-reference --reps 10
+    python -m tests.bench.bench_sim                 # (a) single missions and (b) 1000 random missions
+    python -m tests.bench.bench_sim --n 200         # smaller batch
+    python -m tests.bench.bench_sim --skip-batch    # only (a)
+    python -m tests.bench.bench_sim --skip-reference --reps 10
+
+(``python tests/bench/bench_sim.py`` works too, with the package installed.)
 
 (a) One 50 s paper mission (tau = 0.1 s, 1 ms RK4, controller at 1 kHz) on the
 compiled path (:mod:`gcs.sim.fastsim`), ``--reps`` times: min/median/max of
@@ -29,16 +31,13 @@ import resource
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from gcs.control.controller import ControllerConfig  # noqa: E402
-from gcs.sim import fastsim  # noqa: E402
-from gcs.sim.batch import ProgressBar, random_scenarios, simulate_batch  # noqa: E402
-from gcs.sim.offline import SimulationConfig, simulate  # noqa: E402
+from gcs.control.controller import ControllerConfig
+from gcs.sim import fastsim
+from gcs.sim.batch import ProgressBar, random_scenarios, simulate_batch
+from gcs.sim.offline import SimulationConfig, simulate
 
 
 def _spread(values: list[float]) -> str:
