@@ -14,7 +14,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from gcs.flight.mavlink_client import GCS_SYSTEM_ID, VehicleClient
+from gcs.flight.mavlink_client import GCS_SYSTEM_ID, ConnectionFailed, VehicleClient
 from tests.support import deadline, free_udp_port
 
 pytestmark = pytest.mark.unit
@@ -54,7 +54,8 @@ def _command_with_answers(answers: list[tuple[int, int]]) -> tuple[int | None, d
             client.wait_vehicle(5.0)
             try:
                 result = client.command_long(ARM, (1.0,), timeout=0.3, retries=1)
-            except Exception:  # noqa: BLE001 - "no COMMAND_ACK" is one of the outcomes under test
+            except ConnectionFailed as exc:  # "no COMMAND_ACK" is one of the outcomes under test
+                assert "no COMMAND_ACK for command" in str(exc)
                 result = None
         return result, dict(client.telemetry.counts)
     finally:

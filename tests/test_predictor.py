@@ -6,10 +6,12 @@ inputs delayed by tau; the predictor must then give a_p(t) -> a(t) = s(t + tau).
 
 from __future__ import annotations
 
+import cmath
 import math
 
 import numpy as np
 import pytest
+from scipy.special import lambertw
 
 import gcs.control.predictor as predictor_module
 from gcs.control.predictor import OpenLoopPredictor, StatePredictor
@@ -89,18 +91,38 @@ def test_prediction_error_converges_with_the_papers_gains():
     assert 1.6 < floors[0] / floors[1] < 2.5, floors
 
 
+def euler_delay_rate(k: float, dt: float, lag: int) -> float:
+    """ln|z| / dt of the dominant root of z^(lag+1) - z^lag + k dt = 0 [1/s].
+
+    The characteristic equation of e[n+1] = e[n] - k dt e[n-lag]: eq. (7)'s scalar error
+    channel e' = -k e(t - tau) stepped by Euler with tau = lag dt.
+    """
+    coeffs = np.zeros(lag + 2)
+    coeffs[0], coeffs[1], coeffs[-1] = 1.0, -1.0, k * dt
+    return math.log(np.max(np.abs(np.roots(coeffs)))) / dt
+
+
 def test_prediction_error_converges_for_tau_k_below_the_limit():
-    """tau k = 1.4 < pi/2: slow, oscillatory, but convergent at about Re W0(-1.4)/tau."""
-    tau = 0.1
+    """tau k = 1.4 < pi/2: slow, oscillatory, but convergent at Re lambda, lambda = W0(-tau k) / tau (eq. 10)."""
+    tau, dt = 0.1, 1e-3
     k = 1.4 / tau
-    t, e = run_closed_predictor(tau, [k] * 8, 16.0, 1e-3)
+    t, e = run_closed_predictor(tau, [k] * 8, 16.0, dt)
     norm = np.linalg.norm(e, axis=1)
     early, late = np.max(norm[t < 1.0]), np.max(norm[t > 15.0])
     assert late < 1e-3 * early
-    # over 14 s the envelope shrank by about exp(rate * 14) (loosely: Euler shifts the rate)
-    rate = decay_rate(tau, k)
-    measured = math.log(np.max(norm[(t > 14.0)]) / np.max(norm[(t > 0.5) & (t < 1.5)])) / 13.5
-    assert measured < 0.5 * rate  # at least half as fast as predicted (measured ~ rate)
+    # Lemma 3 / eq. (10): the rightmost root, from scipy's Lambert W directly
+    lam = complex(lambertw(-tau * k, 0)) / tau
+    assert abs(lam + k * cmath.exp(-tau * lam)) < 1e-9 * k  # it is a root of lambda + k e^(-tau lambda)
+    assert decay_rate(tau, k) == pytest.approx(lam.real, rel=1e-12)
+    # the run steps eq. (7) by Euler: its rate is the sampled equation's, which tends to Re lambda with dt
+    sampled = euler_delay_rate(k, dt, round(tau / dt))
+    assert sampled == pytest.approx(lam.real, rel=0.08)
+    # the velocity errors (dz, dpsi) are single channels of eq. (7): their envelope shrinks exactly so fast,
+    # from the first peaks (0.5-1.5 s) to the last (after 14 s)
+    for ch in (2, 3):
+        a = np.abs(e[:, ch])
+        measured = math.log(np.max(a[t > 14.0]) / np.max(a[(t > 0.5) & (t < 1.5)])) / 13.5
+        assert measured == pytest.approx(sampled, rel=0.03), (ch, measured, sampled, lam)
 
 
 def test_prediction_error_grows_for_tau_k_above_the_limit(monkeypatch):

@@ -71,7 +71,7 @@ class Proc:
         self.lines: list[str] = []
         self.stamped: list[tuple[float, str]] = []
         self._cursor = 0
-        full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(argv, cwd=cwd or ROOT, env=full_env, stdin=stdin, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1)
         _STARTED.append(self)
