@@ -53,10 +53,3 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     report = outcome.get_result()
     if report.when == "call":
         item.rep_call = report  # type: ignore[attr-defined]
-
-
-@pytest.fixture
-def procs() -> Iterator[list[_procs.Proc]]:
-    """A list to put processes in; each still running is stopped (SIGTERM, then SIGKILL) after the test."""
-    with _procs.processes() as started:
-        yield started

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +22,7 @@ from gcs.sim.compare import (
     observed_error,
     simulation_for,
 )
+from tests.support import run_module
 
 
 @pytest.mark.sim
@@ -76,8 +75,7 @@ def test_markdown_marks_diverged_runs() -> None:
 ])
 @pytest.mark.process
 def test_bad_options_exit_2_with_one_line(args: list[str], message: str | None, tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "gcs", "compare", "--out", str(tmp_path / "x"), *args],
-                          capture_output=True, text=True, timeout=60)
+    proc = run_module("gcs", "compare", "--out", str(tmp_path / "x"), *args, timeout=60)
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert "Traceback" not in proc.stderr
@@ -147,9 +145,8 @@ def test_observed_error_and_clock_shift_on_a_synthetic_flight() -> None:
 def test_compare_realtime_one_flight(tmp_path: Path) -> None:
     """One short flight through the three processes (gcs demo)."""
     out = tmp_path / "rt"
-    proc = subprocess.run([sys.executable, "-m", "gcs", "compare", "--realtime", "--duration", "8",
-                           "--conditions", "nominal", "--schemes", "extended", "--out", str(out), "--quiet"],
-                          capture_output=True, text=True, timeout=180)
+    proc = run_module("gcs", "compare", "--realtime", "--duration", "8", "--conditions", "nominal",
+                      "--schemes", "extended", "--out", str(out), "--quiet", timeout=180)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((out / "compare_realtime.json").read_text())
     row = data["rows"][0]

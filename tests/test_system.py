@@ -51,6 +51,7 @@ def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
     # the link's own statistics: the uplink delay it applied
     link = summary["link_stats"]["uplink"]
     assert link["packets_out"] > 1000
+    assert link["delay_ms"]["p50"] == pytest.approx(100.0, abs=2.0)
     # the tlog is readable and holds both directions
     counts = tlog_message_types(out / "flight.tlog")
     assert counts.get("SET_ATTITUDE_TARGET", 0) > 1000
