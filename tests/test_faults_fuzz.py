@@ -22,7 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.support import MavClient, free_udp_port, processes, start_fly, start_link, start_sitl, summary_counters
+from tests.support import (
+    MavClient,
+    free_udp_port,
+    processes,
+    start_fly,
+    start_link,
+    start_sitl,
+    summary_counters,
+    vehicle_counter,
+)
 from tests.support.fuzz import FUZZ_KINDS, Relay, fuzz_datagrams, send_paced
 
 N_FUZZ = 100_000
@@ -127,7 +136,8 @@ def test_fuzz_vehicle_port_while_hovering() -> None:
     for kind in ("bad_packet", "setpoint_non_finite", "setpoint_bad_quaternion", "setpoint_thrust_range",
                  "setpoint_tilt_assumption1", "other_target", "unhandled_message"):
         assert c.get(kind, 0) > 0, (kind, c)
-    assert c.get("crash", 0) == 0 and c.get("disarm", 0) == 0 and c["arm"] == 1 and c["mode_change"] == 1
+    assert vehicle_counter(c, "crash") == 0 and vehicle_counter(c, "disarm") == 0
+    assert c["arm"] == 1 and c["mode_change"] == 1
     # ... and visible, rate-limited: STATUSTEXTs at most about once a second per kind, a stderr line
     texts = [t for t, _ in obs.texts if "rejected" in _ or "Bad packet" in _]
     assert any("Bad packet" in text for _, text in obs.texts)

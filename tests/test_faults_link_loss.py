@@ -20,7 +20,16 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import MavClient, free_udp_port, processes, start_fly, start_link, start_sitl, summary_counters
+from tests.support import (
+    MavClient,
+    free_udp_port,
+    processes,
+    start_fly,
+    start_link,
+    start_sitl,
+    summary_counters,
+    vehicle_counter,
+)
 
 pytestmark = pytest.mark.process
 
@@ -133,8 +142,8 @@ def test_telemetry_loss_gcs_stops_streaming_and_requests_land(tmp_path: Path) ->
     assert t_land is not None and t_land - t_lost < 0.5
     assert landed and z_end > -0.05, (obs.texts, z_end)  # on the ground, disarmed (by the GCS or LAND)
     # no stale setpoint after the loss: none reached the vehicle in LAND, the guided timeout never fired
-    assert counters.get("setpoint_not_guided", 0) == 0
-    assert counters.get("setpoint_timeout", 0) == 0
+    assert vehicle_counter(counters, "setpoint_not_guided") == 0
+    assert vehicle_counter(counters, "setpoint_timeout") == 0
     assert summary["setpoints_sent"] == summary["setpoints_sent_at_loss"]
     assert summary["link_lost"] is True and rc == 3
     assert not any("Crash" in text for _, text in obs.texts)
@@ -152,7 +161,7 @@ def test_link_blackout_window_drops_everything_then_recovers(tmp_path: Path) -> 
         link = start_link(ground_port, sink.getsockname()[1], "--uplink-delay", "0", "--blackout", "1.0:1.0",
                           "--stats-json", str(stats))
         procs.append(link)
-        t_ready = link.stamped[-1][0]  # the ready line: blackout from 1 to 2 s after start-up
+        t_ready = link.ready_time  # the ready line: blackout from 1 to 2 s after start-up
         src = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         got: list[tuple[float, float]] = []  # (sent, received) relative to the ready line
         while time.monotonic() - t_ready < 3.0:

@@ -9,7 +9,7 @@ import signal
 import numpy as np
 import pytest
 
-from tests.support import PY, Proc, free_udp_ports, udp_socket
+from tests.support import PY, Proc, free_udp_ports, udp_socket, vehicle_counter
 from tests.support import procs as support_procs
 from tests.support.arrays import max_abs_difference
 
@@ -76,3 +76,11 @@ def test_an_exit_before_the_line_fails_at_once_and_reap_kills_what_is_left() -> 
     assert sleeper.alive()
     assert support_procs.reap() == ["sleeper"]
     assert not sleeper.alive()
+
+
+@pytest.mark.unit
+def test_a_zero_check_on_a_counter_the_vehicle_does_not_have_fails() -> None:
+    assert vehicle_counter({}, "setpoint_timeout") == 0  # not printed: zero
+    assert vehicle_counter({"crash": 2}, "crash") == 2
+    with pytest.raises(AssertionError, match="no counter 'setpoint_timed_out'"):
+        vehicle_counter({}, "setpoint_timed_out")

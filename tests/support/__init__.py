@@ -40,6 +40,7 @@ from tests.support.procs import (  # noqa: E402
     start_link,
     start_sitl,
     summary_counters,
+    vehicle_counter,
 )
 
 __all__ = [
@@ -47,4 +48,5 @@ __all__ = [
     "STARTUP_TIMEOUT_S", "LinkProc", "MavClient", "Proc", "deadline", "free_tcp_port", "free_udp_port",
     "free_udp_ports", "no_stray_processes", "processes", "quat_from_euler", "rss_kb", "run_demo", "run_module",
     "running", "start_fly", "start_link", "start_sitl", "summary_counters", "tlog_messages", "udp_socket", "vehicle",
+    "vehicle_counter",
 ]

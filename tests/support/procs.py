@@ -237,7 +237,7 @@ MULTI_LINK_READY = re.compile(r"^link: (\d+) links, ground (\S+) <-> vehicle (\S
 class LinkProc(Proc):
     """``python -m link ARGS`` (``--stats-json`` added when given), after its ready line.
 
-    :attr:`ready` is the match of ``ready_pattern`` on that line.
+    :attr:`ready` is the match of ``ready_pattern`` on that line, :attr:`ready_time` its arrival time.
     """
 
     def __init__(self, args: list[str], stats_json: Path | None = None,
@@ -248,7 +248,8 @@ class LinkProc(Proc):
         super().__init__(argv, name="link")
         self.stats_json = stats_json
         i = self._wait(ready_pattern, STARTUP_TIMEOUT_S, 0)
-        self.ready = ready_pattern.search(self.stamped[i][1])
+        self.ready_time, line = self.stamped[i]
+        self.ready = ready_pattern.search(line)
         assert self.ready is not None
 
     @property
@@ -307,3 +308,15 @@ def summary_counters(sitl: Proc) -> dict[str, int]:
             items = line.split(":", 2)[2].split()
             return {k: int(v) for k, v in (item.split("=") for item in items if "=" in item)}
     raise AssertionError(f"no counters line:\n{sitl.text()}")
+
+
+def vehicle_counter(counters: dict[str, int], name: str) -> int:
+    """``counters[name]`` from :func:`summary_counters`, 0 when absent (the vehicle prints only non-zero ones).
+
+    AssertionError if no source file of ``sitl_vehicle`` names that counter, so a check
+    that a counter stayed at zero cannot pass just because the counter was renamed.
+    """
+    quoted = f'"{name}"'
+    if not any(quoted in f.read_text() for f in (ROOT / "sitl_vehicle").glob("*.py")):
+        raise AssertionError(f"sitl_vehicle has no counter {name!r}")
+    return counters.get(name, 0)
