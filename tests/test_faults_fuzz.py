@@ -232,7 +232,8 @@ def test_fuzz_link_both_ports(tmp_path: Path) -> None:
     assert received["n"] >= 0.97 * sent_up
     assert 0.015 < probe_s < 0.5
     # the message-type table does not grow with random message ids
-    messages = doc["uplink"].get("messages", {})
+    messages = doc["uplink"]["messages"]
+    assert messages.get("SET_ATTITUDE_TARGET", 0) > 1000, sorted(messages)[:10]  # the table is kept at all
     assert not any(name.startswith("UNKNOWN_") for name in messages), sorted(messages)[:10]
     assert rss_warm is not None and rss_end - rss_warm < RSS_MARGIN_KB, (rss_warm, rss_end)
     assert rss_mid is not None and rss_end - rss_mid < RSS_SECOND_HALF_KB, (rss_mid, rss_end)  # flat: no leak
