@@ -125,19 +125,15 @@ def test_guard_refuses_unsigned_bad_replayed_and_is_not_locked_out_by_forgeries(
     assert guard.counters["signing_stale"] == 2  # (the HEARTBEAT too, then let through as unsigned)
 
 
-class _Attacker:
+class _Attacker(MavClient):
     """Someone on the vehicle's port: no key, or a wrong one; impersonates the ground station's ids."""
 
     def __init__(self, port: int, key: bytes | None) -> None:
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190,
-                                               dialect="ardupilotmega")
-        if key is not None:
-            self.conn.setup_signing(key, sign_outgoing=True)
-        self.port = port
+        super().__init__(port, key=key)
         self.received = 0
 
     def attack(self) -> None:
-        mav = self.conn.mav
+        mav = self.master.mav
         mav.heartbeat_send(6, 8, 0, 0, 0)
         mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 20, 0, 0, 0, 0, 0)
         mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 2989, 0, 0, 0, 0, 0)  # force arm
@@ -152,13 +148,10 @@ class _Attacker:
         """Count whatever the vehicle sent us (nothing, if it never took us for a peer)."""
         while True:
             try:
-                self.conn.port.recv(65535)
+                self.master.port.recv(65535)
             except OSError:  # (BlockingIOError: nothing more)
                 return
             self.received += 1
-
-    def close(self) -> None:
-        self.conn.close()
 
 
 def _raw_frames(tlog: Path, mtype: str) -> list[bytes]:
