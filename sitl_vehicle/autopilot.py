@@ -44,14 +44,16 @@ from collections import Counter
 from dataclasses import dataclass
 
 from sitl_vehicle.dynamics import (
-    CRASH_IMPACT_SPEED_M_S,
-    CRASH_TILT_RAD,
-    apply_ground_contact,
+    CRASH_NONE,
+    CRASH_NONFINITE,
     body_rates_to_euler_rates,
+    crash_check,
+    crash_reason,
     initial_state,
-    rk4_step,
+    plant_step,
+    rigid_body,
 )
-from sitl_vehicle.flavour import Flavour
+from sitl_vehicle.flavour import Flavour, LossAction
 from sitl_vehicle.onboard import (
     AttitudeReference,
     AttitudeTarget,
@@ -92,7 +94,6 @@ HOLD_TILT_MAX_RAD = math.radians(35.0)
 LANDED_STATE_ON_GROUND = 1
 LANDED_STATE_IN_AIR = 2
 LANDED_STATE_LANDING = 4
-_COS_CRASH_TILT = math.cos(CRASH_TILT_RAD)
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
@@ -234,6 +235,9 @@ class Autopilot:
         self.stream_start = -math.inf
         self.stream_last = -math.inf
         self.last_setpoint: GuidedSetpoint | None = None
+        #: vehicle time of the ground's last HEARTBEAT (None: never seen) and whether its failsafe is on
+        self.gcs_last_seen: float | None = None
+        self.gcs_failsafe = False
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
@@ -257,6 +261,7 @@ class Autopilot:
         p = self.params
         self.believed = p.vehicle_params()
         self.plant = p.plant_params()
+        self.body = rigid_body(self.plant)  # what plant_step takes
         self.gains = p.onboard_gains()
         cfg = self.flavour.settings(p)  # the flavour's parameter names, in SI units
         self.cfg = cfg
@@ -496,6 +501,40 @@ class Autopilot:
             self._install(now, demand if demand is not None else self._mode_demand(now))
         self.say(SEV_INFO, f"Mode {self.mode_name}")
 
+    def gcs_heartbeat(self, now: float, sysid: int, mav_type: int) -> None:
+        """A HEARTBEAT arrived; the ground's one keeps (or ends) the ground-station failsafe."""
+        if not self.flavour.counts_as_gcs(sysid, mav_type, self.cfg):
+            return
+        self.gcs_last_seen = now
+        if self.gcs_failsafe:
+            self.gcs_failsafe = False
+            self.counters["gcs_failsafe_cleared"] += 1
+            self.say(SEV_WARNING, "GCS Failsafe Cleared")
+
+    def _check_gcs_link(self, now: float) -> None:
+        """The ground-station failsafe (ArduPilot FS_GCS_*, PX4 NAV_DLL_ACT / COM_DL_LOSS_T).
+
+        Heartbeat-based, as both autopilots: nothing before the ground's first
+        HEARTBEAT; once it has been silent for the timeout, the failsafe fires
+        once (disarm if landed, else the flavour's action) and stays on until
+        the ground's HEARTBEAT returns.  Coming back does not undo the action.
+        """
+        last = self.gcs_last_seen
+        if last is None or self.gcs_failsafe or now - last <= self.cfg.gcs_loss_timeout_s:
+            return
+        if self.cfg.gcs_loss_action == 0:
+            return
+        self.gcs_failsafe = True
+        self.counters["gcs_failsafe"] += 1
+        if not self.armed:
+            return
+        if self.landed:
+            self.disarm(now, force=True, reason="GCS Failsafe: disarming (landed)")
+            return
+        action = self.flavour.gcs_loss_action(self.cfg, self.mode)
+        if action is not None:
+            self._apply_loss_action(now, action)
+
     def _offboard_loss(self, now: float) -> None:
         """PX4: no setpoint for COM_OF_LOSS_T in OFFBOARD -> the COM_OBL_RC_ACT failsafe."""
         action = self.flavour.loss_action(self.cfg)
@@ -503,6 +542,10 @@ class Autopilot:
         self.timed_out = True
         if action is None:
             return
+        self._apply_loss_action(now, action)
+
+    def _apply_loss_action(self, now: float, action: LossAction) -> None:
+        """Carry out a failsafe: hold position, land, or motors off (with the flavour's mode)."""
         self.say(SEV_WARNING, action.text)
         if action.behaviour == "motors_off":
             if self.armed:
@@ -589,6 +632,7 @@ class Autopilot:
 
     def step(self, now: float) -> None:
         """Advance the airframe by one step ``dt`` starting at vehicle time ``now``."""
+        self._check_gcs_link(now)
         if self.flavour.timeout_changes_mode and self.in_guided \
                 and now - self.stream_last > self.cfg.setpoint_timeout_s:
             self._offboard_loss(now)
@@ -597,14 +641,14 @@ class Autopilot:
         prev = self.state
         if thrust == 0.0 and self.landed:
             state = prev  # resting on the ground with the motors off: nothing moves
-            on_ground, impact = True, 0.0
+            on_ground, impact, crash = True, 0.0, crash_check(prev, 0.0)
         else:
-            state = rk4_step(prev, thrust, torque, self.plant, self.dt)
-            contact = apply_ground_contact(state, thrust, self.plant)
-            state, on_ground, impact = contact.state, contact.on_ground, contact.impact_speed_m_s
+            # eq. (1) by RK4, ground contact and the crash checks: the step the offline simulators take
+            new, on_ground, impact, crash = plant_step(prev, thrust, torque[0], torque[1], torque[2],
+                                                       self.body, self.dt)
+            state = list(new)
         t_end = now + self.dt
-        total = sum(state)
-        if total - total != 0.0:  # NaN or inf somewhere
+        if crash == CRASH_NONFINITE:  # NaN or inf somewhere
             self._reset_nonfinite(t_end, prev)
             return
         self.state = state
@@ -617,10 +661,8 @@ class Autopilot:
         self.landed = on_ground
         if not self.armed:
             return
-        if impact > CRASH_IMPACT_SPEED_M_S:
-            self._crash(t_end, f"ground impact at {impact:.1f} m/s")
-        elif math.cos(state[6]) * math.cos(state[7]) < _COS_CRASH_TILT:
-            self._crash(t_end, f"tilt past {math.degrees(CRASH_TILT_RAD):.0f} deg")
+        if crash != CRASH_NONE:  # ground impact or tilt
+            self._crash(t_end, crash_reason(crash, impact))
         elif self.landed and self.landed_since is not None:
             landed_for = t_end - self.landed_since
             delay = self.cfg.disarm_landed_s if self.has_flown else self.cfg.disarm_preflight_s

@@ -1,6 +1,6 @@
 """The reduced and time-advanced quadrotor models, eqs. (4)-(6).
 
-State ordering used throughout the ground station (paper order, NOTES item 9)::
+State ordering used throughout the ground station (paper order, docs/paper-notes.md P9)::
 
     index  0    1    2     3      4    5    6     7
     name   z    psi  dz    dpsi   x    y    dx    dy
@@ -21,7 +21,7 @@ REDUCED_STATE_NAMES = ("z", "psi", "dz", "dpsi", "x", "y", "dx", "dy")
 
 
 def g_matrix(psi: float) -> tuple[tuple[float, float], tuple[float, float]]:
-    """G(psi) of eq. (1): [[cos, sin], [sin, -cos]] (a reflection, G G = I; NOTES item 8)."""
+    """G(psi) of eq. (1): [[cos, sin], [sin, -cos]] (a reflection, G G = I; docs/paper-notes.md P8)."""
     c, s = math.cos(psi), math.sin(psi)
     return ((c, s), (s, -c))
 
@@ -63,3 +63,7 @@ def attitude_from_inputs(nu_x: float, nu_y: float) -> tuple[float, float]:
 def inputs_from_attitude(roll: float, pitch: float) -> tuple[float, float]:
     """Inverse of eq. (4): nu_x = tan(theta), nu_y = tan(phi) / cos(theta)."""
     return math.tan(pitch), math.tan(roll) / math.cos(pitch)
+
+
+#: The leaf functions of this module (plain Python, numba-compilable; gcs.sim.fastsim compiles them).
+LEAVES = (g_times, horizontal_accel, attitude_from_inputs, inputs_from_attitude)
