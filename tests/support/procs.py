@@ -166,8 +166,9 @@ class Proc:
             self.proc.wait(5.0)
         self._reader.join(2.0)
 
-
+    # (after stop: above it, this name would hide the signal module from stop's default argument)
     def signal(self, signum: int) -> None:
+        """Send ``signum`` if still running."""
         if self.alive():
             self.proc.send_signal(signum)
 
