@@ -20,8 +20,12 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from faults_harness import (
-    Observer,
+from pymavlink import mavutil
+
+from gcs.protocol import signing as gcs_signing
+from sitl_vehicle import signing as sitl_signing
+from tests.support import (
+    MavClient,
     free_udp_port,
     processes,
     start_fly,
@@ -29,11 +33,8 @@ from faults_harness import (
     start_sitl,
     summary_counters,
     tlog_messages,
+    vehicle_counter,
 )
-from pymavlink import mavutil
-
-from gcs.protocol import signing as gcs_signing
-from sitl_vehicle import signing as sitl_signing
 
 PASSPHRASE = "correct horse battery staple"
 KEY = hashlib.sha256(PASSPHRASE.encode()).digest()
@@ -41,6 +42,7 @@ M = mavutil.mavlink
 
 
 @pytest.mark.parametrize("module", [gcs_signing, sitl_signing])
+@pytest.mark.unit
 def test_key_conventions(module: object, tmp_path: Path) -> None:
     assert module.key_from_text(PASSPHRASE + "\n") == KEY  # MAVProxy: sha256(passphrase)
     assert module.key_from_text(KEY.hex().upper()) == KEY  # 64 hex digits: the key itself
@@ -92,6 +94,7 @@ def _sender(key: bytes | None, sysid: int = 255, timestamp: int | None = None) -
     return mav
 
 
+@pytest.mark.unit
 def test_guard_refuses_unsigned_bad_replayed_and_is_not_locked_out_by_forgeries() -> None:
     mav, guard = _signed_parser(KEY)
     good = _sender(KEY)
@@ -122,19 +125,15 @@ def test_guard_refuses_unsigned_bad_replayed_and_is_not_locked_out_by_forgeries(
     assert guard.counters["signing_stale"] == 2  # (the HEARTBEAT too, then let through as unsigned)
 
 
-class _Attacker:
+class _Attacker(MavClient):
     """Someone on the vehicle's port: no key, or a wrong one; impersonates the ground station's ids."""
 
     def __init__(self, port: int, key: bytes | None) -> None:
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190,
-                                               dialect="ardupilotmega")
-        if key is not None:
-            self.conn.setup_signing(key, sign_outgoing=True)
-        self.port = port
+        super().__init__(port, key=key)
         self.received = 0
 
     def attack(self) -> None:
-        mav = self.conn.mav
+        mav = self.master.mav
         mav.heartbeat_send(6, 8, 0, 0, 0)
         mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 20, 0, 0, 0, 0, 0)
         mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 2989, 0, 0, 0, 0, 0)  # force arm
@@ -149,13 +148,10 @@ class _Attacker:
         """Count whatever the vehicle sent us (nothing, if it never took us for a peer)."""
         while True:
             try:
-                self.conn.port.recv(65535)
+                self.master.port.recv(65535)
             except OSError:  # (BlockingIOError: nothing more)
                 return
             self.received += 1
-
-    def close(self) -> None:
-        self.conn.close()
 
 
 def _raw_frames(tlog: Path, mtype: str) -> list[bytes]:
@@ -165,6 +161,8 @@ def _raw_frames(tlog: Path, mtype: str) -> list[bytes]:
     return [f for f in frames if f[0] == 0xFD and f[2] & 1]  # MAVLink 2, signed
 
 
+@pytest.mark.process
+@pytest.mark.realtime
 def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path: Path) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     key_file = tmp_path / "vehicle.key"
@@ -176,7 +174,8 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
         sitl = start_sitl(vehicle_port, "--signing-key-file", str(key_file), "--param", "GUID_TIMEOUT=1")
         procs.append(sitl)
         procs.append(start_link(ground_port, vehicle_port, "--uplink-delay", "0.1"))
-        obs = Observer(vehicle_port, source_system=251, key=KEY)  # a signed observer on the vehicle's port
+        # a signed observer on the vehicle's port
+        obs = MavClient(vehicle_port, source_system=251, key=KEY, keepalive=True)
         strangers = [_Attacker(vehicle_port, None), _Attacker(vehicle_port, hashlib.sha256(b"wrong").digest())]
         # before the flight: nobody without the key can arm or switch mode
         for _ in range(10):
@@ -219,8 +218,8 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
     assert rc == 0 and summary["bounded"] is True and summary["signing"] is True
     assert summary["rms_position_error_m"] < 0.03
     # the strangers changed nothing: one arming, GUIDED_NOGPS then LAND (both the GCS's), no crash
-    assert counters["arm"] == 1 and counters["mode_change"] == 2 and counters.get("crash", 0) == 0
-    assert counters.get("param_set", 0) == 1  # GUID_OPTIONS, by the ground station
+    assert counters["arm"] == 1 and counters["mode_change"] == 2 and vehicle_counter(counters, "crash") == 0
+    assert vehicle_counter(counters, "param_set") == 1  # GUID_OPTIONS, by the ground station
     # ... every refusal counted, by reason, and reported (rate-limited STATUSTEXT)
     assert counters["signing_unsigned"] > 50 and counters["signing_bad_signature"] > 50
     assert counters["signing_replay"] > 0.5 * replayed
@@ -235,6 +234,7 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
     assert "signing on (key from" in sitl.text()
 
 
+@pytest.mark.unit
 def test_demo_key_file_is_private(tmp_path: Path) -> None:
     from gcs.cli.demo import write_key_file
 
