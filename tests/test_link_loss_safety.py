@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-from faults_harness import PY, Observer, Proc, free_udp_port, processes, start_fly, start_link
-from pymavlink.dialects.v20 import ardupilotmega as M
+
+from tests.support import M, MavClient, free_udp_port, processes, start_fly, start_link, start_sitl
 
 pytestmark = [pytest.mark.process, pytest.mark.realtime, pytest.mark.slow]
 
@@ -26,11 +26,16 @@ TELEMETRY_TIMEOUT_S = 1.0
 FLAVOURS = ("ardupilot", "px4")
 
 
-class Watcher(Observer):
-    """The observer with an onboard computer's HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER): not a ground station."""
+class Watcher(MavClient):
+    """An observer with an onboard computer's HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, system 250): not a ground
+    station for either autopilot, so it does not hold off their link-loss failsafes."""
 
-    def heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    def __init__(self, port: int) -> None:
+        super().__init__(port, source_system=250, keepalive=True)
+
+    def announce(self) -> None:
+        self.master.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self._next_hb = time.monotonic() + 1.0
 
     def armed(self) -> bool:
         hb = self.latest.get("HEARTBEAT")
@@ -41,24 +46,17 @@ class Watcher(Observer):
         return not self.armed() and pos is not None and pos.z > -0.05 and abs(pos.vz) < 0.1
 
 
-def _start_sitl(port: int, flavour: str) -> Proc:
-    p = Proc("sitl_vehicle", [PY, "-m", "sitl_vehicle", "--mavlink", f"udpin:127.0.0.1:{port}",
-                              "--autopilot", flavour, "--status-interval", "0"])
-    p.wait_line(f"sitl_vehicle: {flavour}", 20.0)
-    return p
-
-
 def _fly_until_airborne(tmp_path: Path, flavour: str, *fly_args: str):  # noqa: ANN202 - (procs..., watcher)
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     out = tmp_path / "fly"
-    sitl = _start_sitl(vehicle_port, flavour)
+    sitl = start_sitl(vehicle_port, autopilot=flavour)
     link = start_link(ground_port, vehicle_port, "--uplink-delay", str(UPLINK_S))
     gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "40", "--autopilot", flavour,
                     "--telemetry-timeout", str(TELEMETRY_TIMEOUT_S), *fly_args)
     watcher = Watcher(vehicle_port)
     gcs.wait_line("armed", 40.0)
     watcher.pump(7.0)  # take-off done (PX4: OFFBOARD 1.5 s after arming), on the lemniscate
-    assert watcher.pump(5.0, until=lambda: watcher.latest["LOCAL_POSITION_NED"].z < -0.8)
+    assert watcher.pump_until(5.0, lambda: watcher.latest["LOCAL_POSITION_NED"].z < -0.8)
     return sitl, link, gcs, watcher, out
 
 
@@ -111,7 +109,7 @@ def test_sixty_second_blackout_the_vehicle_lands_itself_and_the_ground_station_s
         height = -watcher.latest["LOCAL_POSITION_NED"].z
         t_black = time.monotonic()
         link.signal(signal.SIGUSR1)
-        landed = watcher.pump(60.0, until=watcher.down_and_disarmed)
+        landed = watcher.pump_until(60.0, watcher.down_and_disarmed)
         t_landed = time.monotonic()
         watcher.pump(max(0.0, t_black + 60.0 - time.monotonic()))
         assert gcs.alive(), "the ground station is still there, waiting"
@@ -134,7 +132,7 @@ def test_permanent_loss_the_vehicle_lands_itself_and_the_ground_station_says_wha
         height = -watcher.latest["LOCAL_POSITION_NED"].z
         t_black = time.monotonic()
         link.signal(signal.SIGUSR1)  # and never back
-        landed = watcher.pump(40.0, until=watcher.down_and_disarmed)
+        landed = watcher.pump_until(40.0, watcher.down_and_disarmed)
         t_landed = time.monotonic()
         rc = gcs.wait(40.0)
     summary = _check_logs(out)
@@ -156,7 +154,7 @@ def test_ground_station_killed_the_vehicle_lands_itself(tmp_path: Path, flavour:
         t_kill = time.monotonic()
         gcs.signal(signal.SIGKILL)
         gcs.wait(5.0)
-        landed = watcher.pump(40.0, until=watcher.down_and_disarmed)
+        landed = watcher.pump_until(40.0, watcher.down_and_disarmed)
         t_landed = time.monotonic()
     rows = (out / "timeseries.csv").read_text().splitlines()
     print(f"\n{flavour}: ground station killed: landed by its own failsafe {t_landed - t_kill:.1f} s later; "

@@ -194,6 +194,7 @@ def test_bad_simulation_settings_are_refused():
         ControllerConfig(tau=-0.1)
 
 
+@pytest.mark.unit
 def test_the_row_builder_names_every_column():
     from gcs.sim.offline import SeriesRow, series_row
 
@@ -207,6 +208,7 @@ def test_the_row_builder_names_every_column():
     assert row.tilt_deg == pytest.approx(math.degrees(math.acos(math.cos(state[6]) * math.cos(state[7]))), rel=1e-14)
 
 
+@pytest.mark.sim
 def test_a_crash_is_reported_with_the_vehicle_reason():
     result = simulate(SimulationConfig(controller=ControllerConfig(scheme="none", tau=0.5), duration_s=8.0))
     assert result.metrics.failure is not None and result.counters["crash"] == 1

@@ -16,6 +16,7 @@ import pytest
 
 from gcs.cli import main
 from gcs.sim.cluster import PROGRESS_FILE, read_rows, same_results
+from tests.support import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +53,6 @@ def _spawn(argv: list[str], log: Path) -> subprocess.Popen:
 @pytest.mark.process
 def test_a_local_dask_cluster_gives_the_local_rows(tmp_path: Path) -> None:
     pytest.importorskip("distributed", reason="distributed not installed (pip install '.[cluster]')")
-    from interop_support import free_tcp_port
 
     port = free_tcp_port()
     address = f"tcp://127.0.0.1:{port}"
