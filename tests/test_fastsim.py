@@ -24,6 +24,7 @@ from gcs.control.trajectory import LemniscateMission
 from gcs.sim import fastsim
 from gcs.sim.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
 from gcs.sim.offline import SimulationConfig, SimulationResult, simulate
+from tests.support.arrays import max_abs_difference
 
 pytestmark = pytest.mark.sim
 
@@ -41,7 +42,7 @@ def assert_same_run(config: SimulationConfig) -> tuple[SimulationResult, Simulat
     fast = fastsim.simulate(config)
     assert fast.series.shape == ref.series.shape
     assert np.isfinite(fast.series).all() == np.isfinite(ref.series).all()
-    diff = np.nanmax(np.abs(fast.series - ref.series)) if ref.series.size else 0.0
+    diff = max_abs_difference(fast.series, ref.series)  # a NaN on one side only is inf
     assert diff <= ATOL, f"fast path differs from the reference by {diff:g}"
     assert fast.counters == ref.counters
     fm, rm = fast.metrics.as_dict(), ref.metrics.as_dict()
@@ -124,7 +125,6 @@ def test_jitter_measured_delay_and_bias_estimation_match():
     )
 
 
-@pytest.mark.skipif(not hasattr(SimulationConfig(), "attitude_tc_s"), reason="reference has no attitude shaping")
 def test_attitude_shaping_and_lag_aware_prediction_match():
     ctrl = ControllerConfig(scheme="paper", tau=0.1, attitude_lag_s=0.15)
     assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, attitude_tc_s=0.15))
@@ -167,8 +167,12 @@ def test_pairwise_sum_is_numpy_sum(n):
 
 
 def test_compile_time_is_reported_outside_the_run():
-    assert fastsim.JIT_SECONDS is not None and fastsim.JIT_SECONDS >= 0.0
-    assert fastsim.warm_up() == 0.0  # already compiled
+    """warm_up() measured the compile (or cache load) once; a run's sim_wall_s does not include it."""
+    assert fastsim.JIT_SECONDS is not None and fastsim.JIT_SECONDS > 0.0
+    assert fastsim.warm_up() == 0.0  # already compiled: nothing more to pay
+    result = fastsim.simulate(SimulationConfig(duration_s=1.0))
+    assert 0.0 < result.sim_wall_s < fastsim.JIT_SECONDS  # (a 1 s mission runs in ms; loading the kernel takes longer)
+    assert fastsim.kernel_cached()
 
 
 # ------------------------------------------------------------------------------------- batch API
