@@ -298,7 +298,10 @@ def test_the_full_mission_matches_the_reference(controller, simulation):
     deviation = max_deviation(ref, fast)
     print(f"max |fast - reference| = {deviation:.3g}")
     assert deviation <= ATOL
-    assert ref.metrics.bounded and fast.metrics.bounded
+    # one verdict for both engines (gcs.sim.offline.run_metrics); without prediction the failure criterion
+    # may fail the run (docs/paper-notes.md C12), the predicting schemes pass it
+    assert (ref.metrics.bounded, ref.metrics.failure) == (fast.metrics.bounded, fast.metrics.failure)
+    assert ref.metrics.bounded or controller["scheme"] == "none", ref.metrics.failure
     landing = ref.column("t") >= config.mission.end_s + config.mission.landing_delay_s
     assert (ref.column("z")[landing] == 0.0).any()  # touchdown is part of the comparison
 

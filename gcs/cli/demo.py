@@ -285,6 +285,11 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),
+        ("--fail-position-error", config.failure_criterion.max_position_error_m),
+        ("--fail-position-time", config.failure_criterion.position_error_time_s),
+        ("--fail-tilt-time", config.failure_criterion.tilt_time_s),
+        ("--fail-window", config.failure_criterion.window_s),
+        ("--geofence-margin", config.failure_criterion.geofence_margin_m),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]
@@ -447,6 +452,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         noise_pos_m=plant.get("noise_pos", 0.0),
         measure_delay=config.measure_delay,
         attitude_tc_s=ATTITUDE_RESPONSES[plant.get("attitude_response", "paper")],
+        failure_criterion=config.failure_criterion,
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)
@@ -474,6 +480,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         "offline_max_position_error_m": m.max_position_error_m,
         "offline_rms_yaw_error_rad": m.rms_yaw_error_rad,
         "offline_bounded": m.bounded,
+        "offline_failure": m.failure,
         "rms_ratio_realtime_to_offline": ratio,
     }
 

@@ -221,7 +221,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
     """FlightConfig from the parsed options."""
     from dataclasses import replace
 
-    from gcs.cli.options import controller_config
+    from gcs.cli.options import controller_config, failure_criterion
     from gcs.control.trajectory import LemniscateMission
     from gcs.flight.mission import FlightConfig
     from gcs.protocol.signing import key_file_warning, load_key
@@ -264,6 +264,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),
         quiet=args.quiet,
+        failure_criterion=failure_criterion(args, controller),
     )
 
 

@@ -89,7 +89,44 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    help="beyond the paper: low-pass the predictor's measurement correction (critically damped, "
                    "cut-off HZ, e.g. 5) so that position noise is not differentiated into the commands; "
                    "stability checked like Lemma 3 (default 0 = off, the paper's predictor)")
+    add_failure_options(p)
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
+
+
+def add_failure_options(p: argparse.ArgumentParser) -> None:
+    """The failure criterion's limits (docs/paper-notes.md C12); the tilt limit is ``--max-tilt-deg``."""
+    g = p.add_argument_group("failure criterion", "when a flight counts as failed (bounded: false, exit 3); "
+                             "the tilt limit is --max-tilt-deg (default 35)")
+    g.add_argument("--fail-position-error", type=positive_float, default=0.5, metavar="M",
+                   help="position error limit [m] (default 0.5)")
+    g.add_argument("--fail-position-time", type=positive_float, default=1.0, metavar="S",
+                   help="fail when the position error is above its limit for more than S in total within "
+                   "--fail-window (default 1 s)")
+    g.add_argument("--fail-tilt-time", type=positive_float, default=0.5, metavar="S",
+                   help="fail when the tilt is above --max-tilt-deg for more than S in total within --fail-window "
+                   "(default 0.5 s)")
+    g.add_argument("--fail-window", type=positive_float, default=2.0, metavar="S",
+                   help="sliding window of the two times above [s] (default 2)")
+    g.add_argument("--geofence-margin", type=positive_float, default=2.0, metavar="M",
+                   help="fail when the vehicle leaves the box around the mission's extent grown by M [m] "
+                   "(default 2)")
+
+
+def failure_criterion(args: argparse.Namespace, controller: ControllerConfig):  # noqa: ANN201
+    """The FailureCriterion from the parsed options; its tilt limit is the controller's."""
+    from gcs.report.metrics import FailureCriterion
+
+    try:
+        criterion = FailureCriterion(
+            max_position_error_m=args.fail_position_error,
+            position_error_time_s=args.fail_position_time,
+            tilt_time_s=args.fail_tilt_time,
+            window_s=args.fail_window,
+            geofence_margin_m=args.geofence_margin,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return criterion.with_tilt_limit(controller.limits.max_tilt_rad)
 
 
 def add_vehicle_options(p: argparse.ArgumentParser) -> None:
@@ -201,4 +238,5 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         attitude_tc_s=ATTITUDE_RESPONSES[pick(args.attitude_response, sim, "attitude_response", "paper")],
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
+        failure_criterion=failure_criterion(args, ctrl),
     )

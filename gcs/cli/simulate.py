@@ -25,8 +25,12 @@ def identified_lag(series, columns, delay_s: float, window: tuple[float, float] 
     return None if est is None else est.as_dict()
 
 
+#: ``gcs simulate``'s exit code for a run that failed (not bounded), as ``gcs fly``'s.
+EXIT_FAILED = 3
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """``gcs simulate``: one offline run, results into --out."""
+    """``gcs simulate``: one offline run, results into --out; 0 if bounded, 3 if it failed (docs/paper-notes.md C12)."""
     from gcs.sim.offline import COLUMNS, config_summary
 
     if args.engine == "fast":
@@ -53,10 +57,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary["files"] = ["summary.json", "timeseries.csv", *figures]
     write_json(out / "summary.json", summary)
     m = result.metrics
-    state = "bounded" if m.bounded else f"NOT bounded ({m.failure} at {m.diverged_at_s:.2f} s)"
+    state = "bounded" if m.bounded else f"NOT bounded: {m.failure}"
     print(
         f"{config.controller.scheme}: tau={config.controller.tau:g} s, RMS position error "
         f"{m.rms_position_error_m * 1000:.3f} mm, max {m.max_position_error_m * 1000:.3f} mm over 5-45 s, "
         f"max tilt {m.max_tilt_deg:.1f} deg, {state}; sim {result.sim_wall_s:.2f} s wall -> {out}/"
     )
-    return 0
+    return 0 if m.bounded else EXIT_FAILED

@@ -34,7 +34,7 @@ from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne,
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
 from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
-from gcs.report.metrics import COLUMNS, compute_metrics
+from gcs.report.metrics import COLUMNS, FailureCriterion, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
 FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
@@ -109,6 +109,10 @@ class FlightConfig:
         Set the autopilot's own link-loss failsafe to land before take-off (else refuse to fly without it).
     restore_failsafe : bool
         Put the failsafe parameters back to their previous values after landing.
+    failure_criterion : FailureCriterion
+        When the flight counts as failed (docs/paper-notes.md C12), judged on the time series after the
+        flight exactly as the offline simulator judges its runs; its tilt limit defaults to the
+        controller's ``limits.max_tilt_rad``.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -137,6 +141,7 @@ class FlightConfig:
     landing_timeout_s: float = 90.0
     set_failsafe: bool = True
     restore_failsafe: bool = False
+    failure_criterion: FailureCriterion = field(default_factory=FailureCriterion)
 
     def __post_init__(self) -> None:
         if self.on_link_loss not in LINK_LOSS_ACTIONS:
@@ -1061,7 +1066,9 @@ class MissionFlight:
         series = self.series = read_series(out / "timeseries.csv")
         horizon = summary.get("horizon_s", config.controller.tau) if config.controller.horizon > 0 else 0.0
         window = metrics_window(mission)
-        metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, self.diverged_at, self.failure, window=window)
+        criterion = config.failure_criterion.with_tilt_limit(config.controller.limits.max_tilt_rad)
+        metrics = compute_metrics(series, FLIGHT_COLUMNS, horizon, self.diverged_at, self.failure, window=window,
+                                  criterion=criterion)
         lat = series[:, FLIGHT_COLUMNS.index("lateness_ms")] if len(series) else np.zeros(1)
         summary["lap_rms_position_error_m"] = lap_rms(series, mission)
         elapsed = series[-1, 0] - series[0, 0] if len(series) > 1 else 0.0

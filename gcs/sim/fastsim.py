@@ -83,7 +83,7 @@ from gcs.control.backstepping import smooth_backstepping
 from gcs.control.controller import shape_command
 from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
-from gcs.report.metrics import COLUMNS, compute_metrics
+from gcs.report.metrics import COLUMNS
 from gcs.sim import offline
 from gcs.sim.offline import SimulationConfig, SimulationResult, series_row
 from sitl_vehicle import dynamics, onboard
@@ -606,7 +606,10 @@ MODELLED_FIELDS = {
         "seed",
         "vehicle",
         "onboard",
+        "failure_criterion",  # judged on the series after the run, by offline.run_metrics
     },
+    "FailureCriterion": {"max_position_error_m", "position_error_time_s", "max_tilt_deg", "tilt_time_s", "window_s",
+                         "geofence_margin_m"},
     "ControllerConfig": {
         "scheme",
         "tau",
@@ -845,5 +848,5 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         "thrust_limited": int(thrust_count),
         "assumption5_violations": int(a5_count),
     }
-    metrics = compute_metrics(series, COLUMNS, args.controller.horizon, diverged_at, failure)
+    metrics = offline.run_metrics(config, series, args.controller.horizon, diverged_at, failure)
     return SimulationResult(config, series, metrics, sim_wall, counters)

@@ -24,7 +24,7 @@ import numpy as np
 from gcs.control.controller import ControllerConfig, GroundController
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
-from gcs.report.metrics import COLUMNS, FlightMetrics, compute_metrics
+from gcs.report.metrics import COLUMNS, FailureCriterion, FlightMetrics, compute_metrics
 from sitl_vehicle.dynamics import (
     CRASH_NONE,
     crash_reason,
@@ -87,6 +87,9 @@ class SimulationConfig:
     vehicle : VehicleParams
         Nominal vehicle parameters.
     onboard : OnboardGains
+    failure_criterion : FailureCriterion
+        When the run counts as failed (docs/paper-notes.md C12); its tilt limit defaults to the
+        controller's ``limits.max_tilt_rad``.
     """
 
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -106,6 +109,7 @@ class SimulationConfig:
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     onboard: OnboardGains = field(default_factory=OnboardGains)
+    failure_criterion: FailureCriterion = field(default_factory=FailureCriterion)
 
     def __post_init__(self) -> None:
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
@@ -310,8 +314,28 @@ class _ReferenceLoop:
             "thrust_limited": ctrl.thrust_limit_count,
             "assumption5_violations": ctrl.assumption5_count,
         }
-        metrics = compute_metrics(series, COLUMNS, ctrl.config.horizon, diverged_at, reason)
+        metrics = run_metrics(self.config, series, ctrl.config.horizon, diverged_at, reason)
         return SimulationResult(self.config, series, metrics, sim_wall, counters)
+
+
+def run_metrics(config: SimulationConfig, series: np.ndarray, horizon: float, diverged_at: float | None,
+                failure: str | None) -> FlightMetrics:
+    """The metrics and verdict of a run's series: the one place both engines (and ``gcs fly``) judge a flight.
+
+    Parameters
+    ----------
+    config : SimulationConfig
+    series : ndarray
+        Rows of :data:`COLUMNS`.
+    horizon : float
+        Prediction horizon the ground used [s].
+    diverged_at : float or None
+        When the run was stopped [s].
+    failure : str or None
+        Why.
+    """
+    criterion = config.failure_criterion.with_tilt_limit(config.controller.limits.max_tilt_rad)
+    return compute_metrics(series, COLUMNS, horizon, diverged_at, failure, criterion=criterion)
 
 
 def simulate(config: SimulationConfig, progress: Callable[[float], None] | None = None) -> SimulationResult:
