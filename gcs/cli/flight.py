@@ -126,6 +126,22 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
     p.add_argument("--rate", type=positive_float, default=100.0, help="ground loop rate [Hz] (default 100)")
     p.add_argument("--stream-rate", type=positive_float, default=100.0, help="telemetry rate to request [Hz]")
     p.add_argument(
+        "--min-stream-rate",
+        type=positive_float,
+        default=None,
+        metavar="HZ",
+        help="in flight, ATTITUDE or LOCAL_POSITION_NED slower than HZ over a second makes the ground station "
+        "re-assert its SET_MESSAGE_INTERVAL, and still slower --stream-rate-grace later end the mission and land "
+        "(a router such as MAVProxy overrides the rates) (default half --stream-rate)",
+    )
+    p.add_argument(
+        "--stream-rate-grace",
+        type=positive_float,
+        default=3.0,
+        metavar="S",
+        help="how long the telemetry may stay below --min-stream-rate after re-asserting (default 3 s)",
+    )
+    p.add_argument(
         "--hover-thrust",
         type=positive_float,
         default=None,
@@ -257,6 +273,8 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         duration_s=float(duration),
         rate_hz=args.rate,
         stream_rate_hz=args.stream_rate,
+        min_stream_rate_hz=args.min_stream_rate,
+        stream_rate_grace_s=args.stream_rate_grace,
         hover_thrust=args.hover_thrust,
         set_thrust_option=not args.no_set_thrust_option,
         measure_delay=args.measure_delay,

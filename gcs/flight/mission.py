@@ -34,6 +34,7 @@ from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne,
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
 from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
+from gcs.flight.stream_watch import FAIL, REASSERT, WATCHED_STREAMS, StreamRateWatch
 from gcs.report.metrics import COLUMNS, FailureCriterion, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
@@ -109,6 +110,12 @@ class FlightConfig:
         Set the autopilot's own link-loss failsafe to land before take-off (else refuse to fly without it).
     restore_failsafe : bool
         Put the failsafe parameters back to their previous values after landing.
+    min_stream_rate_hz : float or None
+        Floor of the ATTITUDE and LOCAL_POSITION_NED rates in flight [Hz]; None: half ``stream_rate_hz``.
+        Below it the ground re-asserts SET_MESSAGE_INTERVAL; still below it ``stream_rate_grace_s`` later
+        it ends the mission and lands (:mod:`gcs.flight.stream_watch`).
+    stream_rate_grace_s : float
+        How long the rates may stay below the floor after the first re-assertion [s].
     failure_criterion : FailureCriterion
         When the flight counts as failed (docs/paper-notes.md C12), judged on the time series after the
         flight exactly as the offline simulator judges its runs; its tilt limit defaults to the
@@ -141,9 +148,12 @@ class FlightConfig:
     landing_timeout_s: float = 90.0
     set_failsafe: bool = True
     restore_failsafe: bool = False
+    min_stream_rate_hz: float | None = None
+    stream_rate_grace_s: float = 3.0
     failure_criterion: FailureCriterion = field(default_factory=FailureCriterion)
 
     def __post_init__(self) -> None:
+        StreamRateWatch(self.stream_rate_hz, self.min_stream_rate_hz, self.stream_rate_grace_s)  # (checks them)
         if self.on_link_loss not in LINK_LOSS_ACTIONS:
             raise ValueError(f"unknown --on-link-loss {self.on_link_loss!r}; "
                              f"choose one of {', '.join(LINK_LOSS_ACTIONS)}")
@@ -227,12 +237,17 @@ def identify_autopilot(client: VehicleClient, config: FlightConfig) -> Autopilot
     return profile
 
 
+#: Message ids of the watched streams.
+STREAM_IDS = {"ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+              "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
+
+
 def request_streams(client: VehicleClient, config: FlightConfig) -> None:
     """ATTITUDE and LOCAL_POSITION_NED at ``stream_rate_hz`` [Hz]; the unused fast streams off for a fleet.
 
     A refusal is a warning, not an abort (the streams may already run at a usable rate).
     """
-    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+    for msg_id in (STREAM_IDS[name] for name in WATCHED_STREAMS):
         result = client.set_message_interval(msg_id, config.stream_rate_hz)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}) answered {result}")
@@ -741,6 +756,8 @@ class MissionFlight:
         self.late_ticks = 0
         self.rtt: float | None = None
         self.closed = False
+        self.rate_watch = StreamRateWatch(config.stream_rate_hz, config.min_stream_rate_hz,
+                                          config.stream_rate_grace_s)
         #: The whole time series (FLIGHT_COLUMNS), read back by :meth:`results`.
         self.series = np.empty((0, len(FLIGHT_COLUMNS)))
 
@@ -849,6 +866,8 @@ class MissionFlight:
             return False
         self._identify_in_flight(t)
         self._keep_link_alive(t)
+        if self._watch_telemetry_rate(t, now):
+            return False
         self._report_progress(t, measured, desired_meas, tilt)
         return True
 
@@ -1006,6 +1025,45 @@ class MissionFlight:
             self.series_file.flush()
             self.next_sync += 1.0
 
+    def _watch_telemetry_rate(self, t: float, now: float) -> bool:
+        """The telemetry-rate step: True (mission over, the vehicle lands) when the streams stay too slow.
+
+        Every 0.25 s the rates of ATTITUDE and LOCAL_POSITION_NED over the last second are compared with the
+        floor (``min_stream_rate_hz``, default half the requested rate); below it the message intervals
+        are re-asserted (SET_MESSAGE_INTERVAL, as :func:`request_streams`, without waiting for the ACK),
+        once a second while they stay low; still low ``stream_rate_grace_s`` after the first re-assertion,
+        the mission ends naming the rates (a router such as MAVProxy keeps overriding them).
+
+        Parameters
+        ----------
+        t : float
+            Mission time [s].
+        now : float
+            Monotonic time [s] (for the ages of the newest samples).
+        """
+        watch, client = self.rate_watch, self.client
+        action = watch.update(t, client.telemetry.counts)
+        if action == REASSERT:
+            for name in WATCHED_STREAMS:
+                client.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                    (STREAM_IDS[name], 1e6 / self.config.stream_rate_hz))
+            if watch.last_reassert == watch.drops[-1]["at_s"]:  # the first re-assertion of this drop
+                self.say(f"\ntelemetry rate dropped at t={t:.1f} s: {watch.describe()} (requested "
+                         f"{watch.requested_hz:g} Hz, floor {watch.min_hz:g} Hz): re-asserting SET_MESSAGE_INTERVAL")
+            return False
+        if action != FAIL:
+            return False
+        tel = client.telemetry
+        ages = f"newest ATTITUDE {(now - tel.attitude_time) * 1000:.0f} ms old, LOCAL_POSITION_NED " \
+               f"{(now - tel.position_time) * 1000:.0f} ms"
+        self._end(t, f"telemetry rate too low: {watch.describe()} over the last {watch.window_s:g} s, below "
+                     f"{watch.min_hz:g} Hz (requested {watch.requested_hz:g} Hz) for {t - watch.low_since:.1f} s "
+                     f"after re-asserting SET_MESSAGE_INTERVAL {watch.reasserted} times ({ages})")
+        if not self.config.quiet:
+            sys.stderr.write("\n")
+        self.say(f"{self.failure}: ending the mission")
+        return True
+
     def _report_progress(self, t: float, measured: list[float], desired_meas: list[float],
                          tilt: float) -> None:
         """Once a second, one vehicle, not quiet: the live line (error [cm], tilt [deg], late ticks, rtt [ms])."""
@@ -1049,6 +1107,7 @@ class MissionFlight:
         summary["tilt_limited"] = controller.tilt_limit_count
         summary["thrust_limited"] = controller.thrust_limit_count
         summary["assumption5_violations"] = controller.assumption5_count
+        summary["telemetry_rate"] = self.rate_watch.report()
 
     def close(self) -> None:
         """Close the series file and the connection (idempotent)."""
