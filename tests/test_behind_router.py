@@ -29,7 +29,7 @@ pytestmark = [
                        reason="MAVProxy not installed (pip install MAVProxy): mavproxy.py is the router under test"),
 ]
 
-MISSION_S = 25.0  # covers at least one of MAVProxy's 15 s stream requests after the ground's own
+MISSION_S = 20.0  # covers one of MAVProxy's 15 s stream requests after the ground's own (at mission time 7-11 s)
 
 
 def start_mavproxy(tmp_path: Path, master_port: int, out_port: int, interactive: bool = False) -> Proc:
@@ -99,7 +99,7 @@ def test_gcs_keeps_its_streams_behind_mavproxy(tmp_path: Path) -> None:
         flown = fly(ground, out)
     summary = json.loads((out / "summary.json").read_text())
     watch = summary["telemetry_rate"]
-    print(flown.stderr[-2000:], json.dumps(watch))
+    print(flown.stderr[-2000:], json.dumps(watch), summary["failure"])
     # MAVProxy's requests reached the vehicle during the mission and the ground answered every one of them
     assert watch["reasserted"] >= 1 and watch["drops"], watch
     assert watch["min_hz"] == 50.0 and watch["requested_hz"] == 100.0
@@ -108,10 +108,14 @@ def test_gcs_keeps_its_streams_behind_mavproxy(tmp_path: Path) -> None:
         assert all(d["recovered_at_s"] - d["at_s"] < watch["grace_s"] if d["recovered_at_s"] is not None
                    else d["at_s"] > MISSION_S - watch["grace_s"]  # (a drop in the last seconds may end with it)
                    for d in watch["drops"]), watch
-        assert watch["last_hz"]["ATTITUDE"] >= 50.0 and watch["last_hz"]["LOCAL_POSITION_NED"] >= 50.0
+        if watch["drops"][-1]["recovered_at_s"] is not None:  # (else MAVProxy's last request came at the end)
+            assert watch["last_hz"]["ATTITUDE"] >= 50.0 and watch["last_hz"]["LOCAL_POSITION_NED"] >= 50.0
         assert summary["counts"]["LOCAL_POSITION_NED"] >= 0.8 * 100.0 * MISSION_S  # not 4 Hz
         assert summary["ended"] in ("landed", "LAND mode")
     else:  # or it gave up on the rate, said so and landed
+        assert not summary["failure"].startswith("telemetry lost"), (
+            f"the telemetry stopped altogether ({summary['failure']}; the machine was overloaded?): reported as "
+            "failed, but not the router case this test is about")
         assert flown.returncode == 3, flown.stderr[-2000:]
         assert summary["bounded"] is False and "telemetry rate too low" in summary["failure"], summary["failure"]
         assert " Hz" in summary["failure"] and summary["ended"] in ("landed", "LAND mode")
@@ -147,7 +151,7 @@ def test_a_router_that_keeps_cutting_the_streams_ends_the_mission(tmp_path: Path
             cutter.join(5)
     summary = json.loads((out / "summary.json").read_text())
     watch = summary["telemetry_rate"]
-    print(flown.stderr[-2000:], json.dumps(watch))
+    print(flown.stderr[-2000:], json.dumps(watch), summary["failure"], summary["ended"])
     assert flown.returncode == 3, flown.stderr[-2000:]
     assert summary["bounded"] is False
     failure = summary["failure"]
