@@ -126,6 +126,22 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
     p.add_argument("--rate", type=positive_float, default=100.0, help="ground loop rate [Hz] (default 100)")
     p.add_argument("--stream-rate", type=positive_float, default=100.0, help="telemetry rate to request [Hz]")
     p.add_argument(
+        "--min-stream-rate",
+        type=positive_float,
+        default=None,
+        metavar="HZ",
+        help="in flight, ATTITUDE or LOCAL_POSITION_NED slower than HZ over a second makes the ground station "
+        "re-assert its SET_MESSAGE_INTERVAL, and still slower --stream-rate-grace later end the mission and land "
+        "(a router such as MAVProxy overrides the rates) (default half --stream-rate)",
+    )
+    p.add_argument(
+        "--stream-rate-grace",
+        type=positive_float,
+        default=3.0,
+        metavar="S",
+        help="how long the telemetry may stay below --min-stream-rate after re-asserting (default 3 s)",
+    )
+    p.add_argument(
         "--hover-thrust",
         type=positive_float,
         default=None,
@@ -229,7 +245,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
     """FlightConfig from the parsed options."""
     from dataclasses import replace
 
-    from gcs.cli.options import controller_config
+    from gcs.cli.options import controller_config, failure_criterion
     from gcs.control.trajectory import LemniscateMission
     from gcs.flight.mission import FlightConfig
     from gcs.protocol.signing import key_file_warning, load_key
@@ -266,6 +282,8 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         duration_s=float(duration),
         rate_hz=args.rate,
         stream_rate_hz=args.stream_rate,
+        min_stream_rate_hz=args.min_stream_rate,
+        stream_rate_grace_s=args.stream_rate_grace,
         hover_thrust=args.hover_thrust,
         set_thrust_option=not args.no_set_thrust_option,
         measure_delay=args.measure_delay,
@@ -273,6 +291,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),
         quiet=args.quiet,
+        failure_criterion=failure_criterion(args, controller),
     )
 
 
@@ -325,8 +344,8 @@ EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_FAILED, EXIT_VEHICLE_NOT_SECURED = 0, 1,
 
 
 def exit_code(summary: dict) -> int:
-    """0 flown and bounded; 3 the mission failed but the vehicle is known to be down (or flew on after a
-    re-attach and ended so); 4 the vehicle was last seen airborne or never answered after a link loss."""
+    """0 flown and bounded (after a re-attach: the re-attached flight, landed); 3 the mission failed and the vehicle
+    is known to be down; 4 after a link loss the vehicle was last seen airborne or never answered (docs/link-loss.md)."""
     chain = summary.get("after_link_loss") or []
     last = chain[-1] if chain else summary
     link_loss = last.get("link_loss")
