@@ -80,11 +80,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-ms", type=float, default=0.6, metavar="MS",
                    help="upper bound of the adaptive busy-wait before each release "
                    "(default 0.6; 0 = never spin)")
+    p.add_argument("--realtime", action="store_true",
+                   help="real-time mode: SCHED_FIFO priority 48, memory locked, the busy-wait bounded to 25%% of "
+                   "the time, RLIMIT_RTTIME watchdog (where not permitted: one warning line, normal scheduler)")
+    p.add_argument("--cpu", type=_cpu, default=None, metavar="N",
+                   help="pin the process to CPU N (with or without --realtime)")
     p.add_argument("--links", type=int, default=1, metavar="N",
                    help=f"run N independent links (1..{MAX_LINKS}, default 1) in this process: link K "
                    "(0-based) uses the --ground and --vehicle ports + K, seed --seed + K and, with "
                    "--stats-json FILE, FILE with -K+1 before the extension (stats-1.json ...)")
     return p
+
+
+def _cpu(text: str) -> int:
+    """argparse type of ``--cpu``: a CPU this process may run on."""
+    import rtmode
+
+    try:
+        return rtmode.parse_cpu(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--cpu ")) from None
 
 
 def _direction(args: argparse.Namespace, name: str, delay: float) -> DirectionConfig:
@@ -118,7 +133,10 @@ def configs_from_args(argv: list[str] | None) -> list[LinkConfig]:
     ConfigError
         On any invalid input.
     """
-    args = build_parser().parse_args(argv)
+    return _configs(build_parser().parse_args(argv))
+
+
+def _configs(args: argparse.Namespace) -> list[LinkConfig]:
     check_link_count(args.links)
     return replicate_links(_config(args), args.links)
 
@@ -159,12 +177,14 @@ def main(argv: list[str] | None = None) -> int:
         0 after a clean stop (SIGINT/SIGTERM), 2 on invalid input or bind failure.
     """
     try:
-        cfgs = configs_from_args(argv)
+        args = build_parser().parse_args(argv)
+        cfgs = _configs(args)
         from link.multi import LinkGroup  # imported late: fast failure on bad input
         from link.proxy import LinkProxy
 
         labels = ["link"] if len(cfgs) == 1 else [f"link[{k + 1}]" for k in range(len(cfgs))]
-        group = LinkGroup([LinkProxy(cfg, label=label) for cfg, label in zip(cfgs, labels, strict=True)])
+        group = LinkGroup([LinkProxy(cfg, label=label) for cfg, label in zip(cfgs, labels, strict=True)],
+                          realtime=args.realtime, cpu=args.cpu)
         group.open()
     except ConfigError as exc:
         sys.stderr.write(f"link: error: {exc}\n")

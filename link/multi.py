@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from types import FrameType
 
+import rtmode
 from link.config import ConfigError, Endpoint
 from link.lane import INF
 from link.proxy import (
@@ -29,6 +30,7 @@ from link.proxy import (
     SWITCH_INTERVAL,
     TASK_SLACK,
     LinkProxy,
+    SpinBudget,
     _reduce_timer_slack,
     _stderr_line,
 )
@@ -44,6 +46,11 @@ class LinkGroup:
         ``--spin-ms`` (the first link's margin is the group's).
     log : callable, optional
         Receives the group's own stderr lines (default: write to ``sys.stderr``).
+    realtime : bool
+        ``--realtime``: run the loop at SCHED_FIFO with locked memory (:mod:`rtmode`); the busy-wait
+        is then bounded by a :class:`~link.proxy.SpinBudget`.
+    cpu : int, optional
+        ``--cpu``: pin the process to this CPU.
 
     Examples
     --------
@@ -53,7 +60,8 @@ class LinkGroup:
     0
     """
 
-    def __init__(self, links: Sequence[LinkProxy], log: Callable[[str], None] | None = None) -> None:
+    def __init__(self, links: Sequence[LinkProxy], log: Callable[[str], None] | None = None,
+                 realtime: bool = False, cpu: int | None = None) -> None:
         if not links:
             raise ValueError("a LinkGroup needs at least one link")
         self.links = list(links)
@@ -66,6 +74,12 @@ class LinkGroup:
         self._decode_turn = 0
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
+        self.realtime_requested = realtime
+        self.cpu = cpu
+        #: the real-time status once :meth:`run` entered it
+        self.realtime: rtmode.RealtimeStatus | None = None
+        #: bound of the busy-wait, in force while SCHED_FIFO is (None otherwise)
+        self.spin_budget: SpinBudget | None = None
 
     # ------------------------------------------------------------------ setup
     def open(self) -> None:
@@ -117,11 +131,26 @@ class LinkGroup:
         _reduce_timer_slack()
         # the writer threads must not hold the GIL for long when the loop wakes up
         sys.setswitchinterval(SWITCH_INTERVAL)
+        warnings: list[str] = []  # said after the ready line (the first line is the ready line)
+        if self.realtime_requested or self.cpu is not None:
+            # before the writer threads start: they inherit the policy (no priority inversion on the GIL)
+            self.realtime = rtmode.enter(rtmode.PRIORITY["link"], requested=self.realtime_requested, cpu=self.cpu,
+                                         warn=lambda line: warnings.append(f"link: {line}"))
+            if self.realtime.active:
+                self.spin_budget = SpinBudget()
+            for lk in self.links:
+                lk.realtime = self.realtime
         for lk in self.links:
             lk.start_running()
         gc.collect()
         gc.freeze()
         self._log(self.ready_line())
+        for line in warnings:
+            self._log(line)
+        if self.realtime is not None and self.realtime.requested and self.realtime.active:
+            self._log(f"link: {self.realtime.describe()}")
+        if self.realtime is not None:  # a later demotion (SIGXCPU) is logged as it happens
+            self.realtime._warn = lambda line: self._log(f"link: {line}")
         try:
             self._loop()
         finally:
@@ -184,8 +213,13 @@ class LinkGroup:
         now = mono()
         for lk in links:
             lk.start_schedule(now)
+        budget = self.spin_budget
+        last, spun = now, False
         while not self._stopping:
             now = mono()
+            if budget is not None:  # real time: book the previous iteration (spinning or not)
+                budget.account(now - last, spun)
+                last, spun = now, False
             nxt = INF
             for lk in links:
                 due = lk.service(now)
@@ -201,9 +235,13 @@ class LinkGroup:
                     wait - margin.value, MAX_WAIT, self._next_housekeeping() - now + 1e-4
                 )
                 margin.sleeps += 1
-            else:  # within the spin margin: poll until the release time
-                timeout = 0.0
+            elif budget is None or wait <= 0.0 or budget.allows():  # within the spin margin: poll until
+                timeout = 0.0  # the release time
                 margin.spin_polls += 1
+                spun = wait > 0.0
+            else:  # real time, spin budget spent: sleep until the release itself
+                timeout = wait
+                margin.sleeps += 1
             t_sel = mono()
             ready = sel(rlist, [], [], timeout)[0]
             if timeout > 0.0 and not ready:

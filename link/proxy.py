@@ -76,6 +76,14 @@ MARGIN_STEP = 5e-6
 MIN_MARGIN = 20e-6
 INITIAL_MARGIN = 0.2e-3
 
+#: In real-time mode (SCHED_FIFO) the busy-wait before releases may use at most this share of the wall
+#: time (a token bucket of :data:`RT_SPIN_BURST` s filled at this rate): a spin at FIFO priority keeps every
+#: other program off its CPU, so it must stay bounded; once the budget is spent the loop sleeps until the
+#: release itself (FIFO wake-ups are precise, see docs/measurements.md).
+RT_SPIN_DUTY = 0.25
+#: Size of the real-time spin budget (s): the longest run of busy-waiting with a full budget.
+RT_SPIN_BURST = 0.005
+
 #: GIL switch interval (s); the default 5 ms would let the writer thread hold the GIL
 #: that long when the loop wakes up.
 SWITCH_INTERVAL = 0.0002
@@ -131,6 +139,45 @@ class SpinMargin:
         self.value = min(max(m, MIN_MARGIN), self.limit)
 
 
+class SpinBudget:
+    """The bound of the busy-wait in real-time mode: a token bucket of spin time.
+
+    Parameters
+    ----------
+    duty : float
+        Largest long-run share of the wall time spent spinning (:data:`RT_SPIN_DUTY`).
+    burst : float
+        Bucket size (s) (:data:`RT_SPIN_BURST`).
+
+    Attributes
+    ----------
+    level : float
+        Spin time (s) still allowed now.
+    denied : int
+        Spins refused (the loop slept until the release instead).
+    """
+
+    __slots__ = ("level", "duty", "burst", "denied")
+
+    def __init__(self, duty: float = RT_SPIN_DUTY, burst: float = RT_SPIN_BURST) -> None:
+        self.duty = duty
+        self.burst = burst
+        self.level = burst
+        self.denied = 0
+
+    def account(self, elapsed: float, spinning: bool) -> None:
+        """Book ``elapsed`` seconds of the loop: refilled at ``duty``, spent too if it was spinning."""
+        level = self.level + elapsed * self.duty - (elapsed if spinning else 0.0)
+        self.level = level if level < self.burst else self.burst
+
+    def allows(self) -> bool:
+        """Whether the loop may busy-wait now (counts a refusal)."""
+        if self.level > 0.0:
+            return True
+        self.denied += 1
+        return False
+
+
 class LinkProxy:
     """UDP proxy between a ground station and a vehicle with emulated link impairments.
 
@@ -160,6 +207,8 @@ class LinkProxy:
         #: the loop's margin; a :class:`link.multi.LinkGroup` shares one among its links
         self.margin = SpinMargin(config.spin_ms)
         self.group: Any = None  # the link.multi.LinkGroup driving this link, once it runs
+        #: the process's real-time mode (an ``rtmode.RealtimeStatus``, set by the group), None: off
+        self.realtime: Any = None
         #: set by :meth:`stop` (a group created afterwards does not start forwarding)
         self.stop_requested = False
         self._offset = 0.0
@@ -574,6 +623,8 @@ class LinkProxy:
                 "system_s": round(cpu.system - self._cpu0.system, 3),
                 "percent_of_one_core": round(self._cpu_percent(), 1),
             },
+            "realtime": (self.realtime.to_dict() if self.realtime is not None
+                         else {"requested": False, "active": False, "reason_if_not": "not requested"}),
             "scheduler": {
                 "spin_ms": self.config.spin_ms,
                 "spin_margin_ms": round(self.margin.value * 1e3, 3),
@@ -582,6 +633,7 @@ class LinkProxy:
                 "stamp_fallbacks": self._counters["stamp_fallbacks"],
                 "sleeps": self.margin.sleeps,  # of the whole loop (shared in a group)
                 "spin_polls": self.margin.spin_polls,
+                "spin_denied": self.group.spin_budget.denied if getattr(self.group, "spin_budget", None) else 0,
                 "tasks": self._counters["tasks"],
                 "forced_tasks": self._counters["forced_tasks"],
             },

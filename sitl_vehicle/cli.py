@@ -9,6 +9,7 @@ run time with PARAM_SET.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 from dataclasses import dataclass, fields
@@ -127,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(SHA-256, as MAVProxy); the MAVLINK_SIGNING_KEY environment variable is the "
                    "alternative.  Unsigned and badly signed commands and setpoints are then refused "
                    "(HEARTBEAT and RADIO_STATUS may be unsigned), and so are replays")
+    p.add_argument("--realtime", action="store_true",
+                   help="real-time mode: SCHED_FIFO priority 46, memory locked, RLIMIT_RTTIME watchdog (where not "
+                   "permitted: one warning line, normal scheduler); the exit summary says what was in force")
+    p.add_argument("--cpu", default=None, metavar="N", help="pin the process to CPU N (with or without --realtime)")
     v = p.add_argument_group("airframe (nominal; also SIM_* parameters)")
     v.add_argument("--mass", type=float, default=None, metavar="KG", help="mass (SIM_MASS, 1.0)")
     for axis, default in (("ixx", 0.0082), ("iyy", 0.0082), ("izz", 0.0164)):
@@ -160,6 +165,8 @@ class Settings:
     signing_key_file: str | None = None
     vehicles: int = 1
     spacing_m: float = 3.0
+    realtime: bool = False
+    cpu: int | None = None
 
 
 def _parse_assignment(text: str) -> tuple[str, float]:
@@ -263,6 +270,14 @@ def settings_from_args(argv: list[str] | None) -> Settings:
             raise UsageError(f"--max-torque wants three numbers X,Y,Z, got {args.max_torque!r}")
         params.extend(zip(TORQUE_PARAMS, torques))
     params.extend(_parse_assignment(a) for a in args.param)
+    cpu = None
+    if args.cpu is not None:
+        import rtmode
+
+        try:
+            cpu = rtmode.parse_cpu(args.cpu)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
 
     settings = Settings(
         mavlink=str(pick("mavlink", DEFAULT_URL)),
@@ -276,6 +291,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
         signing_key_file=args.signing_key_file,
         vehicles=pick("vehicles", 1),
         spacing_m=pick("spacing", 3.0),
+        realtime=args.realtime,
+        cpu=cpu,
     )
     _validate(settings)
     return settings
@@ -452,6 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     if signing_key is not None:
         print(f"{PROG}: MAVLink 2 signing on (key from {key_source}); unsigned commands and setpoints "
               "are refused", file=sys.stderr, flush=True)
+    realtime = _enter_realtime(settings)  # before the boot instant: locking the memory takes a while
     try:
         servers = _build_servers(settings, conns, signing_key)
     except BaseException:
@@ -461,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     holder["runner"] = runner
     runner.stop_requested = holder["stop"]
     print(_startup_line(settings), file=sys.stderr, flush=True)
+    if realtime is not None and realtime.active and not settings.quiet:
+        print(f"{PROG}: {realtime.describe()}", file=sys.stderr, flush=True)
     try:
         runner.run()
     finally:
@@ -468,4 +488,18 @@ def main(argv: list[str] | None = None) -> int:
     if not settings.quiet:
         for server in servers:
             print(server.summary(), file=sys.stderr, flush=True)
+        if realtime is not None:
+            print(f"{PROG}: exit: realtime {json.dumps(realtime.to_dict())}", file=sys.stderr, flush=True)
     return 0
+
+
+def _enter_realtime(settings: Settings) -> Any:
+    """``--realtime`` / ``--cpu``: enter the mode (:mod:`rtmode`) just before the loop; None if neither is given."""
+    if not settings.realtime and settings.cpu is None:
+        return None
+    import rtmode
+
+    def warn(line: str) -> None:
+        print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+    return rtmode.enter(rtmode.PRIORITY["sitl_vehicle"], requested=settings.realtime, cpu=settings.cpu, warn=warn)

@@ -248,6 +248,8 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--attitude-response", args.attitude_response]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
+    if args.realtime:
+        vehicle_argv.append("--realtime")
     return Child("sitl_vehicle", vehicle_argv, "sitl_vehicle:", out / "sitl_vehicle.log")
 
 
@@ -298,6 +300,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--identify-attitude-lag", args.identify_attitude_lag),
         ("--no-set-failsafe", args.no_set_failsafe),
         ("--restore-failsafe", args.restore_failsafe),
+        ("--realtime", args.realtime),
     ):
         if on:
             gcs_argv.append(flag)
@@ -502,4 +505,6 @@ def _link_child(args: argparse.Namespace, out: Path, uplink: float, ground_port:
         argv += ["--links", str(count)]
     if getattr(args, "link_spin_ms", None) is not None:
         argv += ["--spin-ms", str(args.link_spin_ms)]
+    if getattr(args, "realtime", False):
+        argv.append("--realtime")
     return Child("link", argv, "link:", out / "link.log")

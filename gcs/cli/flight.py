@@ -64,6 +64,8 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         "the tilt on the ground) (default auto: from the HEARTBEAT's autopilot, 3 or 12)",
     )
     _add_flight_options(fly, add_controller_options)
+    fly.add_argument("--cpu", type=_cpu, default=None, metavar="N",
+                     help="pin the ground station to CPU N (with or without --realtime)")
 
     demo = sub.add_parser("demo", help="start SITL, link and GCS as three processes, fly, compare with offline")
     _add_flight_options(demo, add_controller_options)
@@ -121,8 +123,25 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     )
 
 
+def _cpu(text: str) -> int:
+    """argparse type of ``--cpu``: a CPU this process may run on."""
+    import rtmode
+
+    try:
+        return rtmode.parse_cpu(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--cpu ")) from None
+
+
 def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Callable) -> None:
     add_controller_options(p, flight=True)
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real-time mode (gcs demo: of all three processes): SCHED_FIFO (link 48, sitl_vehicle 46, gcs 44), "
+        "memory locked, RLIMIT_RTTIME watchdog; where not permitted one warning line and the normal scheduler "
+        "(summary.json: realtime)",
+    )
     p.add_argument("--rate", type=positive_float, default=100.0, help="ground loop rate [Hz] (default 100)")
     p.add_argument("--stream-rate", type=positive_float, default=100.0, help="telemetry rate to request [Hz]")
     p.add_argument(
@@ -293,13 +312,15 @@ def run(args: argparse.Namespace) -> int:
         warning = exposure_warning(url)
         if warning:
             print(f"gcs: warning: {warning}", file=sys.stderr)
+    realtime = _enter_realtime(args)
     if len(connects) > 1:
-        return _run_fleet(config, connects)
+        return _run_fleet(config, connects, realtime)
     try:
         summary = run_flight(config)
     except (FlightAborted, ConnectionFailed) as exc:
         print(f"gcs: error: {exc}", file=sys.stderr)
         return 1
+    _record_realtime(summary, config.out, realtime)
     refused = {k.removeprefix("rejected_"): v for k, v in summary.get("rejected", {}).items() if v}
     if refused:  # every datagram or message the ground station refused, by reason
         print("gcs: refused " + ", ".join(f"{k}={v}" for k, v in sorted(refused.items())), file=sys.stderr)
@@ -338,7 +359,30 @@ def exit_code(summary: dict) -> int:
     return EXIT_OK if summary.get("bounded", False) else EXIT_FAILED
 
 
-def _run_fleet(config, connects: list[str]) -> int:  # noqa: ANN001 - FlightConfig
+def _enter_realtime(args: argparse.Namespace):  # noqa: ANN202 - rtmode.RealtimeStatus
+    """``--realtime`` / ``--cpu``: enter the mode (:mod:`rtmode`) for the whole flight (its threads inherit it)."""
+    import rtmode
+
+    def warn(line: str) -> None:
+        print(f"gcs: {line}", file=sys.stderr, flush=True)
+
+    status = rtmode.enter(rtmode.PRIORITY["gcs"], requested=args.realtime, cpu=args.cpu, warn=warn)
+    if status.active and not args.quiet:
+        warn(status.describe())
+    return status
+
+
+def _record_realtime(summary: dict, out: Path, realtime) -> None:  # noqa: ANN001 - rtmode.RealtimeStatus
+    """Add ``realtime`` (what was asked for, what was in force) to summary.json, written by the flight."""
+    from gcs.report.results import write_json
+
+    summary["realtime"] = realtime.to_dict()
+    path = Path(out) / "summary.json"
+    if path.exists():
+        write_json(path, summary)
+
+
+def _run_fleet(config, connects: list[str], realtime) -> int:  # noqa: ANN001 - FlightConfig, RealtimeStatus
     """``gcs fly --connect A --connect B ...``: every vehicle from this one process."""
     from gcs.flight.fleet import fleet_configs, fleet_line, run_fleet
     from gcs.flight.mavlink_client import ConnectionFailed
@@ -352,5 +396,6 @@ def _run_fleet(config, connects: list[str]) -> int:  # noqa: ANN001 - FlightConf
     except (FlightAborted, ConnectionFailed) as exc:
         print(f"gcs: error: {exc}", file=sys.stderr)
         return 1
+    _record_realtime(summary, config.out, realtime)
     print(fleet_line(summary, config.out))
     return 0 if summary["all_bounded"] else 3

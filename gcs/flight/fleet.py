@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+import rtmode
 from gcs.flight.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.flight.mission import (
     FLIGHT_COLUMNS,
@@ -201,6 +202,7 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
             stop.restore()
         for flight in flights:
             flight.close()
+        rtmode.leave()  # --realtime: the results are no real-time work
     summaries = [flight.results(n, cpu0, figures=False) for flight, n in zip(flights, skipped)]
     return _fleet_summary(flights, summaries, out)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+import rtmode
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
 from gcs.control.stability import check_sampled_predictor
@@ -1156,4 +1157,5 @@ def _fly_once(config: FlightConfig) -> dict:
         if stop is not None:
             stop.restore()
         flight.close()
+        rtmode.leave()  # --realtime: the results are no real-time work
     return flight.results(clock.skipped if clock is not None else 0, cpu0)
