@@ -470,6 +470,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: MAVLink 2 signing on (key from {key_source}); unsigned commands and setpoints "
               "are refused", file=sys.stderr, flush=True)
     realtime = _enter_realtime(settings)  # before the boot instant: locking the memory takes a while
+    from sitl_vehicle.realtime import freeze_heap
+
+    freeze_heap()  # the full collection before the boot instant too (the loop's own freeze_heap is then short)
     try:
         servers = _build_servers(settings, conns, signing_key)
     except BaseException:
