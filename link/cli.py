@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cpu(text: str) -> int:
     """argparse type of ``--cpu``: a CPU this process may run on."""
-    import rtmode
+    from link import rtmode
 
     try:
         return rtmode.parse_cpu(text)

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from types import FrameType
 
-import rtmode
+from link import rtmode
 from link.config import ConfigError, Endpoint
 from link.lane import INF
 from link.proxy import (
@@ -47,7 +47,7 @@ class LinkGroup:
     log : callable, optional
         Receives the group's own stderr lines (default: write to ``sys.stderr``).
     realtime : bool
-        ``--realtime``: run the loop at SCHED_FIFO with locked memory (:mod:`rtmode`); the busy-wait
+        ``--realtime``: run the loop at SCHED_FIFO with locked memory (:mod:`link.rtmode`); the busy-wait
         is then bounded by a :class:`~link.proxy.SpinBudget`.
     cpu : int, optional
         ``--cpu``: pin the process to this CPU.

@@ -272,7 +272,7 @@ def settings_from_args(argv: list[str] | None) -> Settings:
     params.extend(_parse_assignment(a) for a in args.param)
     cpu = None
     if args.cpu is not None:
-        import rtmode
+        import link.rtmode as rtmode
 
         try:
             cpu = rtmode.parse_cpu(args.cpu)
@@ -497,10 +497,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _enter_realtime(settings: Settings) -> Any:
-    """``--realtime`` / ``--cpu``: enter the mode (:mod:`rtmode`) just before the loop; None if neither is given."""
+    """``--realtime`` / ``--cpu``: enter the mode (:mod:`link.rtmode`) before the loop; None if neither is given."""
     if not settings.realtime and settings.cpu is None:
         return None
-    import rtmode
+    import link.rtmode as rtmode
 
     def warn(line: str) -> None:
         print(f"{PROG}: {line}", file=sys.stderr, flush=True)

@@ -18,7 +18,7 @@ import pytest
 pytestmark = pytest.mark.unit
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("gcs", "sitl_vehicle", "link", "rtmode")
+PACKAGES = ("gcs", "sitl_vehicle", "link")
 
 #: layer -> the layers it may import (itself always allowed).  See docs/architecture.md.
 ALLOWED: dict[str, set[str]] = {
@@ -28,13 +28,13 @@ ALLOWED: dict[str, set[str]] = {
     "gcs.control": set(),
     "gcs": {"gcs.control"},
     "gcs.report": {"gcs.control", "gcs.config"},
-    "gcs.flight": {"gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "rtmode"},
+    "gcs.flight": {"gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "link.rtmode"},
     "gcs.sim": {"gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "sitl_vehicle"},
     "gcs.cli": {"gcs", "gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "gcs.flight", "gcs.sim",
-                "sitl_vehicle", "rtmode"},
-    "sitl_vehicle": {"gcs.protocol", "rtmode"},
-    "link": {"rtmode"},
-    "rtmode": set(),
+                "sitl_vehicle", "link.rtmode"},
+    "sitl_vehicle": {"gcs.protocol", "link.rtmode"},
+    "link": {"link.rtmode"},
+    "link.rtmode": set(),
 }
 
 

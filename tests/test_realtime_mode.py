@@ -1,4 +1,4 @@
-"""Real-time mode (``--realtime``, :mod:`rtmode`): the report, the bounded busy-wait, and the watchdog.
+"""Real-time mode (``--realtime``, :mod:`link.rtmode`): the report, the bounded busy-wait, and the watchdog.
 
 The watchdog tests start a child that enters the same real-time mode (SCHED_FIFO, pinned to one CPU so
 the other stays free, RLIMIT_RTTIME 0.2 s soft / 0.4 s hard) and then spins without ever blocking: the
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-import rtmode
+import link.rtmode as rtmode
 from link.proxy import SpinBudget
 
 pytestmark = pytest.mark.realtime
@@ -41,7 +41,7 @@ needs_fifo = pytest.mark.skipif(
 #: The runaway child: real-time mode as the programs enter it, then a spin that never blocks.
 RUNAWAY = textwrap.dedent("""
     import os, signal, sys, time
-    import rtmode
+    import link.rtmode as rtmode
     cpu = max(os.sched_getaffinity(0))
     status = rtmode.enter(10, cpu=cpu, rttime_s=(0.2, 0.4), lock=False, warn=lambda line: None)
     assert status.active, status.reason_if_not
@@ -107,7 +107,8 @@ def test_link_realtime_is_reported(tmp_path: Path):
 def test_refused_real_time_is_one_warning_line():
     """Without the permission (an unprivileged user, or RLIMIT_RTPRIO 0): one line, normal scheduler."""
     code = textwrap.dedent("""
-        import os, resource, rtmode
+        import os, resource
+        import link.rtmode as rtmode
         if os.geteuid() == 0:
             os.setgroups([]); os.setgid(65534); os.setuid(65534)  # nobody: no CAP_SYS_NICE
         resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))

@@ -125,7 +125,7 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
 
 def _cpu(text: str) -> int:
     """argparse type of ``--cpu``: a CPU this process may run on."""
-    import rtmode
+    import link.rtmode as rtmode
 
     try:
         return rtmode.parse_cpu(text)
@@ -366,7 +366,8 @@ EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_FAILED, EXIT_VEHICLE_NOT_SECURED = 0, 1,
 
 def exit_code(summary: dict) -> int:
     """0 flown and bounded (after a re-attach: the re-attached flight, landed); 3 the mission failed and the vehicle
-    is known to be down; 4 after a link loss the vehicle was last seen airborne or never answered (docs/link-loss.md)."""
+    is known to be down; 4 after a link loss the vehicle was last seen airborne or never answered
+    (docs/link-loss.md)."""
     chain = summary.get("after_link_loss") or []
     last = chain[-1] if chain else summary
     link_loss = last.get("link_loss")
@@ -379,8 +380,8 @@ def exit_code(summary: dict) -> int:
 
 
 def _enter_realtime(args: argparse.Namespace):  # noqa: ANN202 - rtmode.RealtimeStatus
-    """``--realtime`` / ``--cpu``: enter the mode (:mod:`rtmode`) for the whole flight (its threads inherit it)."""
-    import rtmode
+    """``--realtime`` / ``--cpu``: enter the mode (:mod:`link.rtmode`) for the whole flight (its threads inherit it)."""
+    import link.rtmode as rtmode
 
     def warn(line: str) -> None:
         print(f"gcs: {line}", file=sys.stderr, flush=True)

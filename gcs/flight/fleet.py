@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-import rtmode
+import link.rtmode as rtmode
 from gcs.flight.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.flight.mission import (
     FLIGHT_COLUMNS,

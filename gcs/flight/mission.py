@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-import rtmode
+import link.rtmode as rtmode
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
 from gcs.control.stability import check_sampled_predictor

@@ -42,7 +42,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import bench_link  # noqa: E402  (tests/bench/bench_link.py)
-
 import rtmode  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
