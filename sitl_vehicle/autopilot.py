@@ -57,12 +57,12 @@ from sitl_vehicle.flavour import Flavour, LossAction
 from sitl_vehicle.onboard import (
     AttitudeReference,
     AttitudeTarget,
-    FirstOrderShaping,
     attitude_from_reduced_inputs,
     onboard_control,
     wrap_angle,
 )
 from sitl_vehicle.paramtable import ParamTable
+from sitl_vehicle.response import roll_pitch_shaping
 from sitl_vehicle.wire import GuidedSetpoint, SetpointRejected, limit_lean
 
 # MAV_RESULT
@@ -274,9 +274,10 @@ class Autopilot:
         self.kpos = cfg.pos_z_kp
         self.kvel = cfg.vel_z_kp
         self.shape_accel = cfg.accel_z_m_s2
-        tc = cfg.attitude_tc_s
-        if not hasattr(self, "shaping") or self.shaping.time_constant_s != tc:
-            self.shaping = FirstOrderShaping(tc)
+        response = (cfg.attitude_tc_s, cfg.attitude_accel_max_rad_s2, cfg.attitude_angle_p, cfg.attitude_rate_tc_s)
+        if getattr(self, "response_key", None) != response:
+            self.response_key = response
+            self.shaping = roll_pitch_shaping(*response)
         self.accel_limit = 0.5 * self.believed.gravity_m_s2
         if hasattr(self, "reference"):
             self.reference.gap_s = self.gains.derivative_gap_s

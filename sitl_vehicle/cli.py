@@ -15,8 +15,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NoReturn
 
-from sitl_vehicle.onboard import ATTITUDE_RESPONSES
 from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
+from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -111,10 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spacing", type=float, default=None, metavar="M",
                    help=f"east distance between neighbouring vehicles of --vehicles [m] (0..{MAX_SPACING_M:g}, "
                    "default 3)")
-    p.add_argument("--attitude-response", default=None, choices=sorted(ATTITUDE_RESPONSES),
-                   help="attitude response ahead of eq. (3): paper (none), ardupilot (first-order input "
-                   "shaping, ATC_INPUT_TC = 0.15 s), px4 (first-order, T = 1/MC_ROLL_P = 0.154 s); "
-                   "sets ATC_INPUT_TC (default paper)")
+    p.add_argument("--attitude-response", default=None, choices=sorted(ATTITUDE_RESPONSE_MODELS),
+                   help="attitude response ahead of eq. (3): paper (none), ardupilot (ArduCopter's "
+                   "square-root input shaping and attitude loop, fitted on a recorded flight: sets "
+                   "ATC_INPUT_TC, ATC_ACCEL_R_MAX/P_MAX, ATC_ANG_RLL_P/PIT_P, SIM_ATT_RATE_TC), px4 "
+                   "(first-order, T = 1/MC_ROLL_P = 0.154 s: SIM_ATT_TC) (default paper)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter at start (repeatable, applied last)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="configuration file")
@@ -245,12 +246,15 @@ def settings_from_args(argv: list[str] | None) -> Settings:
             params.append((name, getattr(args, opt)))
     response = args.attitude_response or data.get("attitude_response")
     if response is not None:
-        if response not in ATTITUDE_RESPONSES:
-            raise UsageError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSES)})")
+        if response not in ATTITUDE_RESPONSE_MODELS:
+            raise UsageError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSE_MODELS)})")
         from sitl_vehicle.flavour import FLAVOURS
 
         flavour = FLAVOURS.get(str(pick("autopilot", "ardupilot")), FLAVOURS["ardupilot"])
-        params.insert(0, (flavour.attitude_tc_param, ATTITUDE_RESPONSES[response]))
+        try:
+            params[:0] = flavour.response_params(ATTITUDE_RESPONSE_MODELS[response])
+        except ValueError as exc:
+            raise UsageError(f"--attitude-response {response}: {exc}") from None
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))

@@ -120,6 +120,12 @@ class FlavourSettings:
     attitude_tc_s : float
         First-order attitude response ahead of eq. (3) (ATC_INPUT_TC, PX4
         flavour SIM_ATT_TC); 0 = the paper's loop.
+    attitude_accel_max_rad_s2, attitude_angle_p : tuple of float
+        (roll, pitch) acceleration limit [rad/s^2] and attitude loop gain [1/s] of the square-root
+        shaping (ATC_ACCEL_R_MAX/P_MAX, ATC_ANG_RLL_P/PIT_P; :mod:`sitl_vehicle.response`).
+    attitude_rate_tc_s : float
+        SIM_ATT_RATE_TC, the modelled rate loop [s]; with zero acceleration limits and 0 here the
+        response is the first-order lag of ``attitude_tc_s``.
     gcs_loss_action : int
         The ground-station (data-link) loss failsafe: ArduPilot FS_GCS_ENABLE,
         PX4 NAV_DLL_ACT; 0 = off.
@@ -148,10 +154,18 @@ class FlavourSettings:
     accel_xy_m_s2: float = 3.0
     loss_action: int = 0
     attitude_tc_s: float = 0.0
+    attitude_accel_max_rad_s2: tuple[float, float] = (0.0, 0.0)
+    attitude_angle_p: tuple[float, float] = (4.5, 4.5)
+    attitude_rate_tc_s: float = 0.0
     gcs_loss_action: int = 0
     gcs_loss_timeout_s: float = math.inf
     gcs_sysid: int = 255
     failsafe_options: int = 0
+
+
+def _get(p, name: str, default: float) -> float:
+    """A parameter's value, or ``default`` when the table has no such parameter."""
+    return p.get(name) if name in p else default
 
 
 @dataclass(frozen=True)
@@ -215,6 +229,24 @@ class Flavour:
     home = (-35.363261, 149.165230, 584.0)
     #: Parameter that holds the attitude-response time constant (``--attitude-response``).
     attitude_tc_param = "ATC_INPUT_TC"
+
+    def response_params(self, model) -> list[tuple[str, float]]:
+        """The parameters that set an attitude-response model (:class:`sitl_vehicle.response.ResponseParams`).
+
+        ArduPilot's names (ATC_ACCEL_R_MAX in cdeg/s^2) for the square-root shaping; a flavour
+        without them takes the first-order time constant only.
+        """
+        out = [(self.attitude_tc_param, model.input_tc_s)]
+        names = {s.name for s in self.param_specs}
+        if {"ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX", "ATC_ANG_RLL_P", "ATC_ANG_PIT_P"} <= names:
+            accel_cd = math.degrees(model.accel_max_rad_s2) * 100.0
+            out += [("ATC_ACCEL_R_MAX", accel_cd), ("ATC_ACCEL_P_MAX", accel_cd),
+                    ("ATC_ANG_RLL_P", model.angle_p), ("ATC_ANG_PIT_P", model.angle_p)]
+        elif not model.first_order:
+            raise ValueError(f"{self.name} flavour has no square-root shaping parameters")
+        if not model.first_order:
+            out.append(("SIM_ATT_RATE_TC", model.rate_tc_s))
+        return out
 
     def __init__(self) -> None:
         self._names = {v: k for k, v in self.modes.items()}
@@ -284,6 +316,10 @@ class Flavour:
             vel_z_kp=p.get("PSC_VELZ_P"),
             accel_z_m_s2=p.get("WPNAV_ACCEL_Z") / 100.0,
             attitude_tc_s=p.get("ATC_INPUT_TC") if "ATC_INPUT_TC" in p else 0.0,
+            attitude_accel_max_rad_s2=(math.radians(_get(p, "ATC_ACCEL_R_MAX", 0.0) / 100.0),
+                                       math.radians(_get(p, "ATC_ACCEL_P_MAX", 0.0) / 100.0)),
+            attitude_angle_p=(_get(p, "ATC_ANG_RLL_P", 4.5), _get(p, "ATC_ANG_PIT_P", 4.5)),
+            attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
             gcs_loss_action=int(p.get("FS_GCS_ENABLE")),
             gcs_loss_timeout_s=p.get("FS_GCS_TIMEOUT"),
             gcs_sysid=int(p.get("MAV_GCS_SYSID")),
@@ -460,6 +496,7 @@ class Px4Flavour(Flavour):
             accel_xy_m_s2=p.get("MPC_ACC_HOR"),
             loss_action=int(p.get("COM_OBL_RC_ACT")),
             attitude_tc_s=p.get("SIM_ATT_TC"),
+            attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
             gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
         )

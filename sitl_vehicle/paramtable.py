@@ -113,7 +113,19 @@ SPECS: tuple[ParamSpec, ...] = (
               "true mass = SIM_MASS * (1 + SIM_MASS_ERR)"),
     ParamSpec("ATC_INPUT_TC", 0.0, REAL32, 0.0, 1.0,
               "attitude input shaping time constant [s] ahead of eq. (3); 0 = the paper's loop "
-              "(--attitude-response ardupilot sets 0.15, ArduCopter's default)"),
+              "(--attitude-response ardupilot sets the fitted value, docs/identification.md)"),
+    ParamSpec("ATC_ACCEL_R_MAX", 0.0, REAL32, 0.0, 180000.0,
+              "roll acceleration limit of the square-root input shaping [cdeg/s^2]; 0 = none "
+              "(with SIM_ATT_RATE_TC 0: the first-order lag of ATC_INPUT_TC)"),
+    ParamSpec("ATC_ACCEL_P_MAX", 0.0, REAL32, 0.0, 180000.0,
+              "pitch acceleration limit of the square-root input shaping [cdeg/s^2]; 0 = none"),
+    ParamSpec("ATC_ANG_RLL_P", 4.5, REAL32, 0.0, 12.0,
+              "roll attitude loop gain of the attitude response model [1/s] (used when SIM_ATT_RATE_TC > 0)"),
+    ParamSpec("ATC_ANG_PIT_P", 4.5, REAL32, 0.0, 12.0,
+              "pitch attitude loop gain of the attitude response model [1/s] (used when SIM_ATT_RATE_TC > 0)"),
+    ParamSpec("SIM_ATT_RATE_TC", 0.0, REAL32, 0.0, 1.0,
+              "time constant of the modelled rate loop behind the attitude loop [s]; 0 = the attitude "
+              "follows the shaped target (docs/identification.md)"),
     ParamSpec("SIM_NOISE_POS", 0.0, REAL32, 0.0, 100.0,
               "std dev of Gaussian noise on LOCAL_POSITION_NED x,y,z [m]"),
     ParamSpec("SIM_NOISE_VEL", 0.0, REAL32, 0.0, 100.0,

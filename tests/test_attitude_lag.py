@@ -1,7 +1,8 @@
 """The autopilot's attitude response (docs/paper-notes.md B4: real autopilots steer slower than eq. 3).
 
 * :class:`sitl_vehicle.onboard.FirstOrderShaping` is the first-order lag it claims to be,
-  offline and in the real SITL process (``--attitude-response ardupilot``, a pymavlink client);
+  offline and in the real SITL process (``--param ATC_INPUT_TC=0.15``, a pymavlink client), and
+  ``--attitude-response ardupilot`` steps as :mod:`sitl_vehicle.response` says;
 * the lag-aware predictor (``attitude_lag_s``) converges on a plant that is the reduced model
   plus a first-order attitude lag, and the paper's predictor does not;
 * :func:`gcs.control.identification.identify_attitude_lag` recovers the lag from offline flight data.
@@ -52,13 +53,13 @@ def test_first_order_shaping_step_response(tc: float) -> None:
 
 
 # ------------------------------------------------------------------ in the SITL process
-def _step_response(response: str) -> tuple[np.ndarray, np.ndarray]:
+def _step_response(*options: str) -> tuple[np.ndarray, np.ndarray]:
     """Hover, then a 10 deg pitch step by SET_ATTITUDE_TARGET; ATTITUDE (time_boot_ms, pitch) after it."""
     sys.path.insert(0, str(Path(__file__).parent))
     os.environ["MAVLINK20"] = "1"
     from test_sitl import deadline, quat_from_euler, sitl  # the SITL test harness
 
-    with deadline(40), sitl("--attitude-response", response, "--param", "GUID_OPTIONS=8") as v:
+    with deadline(40), sitl(*options, "--param", "GUID_OPTIONS=8") as v:
         v.guided_armed()
         v.fly(1.0, thrust=0.6)  # off the ground
         v.fly(0.5, thrust=0.5)  # hover thrust
@@ -85,7 +86,8 @@ def _first_order_fit(t: np.ndarray, pitch: np.ndarray, final: float, lo: float =
 
 
 def test_sitl_attitude_step_follows_the_first_order_shaping() -> None:
-    t, pitch = _step_response("ardupilot")
+    # ATC_INPUT_TC alone (no acceleration limit, no rate loop): the first-order lag
+    t, pitch = _step_response("--param", "ATC_INPUT_TC=0.15")
     assert pitch[-1] == pytest.approx(10.0, abs=0.3)
     tc = _first_order_fit(t, pitch, 10.0)
     assert tc == pytest.approx(0.15, abs=0.025), tc
@@ -94,8 +96,28 @@ def test_sitl_attitude_step_follows_the_first_order_shaping() -> None:
     model = 10.0 * (1.0 - np.exp(-np.clip(t - t0, 0.0, None) / 0.15))
     assert np.max(np.abs(pitch - model)[t > t0]) < 0.8
     # the paper's eq. (3) loop alone is much faster
-    t_p, pitch_p = _step_response("paper")
+    t_p, pitch_p = _step_response("--attitude-response", "paper")
     assert _first_order_fit(t_p, pitch_p, 10.0) < 0.08
+
+
+def _rise_time(t: np.ndarray, y: np.ndarray, final: float) -> float:
+    """10 % to 90 % rise time [s] (linear interpolation between samples)."""
+    def cross(level: float) -> float:
+        i = int(np.argmax(y >= level))
+        return float(t[i - 1] + (level - y[i - 1]) * (t[i] - t[i - 1]) / (y[i] - y[i - 1]))
+    return cross(0.9 * final) - cross(0.1 * final)
+
+
+def test_sitl_attitude_step_follows_the_fitted_ardupilot_model() -> None:
+    """``--attitude-response ardupilot`` in the SITL process: the 10 deg step rises as the fitted model does."""
+    from sitl_vehicle.response import ARDUPILOT_RESPONSE, simulate_axis
+
+    t, pitch = _step_response("--attitude-response", "ardupilot")
+    assert pitch[-1] == pytest.approx(10.0, abs=0.3)
+    tm = np.arange(0.0, 1.5, 0.001)
+    model = np.degrees(simulate_axis(ARDUPILOT_RESPONSE, np.array([0.0, 1e-3]), np.radians([0.0, 10.0]),
+                                     np.zeros(2), tm, 0.0, dt=0.001))
+    assert _rise_time(t, pitch, 10.0) == pytest.approx(_rise_time(tm, model, 10.0), abs=0.03)
 
 
 # ------------------------------------------------------------------ the lag-aware predictor

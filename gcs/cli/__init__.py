@@ -1,4 +1,4 @@
-"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,fly,demo}``.
+"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,identify,fly,demo}``.
 
 Every configuration problem ends in one line on stderr and exit code 2,
 never a traceback.
@@ -49,9 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=None, help="noise and jitter seed (default 0)")
     sim.add_argument("--jitter", type=nonnegative_float, default=None,
                      help="uplink delay jitter, uniform +-S, FIFO kept [s] (default 0)")
-    sim.add_argument("--attitude-response", choices=("paper", "ardupilot", "px4"), default=None,
-                     help="the plant's attitude response ahead of eq. (3): paper (none), ardupilot (first-order "
-                     "0.15 s, ATC_INPUT_TC), px4 (first-order 1/6.5 s) (default paper)")
+    sim.add_argument("--attitude-response", choices=("paper", "ardupilot", "ardupilot-first-order", "px4"),
+                     default=None,
+                     help="the plant's attitude response ahead of eq. (3): paper (none), ardupilot (ArduCopter's "
+                     "square-root input shaping and attitude loop fitted on a recorded flight, "
+                     "docs/identification.md; reference engine only), ardupilot-first-order (first-order 0.15 s, "
+                     "ArduCopter's default ATC_INPUT_TC), px4 (first-order 1/6.5 s) (default paper)")
     sim.add_argument("--measure-delay", action="store_true", default=None,
                      help="beyond the paper: horizon = measured round trip (uplink + downlink)")
     sim.add_argument("--no-figures", action="store_true", help="skip fig3-5")
@@ -86,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     compare.add_parser(sub)
 
+    from gcs.cli import identify as identify_cli  # identification from flight logs (beyond the paper)
+
+    identify_cli.add_parser(sub)
+
     from gcs.cli import flight as flight_cli  # the MAVLink commands (fly, demo)
 
     flight_cli.add_parsers(sub, add_controller_options)
@@ -105,6 +112,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from gcs.sim.sweep import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "identify":
+            from gcs.cli.identify import cmd_identify
+
+            return cmd_identify(args)
         if args.command == "compare":
             from gcs.sim.compare import cmd_compare
 

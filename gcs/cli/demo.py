@@ -434,8 +434,9 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     from gcs.report.metrics import COLUMNS
     from gcs.report.results import write_json, write_series
     from gcs.sim.offline import SimulationConfig, config_summary, simulate
-    from sitl_vehicle.onboard import ATTITUDE_RESPONSES
+    from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
 
+    model = ATTITUDE_RESPONSE_MODELS[plant.get("attitude_response", "paper")]
     sim_config = SimulationConfig(
         controller=config.controller,
         duration_s=config.duration_s,
@@ -446,7 +447,8 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         mass_error=plant.get("mass_error", 0.0),
         noise_pos_m=plant.get("noise_pos", 0.0),
         measure_delay=config.measure_delay,
-        attitude_tc_s=ATTITUDE_RESPONSES[plant.get("attitude_response", "paper")],
+        attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
+        attitude_model=None if model.first_order else model,
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)

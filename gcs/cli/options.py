@@ -139,8 +139,8 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
 def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     """Build the SimulationConfig (imports the offline simulator, which joins sitl_vehicle)."""
     from gcs.sim.offline import SimulationConfig
-    from sitl_vehicle.onboard import ATTITUDE_RESPONSES
     from sitl_vehicle.params import OnboardGains, VehicleParams, dataclass_from_mapping
+    from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
 
     sim = dict(toml.get("simulation", {}))
     vehicle = dataclass_overrides(
@@ -185,6 +185,10 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     actual = pick(args.actual_tau, sim, "actual_tau", None)
     if uplink is None:
         uplink = actual
+    response = pick(args.attitude_response, sim, "attitude_response", "paper")
+    if response not in ATTITUDE_RESPONSE_MODELS:
+        raise ConfigError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSE_MODELS)})")
+    model = ATTITUDE_RESPONSE_MODELS[response]
     return SimulationConfig(
         controller=ctrl,
         duration_s=float(pick(args.duration, sim, "duration", 50.0)),
@@ -198,7 +202,8 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         seed=int(pick(args.seed, sim, "seed", 0)),
         jitter_s=float(pick(args.jitter, sim, "jitter", 0.0)),
         measure_delay=bool(pick(args.measure_delay, sim, "measure_delay", False)),
-        attitude_tc_s=ATTITUDE_RESPONSES[pick(args.attitude_response, sim, "attitude_response", "paper")],
+        attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
+        attitude_model=None if model.first_order else model,
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
     )

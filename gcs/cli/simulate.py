@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from gcs.cli.options import Progress, simulation_config
-from gcs.config import load_toml
+from gcs.config import ConfigError, load_toml
 
 
 def identified_lag(series, columns, delay_s: float, window: tuple[float, float] = (5.0, 45.0)) -> dict | None:  # noqa: ANN001
@@ -37,6 +37,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     toml = load_toml(args.config)
     config = simulation_config(args, toml)
+    if args.engine == "fast":
+        from gcs.sim.fastsim import check_modelled
+
+        try:
+            check_modelled(config)
+        except NotImplementedError as exc:  # one line on stderr, exit 2 (not a traceback)
+            raise ConfigError(f"--engine fast: {exc}") from None
     out = Path(args.out or "runs/simulate")
     out.mkdir(parents=True, exist_ok=True)
     label = f"simulate {config.controller.scheme} tau={config.controller.tau:g}s"

@@ -379,7 +379,10 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
     if condition.noise_pos:
         argv += ["--noise-pos", f"{condition.noise_pos:g}"]
     if condition.attitude_response != "paper":
-        argv += ["--attitude-response", condition.attitude_response]
+        # the condition's first-order lag (attitude_tc_s), as the offline half models it
+        response = condition.attitude_response
+        response = "ardupilot-first-order" if response == "ardupilot" else response
+        argv += ["--attitude-response", response]
     if scheme == "extended":
         argv += ["--estimate-bias", "--measure-delay", "--measurement-filter", f"{EXTENDED_FILTER_HZ:g}"]
         if ctrl.attitude_lag_s > 0:

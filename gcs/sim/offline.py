@@ -42,6 +42,7 @@ from sitl_vehicle.onboard import (
     onboard_body,
 )
 from sitl_vehicle.params import OnboardGains, VehicleParams
+from sitl_vehicle.response import ResponseParams, make_shaping
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,10 @@ class SimulationConfig:
     attitude_tc_s : float
         The vehicle's attitude response ahead of eq. (3): first-order shaping
         time constant (0 = the paper's loop; 0.15 = ArduCopter's ATC_INPUT_TC) [s].
+    attitude_model : ResponseParams or None
+        Instead of the first-order shaping: ArduCopter's square-root input shaping and attitude
+        loop (:mod:`sitl_vehicle.response`, fitted on a recorded flight; ``--attitude-response
+        ardupilot``).  None: ``attitude_tc_s`` decides.
     measurement_stamps : str
         How the ground time-stamps measurements when ``measure_delay`` is off:
         ``taken`` (default: the exact time the sample was taken, an offline
@@ -102,6 +107,7 @@ class SimulationConfig:
     jitter_s: float = 0.0
     measure_delay: bool = False
     attitude_tc_s: float = 0.0
+    attitude_model: ResponseParams | None = None
     measurement_stamps: str = "taken"
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -235,7 +241,8 @@ class _ReferenceLoop:
         origin = config.mission.origin
         self.state: tuple[float, ...] | list[float] = initial_state(origin[0], origin[1], 0.0, origin[2])
         self.reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
-        self.shaping = FirstOrderShaping(config.attitude_tc_s)
+        self.shaping = FirstOrderShaping(config.attitude_tc_s) if config.attitude_model is None \
+            else make_shaping(config.attitude_model)
         self.uplink: deque[tuple[float, AttitudeTarget]] = deque()
         self.downlink: deque[tuple[float, list[float]]] = deque()
         self.ctrl_input: tuple[float, list[float]] | None = None
@@ -371,6 +378,7 @@ def config_summary(config: SimulationConfig) -> dict:
         "jitter_s": config.jitter_s,
         "measure_delay": config.measure_delay,
         "attitude_tc_s": config.attitude_tc_s,
+        "attitude_model": None if config.attitude_model is None else config.attitude_model._asdict(),
         "measurement_stamps": "arrival" if config.measure_delay else config.measurement_stamps,
         "estimate_bias": ctrl.estimate_bias,
         "attitude_lag_s": ctrl.attitude_lag_s,

@@ -1,0 +1,287 @@
+"""ArduCopter's attitude response ahead of eq. (3): square-root input shaping and the attitude loop.
+
+Beyond the paper (docs/identification.md).  The structure is ArduPilot's own, read from
+``libraries/AC_AttitudeControl/AC_AttitudeControl.cpp`` (``input_quaternion``,
+``input_shaping_angle``, ``input_shaping_ang_vel``, ``update_ang_vel_target_from_att_error``) and
+``libraries/AP_Math/control.cpp`` (``sqrt_controller``); the numbers are fitted on a recorded
+flight of a real ArduCopter SITL (``gcs identify``).  Per axis (roll and pitch, each on its own, a
+small-angle reading of the quaternion code), every step ``dt``:
+
+1. input shaping (the target ArduCopter publishes as ATTITUDE_TARGET)::
+
+       w_des = w_ff + sqrt_controller(theta_d - theta_t, 1 / ATC_INPUT_TC, A, dt)
+       w_t   = clamp(w_des, w_t - A dt, w_t + A dt)        A = ATC_ACCEL_R_MAX (ATC_ACCEL_P_MAX)
+       theta_t += w_t dt,   theta_d += w_ff dt              (the setpoint advances by its own rate)
+
+2. attitude loop and rate loop (what ATTITUDE shows)::
+
+       w_cmd = w_t + sqrt_controller(theta_t - theta, P, clamp(A / 2, 40, 720 deg/s^2), dt)
+       w'    = (w_cmd - w) / T_r,   theta' = w             P = ATC_ANG_RLL_P (ATC_ANG_PIT_P)
+
+   T_r stands for the rate PID, motors and airframe together (no single ArduPilot parameter).
+
+The model's (theta, w, w') is the reference of the eq. (3) loop, which then tracks it closely.
+With A = 0 and T_r = 0 it is a first-order lag of time constant ATC_INPUT_TC (the
+:class:`sitl_vehicle.onboard.FirstOrderShaping` of the first-order presets).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+from sitl_vehicle.onboard import AttitudeReference, FirstOrderShaping
+
+#: ArduPilot's AC_ATTITUDE_ACCEL_RP_CONTROLLER_MIN/MAX_RADSS: the attitude loop's acceleration bounds.
+_ACCEL_LOOP_MIN = math.radians(40.0)
+_ACCEL_LOOP_MAX = math.radians(720.0)
+#: ArduCopter's main loop step (400 Hz) [s]: the step the fit runs at.
+ARDUCOPTER_LOOP_DT_S = 0.0025
+
+
+class ResponseParams(NamedTuple):
+    """The attitude-response model's parameters (one set for roll and pitch).
+
+    Attributes
+    ----------
+    input_tc_s : float
+        ATC_INPUT_TC [s]; 0 disables the model (the paper's eq. 3 alone).
+    accel_max_rad_s2 : float
+        ATC_ACCEL_R_MAX = ATC_ACCEL_P_MAX [rad/s^2]; 0 = no acceleration limit.
+    angle_p : float
+        ATC_ANG_RLL_P = ATC_ANG_PIT_P, the attitude loop's gain [1/s].
+    rate_tc_s : float
+        Time constant of the rate loop and airframe together [s]; 0 = the attitude follows the
+        shaped target exactly.
+    """
+
+    input_tc_s: float
+    accel_max_rad_s2: float = 0.0
+    angle_p: float = 0.0
+    rate_tc_s: float = 0.0
+
+    @property
+    def first_order(self) -> bool:
+        """True when the model is a plain first-order lag (no acceleration limit, no rate loop)."""
+        return self.accel_max_rad_s2 <= 0.0 and self.rate_tc_s <= 0.0
+
+
+# Fitted on the recorded ArduCopter V4.7.0-dev SITL identification flight (doublets 5 and 10 deg,
+# chirps 0.2-3 Hz with and without body-rate feed-forward; tests/data/README.md) by
+# ``gcs identify flight.tlog --schedule schedule.json``: one parameter set for all eight roll/pitch
+# blocks, output error of the recorded ATTITUDE against the model fed with the sent
+# SET_ATTITUDE_TARGET sequence at ArduCopter's 400 Hz, the round trip fitted alongside.  RMS
+# residual 4.8 % of the excitation's RMS over all blocks (1.3-1.8 % on the doublets, 4.4-5.6 % on
+# the chirps), against 31.1 % for the best single first-order-plus-delay fit and 3.2-11.8 % for a
+# first order fitted to each block on its own (docs/identification.md).  The shaping constants are
+# ArduCopter's defaults within a few per cent (ATC_INPUT_TC 0.15 s, ATC_ACCEL_R_MAX 1100 deg/s^2
+# = 19.2 rad/s^2); the attitude gain and rate-loop time constant trade against each other and
+# against the delay (an equally good fit with P 0.4, T_r 12 ms, delay 22 ms), so read them as a pair.
+ARDUPILOT_INPUT_TC_S = 0.1441
+ARDUPILOT_ACCEL_MAX_RAD_S2 = 19.08
+ARDUPILOT_ANGLE_P = 1.516
+ARDUPILOT_RATE_TC_S = 0.03235
+#: The round trip fitted with it (sent setpoint to ATTITUDE received, on the same machine) [s]:
+#: part of the link and the telemetry, not of the vehicle, so the emulator does not add it.
+ARDUPILOT_FIT_DELAY_S = 0.0022
+
+ARDUPILOT_RESPONSE = ResponseParams(ARDUPILOT_INPUT_TC_S, ARDUPILOT_ACCEL_MAX_RAD_S2, ARDUPILOT_ANGLE_P,
+                                    ARDUPILOT_RATE_TC_S)
+
+#: ``--attitude-response NAME`` -> the model.  ``paper``: none; ``px4``: first-order 1/MC_ROLL_P
+#: (6.5); ``ardupilot``: the fitted square-root shaping and attitude loop above;
+#: ``ardupilot-first-order``: the former preset, ArduCopter's default ATC_INPUT_TC = 0.15 s as a
+#: plain first-order lag (what ``gcs compare``'s ardupilot conditions and the compiled engine model).
+ATTITUDE_RESPONSE_MODELS = {
+    "paper": ResponseParams(0.0),
+    "ardupilot": ARDUPILOT_RESPONSE,
+    "ardupilot-first-order": ResponseParams(0.15),
+    "px4": ResponseParams(1.0 / 6.5),
+}
+
+
+def sqrt_controller(error: float, p: float, second_ord_lim: float, dt: float) -> float:
+    """ArduPilot's ``sqrt_controller`` (AP_Math/control.cpp): P near zero, sqrt(2 a e) beyond (leaf).
+
+    Parameters
+    ----------
+    error : float
+        Error [rad] (any unit; the output is that unit per second).
+    p : float
+        Linear gain [1/s].
+    second_ord_lim : float
+        Acceleration limit [rad/s^2]; <= 0: the linear law alone.
+    dt : float
+        Step [s]; the output is clamped so that one step does not overshoot the error.
+    """
+    if second_ord_lim <= 0.0:
+        rate = error * p
+    elif p == 0.0:
+        rate = math.copysign(math.sqrt(2.0 * second_ord_lim * abs(error)), error)
+    else:
+        linear_dist = second_ord_lim / (p * p)
+        if error > linear_dist:
+            rate = math.sqrt(2.0 * second_ord_lim * (error - 0.5 * linear_dist))
+        elif error < -linear_dist:
+            rate = -math.sqrt(2.0 * second_ord_lim * (-error - 0.5 * linear_dist))
+        else:
+            rate = error * p
+    if dt > 0.0:
+        lim = abs(error) / dt
+        rate = -lim if rate < -lim else lim if rate > lim else rate
+    return rate
+
+
+def response_step(axis_state: tuple, desired: float, ff_rate: float, new_setpoint: bool,
+                  params: ResponseParams, dt: float) -> tuple:
+    """One step of one axis of the model (leaf).
+
+    Parameters
+    ----------
+    axis_state : tuple
+        (theta_d, theta_t, w_t, theta, w): the setpoint advanced by its rate, the shaped target and
+        its rate, the modelled attitude and its rate [rad, rad/s].
+    desired : float
+        The latest received setpoint angle [rad].
+    ff_rate : float
+        Its rate feed-forward [rad/s] (0 when the setpoint carries none).
+    new_setpoint : bool
+        True on the first step after ``desired`` arrived (it replaces theta_d).
+    params : ResponseParams
+    dt : float
+        Step [s].
+
+    Returns
+    -------
+    tuple
+        (new axis_state, angle, rate, acceleration) of the modelled attitude [rad, rad/s, rad/s^2].
+    """
+    th_d, th_t, w_t, th, w = axis_state
+    if new_setpoint:
+        th_d = desired
+    accel_max = params.accel_max_rad_s2
+    err = math.atan2(math.sin(th_d - th_t), math.cos(th_d - th_t))
+    w_des = ff_rate + sqrt_controller(err, 1.0 / max(params.input_tc_s, 0.01), accel_max, dt)
+    if accel_max > 0.0:
+        step = accel_max * dt
+        w_des = w_t - step if w_des < w_t - step else w_t + step if w_des > w_t + step else w_des
+    w_t_old = w_t
+    w_t = w_des
+    th_t += w_t * dt
+    th_d += ff_rate * dt
+    if params.rate_tc_s <= 0.0:
+        return (th_d, th_t, w_t, th_t, w_t), th_t, w_t, (w_t - w_t_old) / dt
+    loop_accel = min(max(0.5 * accel_max, _ACCEL_LOOP_MIN), _ACCEL_LOOP_MAX) if accel_max > 0.0 else 0.0
+    w_cmd = w_t + sqrt_controller(th_t - th, params.angle_p, loop_accel, dt)
+    acc = (w_cmd - w) / params.rate_tc_s
+    if dt >= params.rate_tc_s:  # the step is slower than the rate loop: it follows at once
+        acc = (w_cmd - w) / dt
+    w += acc * dt
+    th += w * dt
+    return (th_d, th_t, w_t, th, w), th, w, acc
+
+
+@dataclass
+class SqrtShaping:
+    """:func:`response_step` on roll and pitch ahead of the eq. (3) loop (the ``apply`` of FirstOrderShaping).
+
+    Attributes
+    ----------
+    params : ResponseParams
+        Roll's (and pitch's unless ``pitch_params`` is given).
+    pitch_params : ResponseParams or None
+    """
+
+    params: ResponseParams
+    pitch_params: ResponseParams | None = None
+    axes: list = field(default_factory=lambda: [(0.0,) * 5, (0.0,) * 5])
+    shaped_target: tuple[float, float] = (0.0, 0.0)
+    _last_received: float = -math.inf
+
+    def reset(self, roll: float = 0.0, pitch: float = 0.0) -> None:
+        """Start from a level (or given) attitude at rest."""
+        self.axes = [(roll, roll, 0.0, roll, 0.0), (pitch, pitch, 0.0, pitch, 0.0)]
+        self.shaped_target = (roll, pitch)
+
+    def apply(self, dt: float, reference: AttitudeReference) -> AttitudeReference:
+        """Advance the model by ``dt`` [s] toward ``reference`` and return the reference for eq. (3)."""
+        target = reference.target
+        if target is None:
+            return reference
+        new = reference.received_at != self._last_received
+        self._last_received = reference.received_at
+        given = target.euler_rates
+        out_a, out_r, out_c = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
+        axis_params = (self.params, self.params if self.pitch_params is None else self.pitch_params)
+        for i in range(2):
+            ff = 0.0 if given is None or given[i] is None else float(given[i])  # type: ignore[arg-type]
+            self.axes[i], out_a[i], out_r[i], out_c[i] = response_step(
+                self.axes[i], reference.angles[i], ff, new, axis_params[i], dt)
+        self.shaped_target = (self.axes[0][1], self.axes[1][1])
+        return AttitudeReference(
+            gap_s=reference.gap_s, target=target, received_at=reference.received_at,
+            angles=(out_a[0], out_a[1], reference.angles[2]),
+            rates=(out_r[0], out_r[1], reference.rates[2]),
+            accels=(out_c[0], out_c[1], reference.accels[2]),
+        )
+
+
+def make_shaping(params: ResponseParams) -> FirstOrderShaping | SqrtShaping:
+    """The attitude-response stage of ``params``: the first-order lag when it is one, else :class:`SqrtShaping`."""
+    if params.input_tc_s <= 0.0 or params.first_order:
+        return FirstOrderShaping(params.input_tc_s)
+    return SqrtShaping(params)
+
+
+def roll_pitch_shaping(input_tc_s: float, accel_max_rad_s2: tuple[float, float], angle_p: tuple[float, float],
+                       rate_tc_s: float) -> FirstOrderShaping | SqrtShaping:
+    """The stage of the SITL's parameters (ATC_INPUT_TC, ATC_ACCEL_R/P_MAX, ATC_ANG_RLL/PIT_P, SIM_ATT_RATE_TC).
+
+    Zero acceleration limits and rate time constant: the first-order lag of ``input_tc_s`` (0: none).
+    """
+    roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s)
+    pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s)
+    if input_tc_s <= 0.0 or (roll.first_order and pitch.first_order):
+        return FirstOrderShaping(input_tc_s)
+    return SqrtShaping(roll, pitch)
+
+
+def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
+                  dt: float = ARDUCOPTER_LOOP_DT_S, target: bool = False):
+    """The model's attitude (or shaped target) on one axis for a recorded setpoint sequence.
+
+    Parameters
+    ----------
+    params : ResponseParams
+    t_cmd : (N,) array
+        Send times of the setpoints [s] (increasing).
+    cmd, ff : (N,) arrays
+        Their angle [rad] and rate feed-forward [rad/s] on this axis.
+    t_out : (M,) array
+        Times at which to return the model [s], within [t_cmd[0], t_cmd[-1] + delay_s + 1].
+    delay_s : float
+        Setpoints take effect this long after their send time [s].
+    dt : float
+        The model's step [s] (ArduCopter's 400 Hz by default).
+    target : bool
+        Return the shaped target theta_t (ATTITUDE_TARGET) instead of the attitude theta.
+
+    Returns
+    -------
+    (M,) array
+        Linearly interpolated between steps [rad].  The model starts at rest at ``cmd[0]``.
+    """
+    import numpy as np  # offline use only: the 1 kHz loop does without numpy
+
+    grid = np.arange(t_cmd[0] + delay_s, max(t_out[-1], t_cmd[0] + delay_s) + 2.0 * dt, dt)
+    idx = np.clip(np.searchsorted(t_cmd + delay_s, grid, side="right") - 1, 0, len(t_cmd) - 1)
+    state = (float(cmd[0]),) * 2 + (0.0, float(cmd[0]), 0.0)
+    out = np.empty(len(grid))
+    last = -1
+    which = 1 if target else 3
+    for k, i in enumerate(idx):
+        state, *_ = response_step(state, float(cmd[i]), float(ff[i]), i != last, params, dt)
+        last = i
+        out[k] = state[which]
+    return np.interp(t_out, grid, out)
