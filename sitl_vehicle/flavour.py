@@ -123,9 +123,10 @@ class FlavourSettings:
     attitude_accel_max_rad_s2, attitude_angle_p : tuple of float
         (roll, pitch) acceleration limit [rad/s^2] and attitude loop gain [1/s] of the square-root
         shaping (ATC_ACCEL_R_MAX/P_MAX, ATC_ANG_RLL_P/PIT_P; :mod:`sitl_vehicle.response`).
-    attitude_rate_tc_s : float
-        SIM_ATT_RATE_TC, the modelled rate loop [s]; with zero acceleration limits and 0 here the
-        response is the first-order lag of ``attitude_tc_s``.
+    attitude_rate_tc_s, attitude_latency_s : float
+        SIM_ATT_RATE_TC, the modelled rate loop, and SIM_ATT_LATENCY, the model's pure delay [s];
+        with zero acceleration limits and 0 here the response is the first-order lag of
+        ``attitude_tc_s``.
     gcs_loss_action : int
         The ground-station (data-link) loss failsafe: ArduPilot FS_GCS_ENABLE,
         PX4 NAV_DLL_ACT; 0 = off.
@@ -157,6 +158,7 @@ class FlavourSettings:
     attitude_accel_max_rad_s2: tuple[float, float] = (0.0, 0.0)
     attitude_angle_p: tuple[float, float] = (4.5, 4.5)
     attitude_rate_tc_s: float = 0.0
+    attitude_latency_s: float = 0.0
     gcs_loss_action: int = 0
     gcs_loss_timeout_s: float = math.inf
     gcs_sysid: int = 255
@@ -245,7 +247,7 @@ class Flavour:
         elif not model.first_order:
             raise ValueError(f"{self.name} flavour has no square-root shaping parameters")
         if not model.first_order:
-            out.append(("SIM_ATT_RATE_TC", model.rate_tc_s))
+            out += [("SIM_ATT_RATE_TC", model.rate_tc_s), ("SIM_ATT_LATENCY", model.latency_s)]
         return out
 
     def __init__(self) -> None:
@@ -320,6 +322,7 @@ class Flavour:
                                        math.radians(_get(p, "ATC_ACCEL_P_MAX", 0.0) / 100.0)),
             attitude_angle_p=(_get(p, "ATC_ANG_RLL_P", 4.5), _get(p, "ATC_ANG_PIT_P", 4.5)),
             attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
+            attitude_latency_s=_get(p, "SIM_ATT_LATENCY", 0.0),
             gcs_loss_action=int(p.get("FS_GCS_ENABLE")),
             gcs_loss_timeout_s=p.get("FS_GCS_TIMEOUT"),
             gcs_sysid=int(p.get("MAV_GCS_SYSID")),
@@ -497,6 +500,7 @@ class Px4Flavour(Flavour):
             loss_action=int(p.get("COM_OBL_RC_ACT")),
             attitude_tc_s=p.get("SIM_ATT_TC"),
             attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
+            attitude_latency_s=_get(p, "SIM_ATT_LATENCY", 0.0),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
             gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
         )

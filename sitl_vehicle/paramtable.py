@@ -123,6 +123,8 @@ SPECS: tuple[ParamSpec, ...] = (
               "roll attitude loop gain of the attitude response model [1/s] (used when SIM_ATT_RATE_TC > 0)"),
     ParamSpec("ATC_ANG_PIT_P", 4.5, REAL32, 0.0, 12.0,
               "pitch attitude loop gain of the attitude response model [1/s] (used when SIM_ATT_RATE_TC > 0)"),
+    ParamSpec("SIM_ATT_LATENCY", 0.0, REAL32, 0.0, 0.5,
+              "pure delay of the square-root attitude response model [s] (docs/identification.md)"),
     ParamSpec("SIM_ATT_RATE_TC", 0.0, REAL32, 0.0, 1.0,
               "time constant of the modelled rate loop behind the attitude loop [s]; 0 = the attitude "
               "follows the shaped target (docs/identification.md)"),

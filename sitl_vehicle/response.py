@@ -20,14 +20,17 @@ small-angle reading of the quaternion code), every step ``dt``:
 
    T_r stands for the rate PID, motors and airframe together (no single ArduPilot parameter).
 
+3. a pure latency: the model sees each setpoint ``latency_s`` after it arrived.
+
 The model's (theta, w, w') is the reference of the eq. (3) loop, which then tracks it closely.
-With A = 0 and T_r = 0 it is a first-order lag of time constant ATC_INPUT_TC (the
+With A = 0, T_r = 0 and no latency it is a first-order lag of time constant ATC_INPUT_TC (the
 :class:`sitl_vehicle.onboard.FirstOrderShaping` of the first-order presets).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -54,40 +57,48 @@ class ResponseParams(NamedTuple):
     rate_tc_s : float
         Time constant of the rate loop and airframe together [s]; 0 = the attitude follows the
         shaped target exactly.
+    latency_s : float
+        The vehicle's pure delay from a setpoint's arrival to its effect on the attitude [s].
     """
 
     input_tc_s: float
     accel_max_rad_s2: float = 0.0
     angle_p: float = 0.0
     rate_tc_s: float = 0.0
+    latency_s: float = 0.0
 
     @property
     def first_order(self) -> bool:
-        """True when the model is a plain first-order lag (no acceleration limit, no rate loop)."""
-        return self.accel_max_rad_s2 <= 0.0 and self.rate_tc_s <= 0.0
+        """True when the model is a plain first-order lag (no acceleration limit, rate loop or latency)."""
+        return self.accel_max_rad_s2 <= 0.0 and self.rate_tc_s <= 0.0 and self.latency_s <= 0.0
 
 
 # Fitted on the recorded ArduCopter V4.7.0-dev SITL identification flight (doublets 5 and 10 deg,
 # chirps 0.2-3 Hz with and without body-rate feed-forward; tests/data/README.md) by
-# ``gcs identify flight.tlog --schedule schedule.json``: one parameter set for all eight roll/pitch
-# blocks, output error of the recorded ATTITUDE against the model fed with the sent
-# SET_ATTITUDE_TARGET sequence at ArduCopter's 400 Hz, the round trip fitted alongside.  RMS
-# residual 4.8 % of the excitation's RMS over all blocks (1.3-1.8 % on the doublets, 4.4-5.6 % on
-# the chirps), against 31.1 % for the best single first-order-plus-delay fit and 3.2-11.8 % for a
-# first order fitted to each block on its own (docs/identification.md).  The shaping constants are
-# ArduCopter's defaults within a few per cent (ATC_INPUT_TC 0.15 s, ATC_ACCEL_R_MAX 1100 deg/s^2
-# = 19.2 rad/s^2); the attitude gain and rate-loop time constant trade against each other and
-# against the delay (an equally good fit with P 0.4, T_r 12 ms, delay 22 ms), so read them as a pair.
-ARDUPILOT_INPUT_TC_S = 0.1441
-ARDUPILOT_ACCEL_MAX_RAD_S2 = 19.08
-ARDUPILOT_ANGLE_P = 1.516
-ARDUPILOT_RATE_TC_S = 0.03235
-#: The round trip fitted with it (sent setpoint to ATTITUDE received, on the same machine) [s]:
-#: part of the link and the telemetry, not of the vehicle, so the emulator does not add it.
-ARDUPILOT_FIT_DELAY_S = 0.0022
+# ``gcs identify tests/data/ardupilot_identification.npz``: one parameter set for all eight
+# roll/pitch blocks, output error of the recorded ATTITUDE (at its vehicle stamps) against the
+# model fed with the sent SET_ATTITUDE_TARGET sequence at ArduCopter's 400 Hz, starting from
+# ArduCopter's defaults.  RMS residual 4.5 % of the excitation's RMS over all blocks (2.7-3.2 % on
+# the doublets, 4.6-5.2 % on the chirps), against 31.6 % for the best single first-order-plus-delay
+# fit (docs/identification.md).  The shaping constants came out at ArduCopter's defaults
+# (ATC_INPUT_TC 0.15 s, ATC_ACCEL_R_MAX 1100 deg/s^2 = 19.2 rad/s^2); the attitude-loop stage
+# fitted to nothing (P 3e-5, T_r 0.1 ms: the attitude follows the shaped target after a pure
+# latency), so it is off here.
+ARDUPILOT_INPUT_TC_S = 0.1516
+ARDUPILOT_ACCEL_MAX_RAD_S2 = 18.97
+ARDUPILOT_ANGLE_P = 0.0
+ARDUPILOT_RATE_TC_S = 0.0
+#: The fitted delay from a setpoint's send to the attitude's sample time [s], put into the
+#: vehicle: on one machine the uplink is well under a millisecond, so it is ArduCopter's own
+#: (setpoint handling, rate loop, motors, airframe, and the age of its freshest ATTITUDE).
+ARDUPILOT_LATENCY_S = 0.0248
+
+#: Where ``gcs identify`` starts the fit: ArduCopter's defaults (ATC_INPUT_TC 0.15 s, ATC_ACCEL_R_MAX
+#: 110000 cdeg/s^2, ATC_ANG_RLL_P 4.5; AC_AttitudeControl.h) and a 20 ms rate loop (a guess).
+ARDUCOPTER_DEFAULTS = ResponseParams(0.15, math.radians(1100.0), 4.5, 0.02)
 
 ARDUPILOT_RESPONSE = ResponseParams(ARDUPILOT_INPUT_TC_S, ARDUPILOT_ACCEL_MAX_RAD_S2, ARDUPILOT_ANGLE_P,
-                                    ARDUPILOT_RATE_TC_S)
+                                    ARDUPILOT_RATE_TC_S, ARDUPILOT_LATENCY_S)
 
 #: ``--attitude-response NAME`` -> the model.  ``paper``: none; ``px4``: first-order 1/MC_ROLL_P
 #: (6.5); ``ardupilot``: the fitted square-root shaping and attitude loop above;
@@ -186,10 +197,13 @@ def response_step(axis_state: tuple, desired: float, ff_rate: float, new_setpoin
 class SqrtShaping:
     """:func:`response_step` on roll and pitch ahead of the eq. (3) loop (the ``apply`` of FirstOrderShaping).
 
+    The model sees each setpoint ``latency_s`` late (a delay line of whole steps): the recorded
+    vehicle's own latency from setpoint to attitude.  Yaw passes through unshaped and undelayed.
+
     Attributes
     ----------
     params : ResponseParams
-        Roll's (and pitch's unless ``pitch_params`` is given).
+        Roll's (and pitch's unless ``pitch_params`` is given); its ``latency_s`` is the line's.
     pitch_params : ResponseParams or None
     """
 
@@ -197,27 +211,36 @@ class SqrtShaping:
     pitch_params: ResponseParams | None = None
     axes: list = field(default_factory=lambda: [(0.0,) * 5, (0.0,) * 5])
     shaped_target: tuple[float, float] = (0.0, 0.0)
-    _last_received: float = -math.inf
+    _line: deque = field(default_factory=deque)
+    _last_input: tuple | None = None
 
     def reset(self, roll: float = 0.0, pitch: float = 0.0) -> None:
-        """Start from a level (or given) attitude at rest."""
+        """Start from a level (or given) attitude at rest, nothing in the delay line."""
         self.axes = [(roll, roll, 0.0, roll, 0.0), (pitch, pitch, 0.0, pitch, 0.0)]
         self.shaped_target = (roll, pitch)
+        self._line.clear()
+        self._last_input = None
 
     def apply(self, dt: float, reference: AttitudeReference) -> AttitudeReference:
         """Advance the model by ``dt`` [s] toward ``reference`` and return the reference for eq. (3)."""
         target = reference.target
         if target is None:
             return reference
-        new = reference.received_at != self._last_received
-        self._last_received = reference.received_at
         given = target.euler_rates
+        ff = tuple(0.0 if given is None or given[i] is None else float(given[i]) for i in range(2))  # type: ignore
+        # a new setpoint: a new arrival, or new angles (the SITL's own hold rewrites them in place)
+        inp = (reference.received_at, reference.angles[0], reference.angles[1], ff)
+        steps = int(round(self.params.latency_s / dt)) if dt > 0.0 else 0
+        if steps > 0:
+            self._line.append(inp)
+            inp = self._line.popleft() if len(self._line) > steps else self._line[0]
+        new = self._last_input is None or inp[:3] != self._last_input[:3]
+        self._last_input = inp
         out_a, out_r, out_c = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
         axis_params = (self.params, self.params if self.pitch_params is None else self.pitch_params)
         for i in range(2):
-            ff = 0.0 if given is None or given[i] is None else float(given[i])  # type: ignore[arg-type]
             self.axes[i], out_a[i], out_r[i], out_c[i] = response_step(
-                self.axes[i], reference.angles[i], ff, new, axis_params[i], dt)
+                self.axes[i], inp[1 + i], inp[3][i], new, axis_params[i], dt)
         self.shaped_target = (self.axes[0][1], self.axes[1][1])
         return AttitudeReference(
             gap_s=reference.gap_s, target=target, received_at=reference.received_at,
@@ -235,13 +258,14 @@ def make_shaping(params: ResponseParams) -> FirstOrderShaping | SqrtShaping:
 
 
 def roll_pitch_shaping(input_tc_s: float, accel_max_rad_s2: tuple[float, float], angle_p: tuple[float, float],
-                       rate_tc_s: float) -> FirstOrderShaping | SqrtShaping:
-    """The stage of the SITL's parameters (ATC_INPUT_TC, ATC_ACCEL_R/P_MAX, ATC_ANG_RLL/PIT_P, SIM_ATT_RATE_TC).
+                       rate_tc_s: float, latency_s: float = 0.0) -> FirstOrderShaping | SqrtShaping:
+    """The stage of the SITL's parameters (ATC_INPUT_TC, ATC_ACCEL_R/P_MAX, ATC_ANG_RLL/PIT_P, SIM_ATT_RATE_TC,
+    SIM_ATT_LATENCY).
 
-    Zero acceleration limits and rate time constant: the first-order lag of ``input_tc_s`` (0: none).
+    Zero acceleration limits, rate time constant and latency: the first-order lag of ``input_tc_s`` (0: none).
     """
-    roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s)
-    pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s)
+    roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s, latency_s)
+    pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s, latency_s)
     if input_tc_s <= 0.0 or (roll.first_order and pitch.first_order):
         return FirstOrderShaping(input_tc_s)
     return SqrtShaping(roll, pitch)
@@ -261,7 +285,7 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
     t_out : (M,) array
         Times at which to return the model [s], within [t_cmd[0], t_cmd[-1] + delay_s + 1].
     delay_s : float
-        Setpoints take effect this long after their send time [s].
+        Setpoints arrive this long after their send time [s] (the model's own ``latency_s`` adds to it).
     dt : float
         The model's step [s] (ArduCopter's 400 Hz by default).
     target : bool
@@ -274,6 +298,7 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
     """
     import numpy as np  # offline use only: the 1 kHz loop does without numpy
 
+    delay_s = delay_s + params.latency_s
     grid = np.arange(t_cmd[0] + delay_s, max(t_out[-1], t_cmd[0] + delay_s) + 2.0 * dt, dt)
     idx = np.clip(np.searchsorted(t_cmd + delay_s, grid, side="right") - 1, 0, len(t_cmd) - 1)
     state = (float(cmd[0]),) * 2 + (0.0, float(cmd[0]), 0.0)

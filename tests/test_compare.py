@@ -112,7 +112,8 @@ def test_realtime_command_lines_are_valid_demo_invocations(tmp_path: Path) -> No
             assert bool(args.estimate_bias) == (scheme == "extended")
             assert bool(args.measure_delay) == (scheme == "extended")
     args = parser.parse_args(demo_argv(CONDITIONS["ardupilot"], "extended", 12.0, tmp_path)[3:])
-    assert args.attitude_response == "ardupilot-first-order" and args.attitude_lag == 0.15 and args.measurement_filter == 5.0
+    assert args.attitude_response == "ardupilot-first-order"  # the condition's first-order lag, as offline
+    assert args.attitude_lag == 0.15 and args.measurement_filter == 5.0
     args = parser.parse_args(demo_argv(CONDITIONS["mass+20"], "paper", 12.0, tmp_path)[3:])
     assert args.mass_error == 0.2 and not args.attitude_lag
 

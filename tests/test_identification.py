@@ -40,7 +40,6 @@ from sitl_vehicle.onboard import (
 )
 from sitl_vehicle.params import OnboardGains, VehicleParams
 from sitl_vehicle.response import (
-    ARDUPILOT_FIT_DELAY_S,
     ARDUPILOT_RESPONSE,
     ATTITUDE_RESPONSE_MODELS,
     ResponseParams,
@@ -116,6 +115,22 @@ def test_sqrt_shaping_step_is_acceleration_limited() -> None:
 
 
 @pytest.mark.unit
+def test_sqrt_shaping_latency_and_in_place_setpoints() -> None:
+    """The model sees a setpoint latency_s late; angles rewritten in place (the SITL's hold) count as new."""
+    shaping = SqrtShaping(ResponseParams(0.15, 19.0, 0.0, 0.0, 0.025))
+    ref = AttitudeReference()
+    ref.receive(0.0, AttitudeTarget(0.0, 0.0, 0.0, None, 0.0))
+    dt = 1e-3
+    for _ in range(10):
+        shaping.apply(dt, ref)
+    ref.angles = (0.1, 0.0, 0.0)  # no receive(): in place
+    moved = []
+    for _ in range(60):
+        moved.append(shaping.apply(dt, ref).angles[0] != 0.0)
+    assert moved.index(True) == 25  # 25 steps of 1 ms in the line, then the first step toward 0.1
+
+
+@pytest.mark.unit
 def test_quaternion_to_euler_round_trip() -> None:
     r, p, y = 0.2, -0.3, 2.5
     cr, sr, cp, sp, cy, sy = (math.cos(r / 2), math.sin(r / 2), math.cos(p / 2), math.sin(p / 2), math.cos(y / 2),
@@ -141,7 +156,7 @@ def test_ardupilot_model_halves_the_first_order_residual(ardupilot) -> None:
     """The named constants, against the recorded ArduCopter ATTITUDE: under half a fresh first-order fit."""
     _, _, blocks = ardupilot
     assert len(blocks) == 8
-    ours = block_residuals(_ardupilot_model(), tuple(ARDUPILOT_RESPONSE), ARDUPILOT_FIT_DELAY_S, blocks)
+    ours = block_residuals(_ardupilot_model(), tuple(ARDUPILOT_RESPONSE), 0.0, blocks)  # latency in the model
     n = {b.label: len(b.meas) for b in blocks}
     overall = math.sqrt(sum(ours[k] ** 2 * n[k] for k in ours) / sum(n.values()))
     first = fit_model(FIRST_ORDER, blocks, max_evals=150)
@@ -154,9 +169,9 @@ def test_ardupilot_model_halves_the_first_order_residual(ardupilot) -> None:
 
 
 # ------------------------------------------------------------------ the replay through the emulator
-def replay(log, t0: float, t1: float, response: ResponseParams, delay_s: float, lead_in_s: float = 1.0,
-           dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Feed the recorded setpoints of [t0 - lead_in, t1) into the emulated vehicle; its attitude.
+def replay(log, t0: float, t1: float, out_t: np.ndarray, response: ResponseParams, delay_s: float,
+           lead_in_s: float = 1.0, dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Feed the recorded setpoints of [t0 - lead_in, t1) into the emulated vehicle; its attitude at ``out_t``.
 
     The vehicle starts at rest, hovering 1.5 m up, at the recorded attitude; each setpoint arrives
     ``delay_s`` after its recorded send time (the recording's fitted round trip).  Thrust is the
@@ -165,7 +180,7 @@ def replay(log, t0: float, t1: float, response: ResponseParams, delay_s: float, 
 
     Returns
     -------
-    (t, roll, pitch) at the recorded ATTITUDE times within [t0, t1) [s, rad, rad].
+    (roll, pitch) at the times ``out_t`` (increasing, within [t0, t1)) [rad].
     """
     sp, att = log.setpoints, log.attitude
     i0 = int(np.searchsorted(sp["t"], t0 - lead_in_s))
@@ -178,7 +193,6 @@ def replay(log, t0: float, t1: float, response: ResponseParams, delay_s: float, 
     reference = AttitudeReference(gap_s=gains.derivative_gap_s)
     shaping = make_shaping(response)
     shaping.reset(state[6], state[7])
-    out_t = att["t"][(att["t"] >= t0) & (att["t"] < t1)]
     out = np.empty((len(out_t), 2))
     t, k, j = float(sp["t"][i0]) + delay_s, i0, 0
     while j < len(out_t):
@@ -200,7 +214,7 @@ def replay(log, t0: float, t1: float, response: ResponseParams, delay_s: float, 
             w = (out_t[j] - (t - dt)) / dt
             out[j] = ((1 - w) * prev[6] + w * state[6], (1 - w) * prev[7] + w * state[7])
             j += 1
-    return out_t, out[:, 0], out[:, 1]
+    return out[:, 0], out[:, 1]
 
 
 def replay_table(log, schedule, response: ResponseParams, delay_s: float) -> dict:
@@ -209,10 +223,9 @@ def replay_table(log, schedule, response: ResponseParams, delay_s: float) -> dic
     starts = dict(schedule)
     ends = {a: schedule[i + 1][1] for i, (a, _) in enumerate(schedule[:-1])}
     table = {}
-    for b in blocks:
-        t, roll, pitch = replay(log, starts[b.label], ends[b.label], response, delay_s)
+    for b in blocks:  # sampled where the block's measurements were taken (their vehicle stamps)
+        roll, pitch = replay(log, starts[b.label], ends[b.label], b.t_meas, response, delay_s)
         emulated = roll if b.axis == "roll" else pitch
-        assert np.array_equal(t, b.t_meas)
         table[b.label] = float(np.sqrt(np.mean((emulated - b.meas) ** 2)) / b.excitation_rms)
     return table
 
@@ -220,8 +233,8 @@ def replay_table(log, schedule, response: ResponseParams, delay_s: float) -> dic
 def test_replay_of_the_recorded_ardupilot_flight(ardupilot) -> None:
     """``--attitude-response ardupilot``: the emulator's attitude within 15 % of ArduCopter's on every block."""
     log, schedule, _ = ardupilot
-    table = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["ardupilot"], ARDUPILOT_FIT_DELAY_S)
-    old = replay_table(log, schedule, ResponseParams(0.15), ARDUPILOT_FIT_DELAY_S)  # the former 0.15 s lag
+    table = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["ardupilot"], 0.0)
+    old = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["ardupilot-first-order"], 0.0)  # the former preset
     print("\nreplay of the ArduCopter identification flight, RMS(emulated - recorded) / RMS(excitation):")
     for k in table:
         print(f"  {k:28s} ardupilot {table[k]:6.1%}   first-order 0.15 s {old[k]:6.1%}")
@@ -232,7 +245,7 @@ def test_replay_of_the_recorded_ardupilot_flight(ardupilot) -> None:
 def test_replay_of_the_recorded_px4_flight() -> None:
     """``--attitude-response px4`` (first-order 1/MC_ROLL_P) against PX4's own recording: reported, bounded."""
     log, schedule = read_compact(PX4)
-    table = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["px4"], PX4_FIT_DELAY_S)
+    table = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["px4"], 0.0)
     print("\nreplay of the PX4 identification flight (px4 preset), RMS(emulated - recorded) / RMS(excitation):")
     for k, v in table.items():
         print(f"  {k:28s} {v:6.1%}")
@@ -240,8 +253,8 @@ def test_replay_of_the_recorded_px4_flight() -> None:
     assert all(v <= PX4_REPLAY_LIMIT for v in table.values()), table
 
 
-#: The PX4 preset's round trip and limit (see docs/identification.md: the preset is a first order).
-PX4_FIT_DELAY_S = 0.040
+#: The PX4 preset's limit (docs/identification.md: the preset is a first order without latency; PX4's
+#: own response is slower and 34 ms late, beyond what the ArduPilot model's 15 % allows).
 PX4_REPLAY_LIMIT = 0.5
 
 

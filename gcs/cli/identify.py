@@ -44,13 +44,13 @@ def add_parser(sub) -> None:
 def _ardupilot_model():
     """The square-root shaping model of :mod:`sitl_vehicle.response` as a fit target."""
     from gcs.control.identification import ResponseModel
-    from sitl_vehicle.response import ARDUPILOT_RESPONSE, ResponseParams, simulate_axis
+    from sitl_vehicle.response import ARDUCOPTER_DEFAULTS, ResponseParams, simulate_axis
 
     def simulate(params, t_cmd, cmd, ff, t_out, delay_s):
         return simulate_axis(ResponseParams(*params), t_cmd, cmd, ff, t_out, delay_s)
 
     return ResponseModel("ardupilot sqrt shaping", ("input_tc_s", "accel_max_rad_s2", "angle_p", "rate_tc_s"),
-                         tuple(ARDUPILOT_RESPONSE), simulate)
+                         tuple(ARDUCOPTER_DEFAULTS), simulate)
 
 
 def _whole_flight(setpoints: dict) -> list[tuple[str, float]]:

@@ -109,7 +109,8 @@ class ExcitationBlock:
         Setpoints as sent, from a lead-in before the block to its end: send time [s], angle [rad],
         rate feed-forward [rad/s] (0 where the setpoint asks the vehicle to ignore its rates).
     t_meas, meas : arrays
-        The vehicle's measured angle over the block: receive time [s], angle [rad].
+        The vehicle's measured angle over the block: its time on the ground clock (see
+        :func:`attitude_blocks`) [s], angle [rad].
     excitation_rms : float
         RMS of the sent angle about its mean over the block [rad]: the scale of the residuals.
     """
@@ -125,7 +126,7 @@ class ExcitationBlock:
 
 
 def attitude_blocks(schedule: list[tuple[str, float]], setpoints: dict, measured: dict,
-                    lead_in_s: float = 1.0, rates_used=None) -> list[ExcitationBlock]:
+                    lead_in_s: float = 1.0, rates_used=None, time_base: str = "vehicle") -> list[ExcitationBlock]:
     """Cut a flight into its roll and pitch blocks (labels starting ``roll`` or ``pitch``).
 
     Parameters
@@ -135,7 +136,11 @@ def attitude_blocks(schedule: list[tuple[str, float]], setpoints: dict, measured
     setpoints : dict of arrays
         ``t`` [s], ``roll``, ``pitch`` [rad], ``roll_rate``, ``pitch_rate`` [rad/s], ``type_mask``.
     measured : dict of arrays
-        ``t`` [s], ``roll``, ``pitch`` [rad] (ATTITUDE, or ATTITUDE_TARGET).
+        ``t`` [s], ``roll``, ``pitch`` [rad] (ATTITUDE, or ATTITUDE_TARGET), optionally ``boot_s``
+        (the vehicle's stamps) [s].
+    time_base : str
+        ``vehicle``: measurements sit at their vehicle stamp on the ground clock
+        (:func:`vehicle_time_on_ground_clock`) when ``boot_s`` is there; ``receive``: at their arrival.
     lead_in_s : float
         Setpoints kept before the block's start so that the models start in their steady state [s].
     rates_used : callable or None
@@ -144,6 +149,8 @@ def attitude_blocks(schedule: list[tuple[str, float]], setpoints: dict, measured
     """
     blocks = []
     st, mt = setpoints["t"], measured["t"]
+    if time_base == "vehicle" and "boot_s" in measured:
+        mt = vehicle_time_on_ground_clock(mt, measured["boot_s"])
     mask = setpoints["type_mask"].astype(int)
     used = rates_used(mask) if rates_used is not None else (mask & 3) == 0
     for (label, t0), (_, t1) in zip(schedule[:-1], schedule[1:]):
@@ -364,7 +371,8 @@ class TelemetryAge:
 
     The clock offset between vehicle and ground is unknown, so the age is measured from the
     freshest sample: ``age = (t_recv - t_vehicle) - lower envelope``, the envelope a line (the two
-    clocks may drift).  The absolute age adds the (unobservable here) age of the freshest sample.
+    clocks may drift, :func:`clock_line`).  The absolute age adds the (unobservable here) age of
+    the freshest sample.
 
     Attributes
     ----------
@@ -388,6 +396,44 @@ class TelemetryAge:
                 "drift": self.drift, "samples": self.samples}
 
 
+def clock_line(t_recv: np.ndarray, t_vehicle: np.ndarray, window_s: float = 2.0) -> tuple[float, float]:
+    """The freshest-arrival line: t_recv - t_vehicle ~= intercept + slope (t_vehicle - t_vehicle[0]).
+
+    A least-squares line through the smallest offset of each ``window_s`` window: it follows the
+    clocks' drift, and a single unusually fresh sample moves it little (a few samples then have a
+    slightly negative age).
+
+    Returns
+    -------
+    (slope, intercept) : (float, float)
+        Dimensionless, [s].
+    """
+    x = t_vehicle - t_vehicle[0]
+    off = t_recv - t_vehicle
+    edges = np.arange(0.0, x[-1] + window_s, window_s)
+    idx = np.searchsorted(x, edges)
+    xs, ys = [], []
+    for a, b in zip(idx[:-1], idx[1:]):
+        if b > a:
+            k = a + int(np.argmin(off[a:b]))
+            xs.append(x[k])
+            ys.append(off[k])
+    if len(xs) < 2:
+        return 0.0, float(np.min(off))
+    slope, intercept = np.polyfit(xs, ys, 1)
+    return float(slope), float(intercept)
+
+
+def vehicle_time_on_ground_clock(t_recv: np.ndarray, t_vehicle: np.ndarray) -> np.ndarray:
+    """Each sample's vehicle stamp on the ground's clock, at its freshest arrival (:func:`clock_line`) [s].
+
+    The measurements then sit at the time they were taken (plus the constant age of the freshest
+    sample, which a fitted delay absorbs), not at their jittered arrival.
+    """
+    slope, intercept = clock_line(t_recv, t_vehicle)
+    return t_vehicle + intercept + slope * (t_vehicle - t_vehicle[0])
+
+
 def telemetry_age(t_recv: np.ndarray, t_vehicle: np.ndarray) -> TelemetryAge | None:
     """Age of telemetry beyond its freshest sample (see :class:`TelemetryAge`).
 
@@ -400,14 +446,7 @@ def telemetry_age(t_recv: np.ndarray, t_vehicle: np.ndarray) -> TelemetryAge | N
     """
     if len(t_recv) < 10:
         return None
-    x = t_vehicle - t_vehicle[0]
-    off = t_recv - t_vehicle
-    slope = 0.0
-    for _ in range(3):  # lower envelope: refit a line through the freshest decile
-        resid = off - slope * x
-        low = resid <= np.quantile(resid, 0.1)
-        slope = float(np.polyfit(x[low], off[low], 1)[0]) if low.sum() > 2 else 0.0
-    age = off - slope * x
-    age = age - age.min()
+    age = t_recv - vehicle_time_on_ground_clock(t_recv, t_vehicle)
     q = np.quantile(age, [0.5, 0.9, 0.99])
+    slope, _ = clock_line(t_recv, t_vehicle)
     return TelemetryAge(float(q[0]), float(q[1]), float(q[2]), float(age.max()), slope, len(age))
