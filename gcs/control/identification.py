@@ -278,10 +278,11 @@ def fit_model(model: ResponseModel, blocks: list[ExcitationBlock], delay0_s: flo
         if delay < 0.0 or delay > 0.5 or any(p <= 0.0 for p in params):
             return 1e9
         total = 0.0
-        for b in blocks:
-            y = model.simulate(tuple(params), b.t_cmd, b.cmd, b.ff, b.t_meas, delay)
-            total += float(np.sum(((y - b.meas) / b.excitation_rms) ** 2))
-        return total
+        with np.errstate(over="ignore", invalid="ignore"):  # an unstable trial step diverges: refused below
+            for b in blocks:
+                y = model.simulate(tuple(params), b.t_cmd, b.cmd, b.ff, b.t_meas, delay)
+                total += float(np.sum(((y - b.meas) / b.excitation_rms) ** 2))
+        return total if math.isfinite(total) else 1e9
 
     x0 = np.array(list(model.initial) + [delay0_s])
     res = minimize(cost, x0, method="Nelder-Mead",
