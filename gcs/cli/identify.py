@@ -82,11 +82,16 @@ def run_identify(args: argparse.Namespace) -> dict:
         log = read_tlog(path)
     if not log.setpoints or not log.attitude:
         raise ConfigError(f"{path}: needs SET_ATTITUDE_TARGET (sent) and ATTITUDE")
-    if compact_schedule is not None and not args.schedule:
+    if compact_schedule is not None and args.schedule:
+        raise ConfigError(f"{path}: an npz holds its own schedule (times relative to it); drop --schedule")
+    if compact_schedule is not None:
         schedule = compact_schedule
         blocks = attitude_blocks(schedule, log.setpoints, log.attitude)
     elif args.schedule:
-        schedule = read_schedule(args.schedule)
+        try:
+            schedule = read_schedule(args.schedule)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{args.schedule}: not a schedule ({type(exc).__name__}: {exc})") from None
         if args.export_npz:
             from gcs.report.tlog import write_compact
 
