@@ -127,6 +127,8 @@ class FlavourSettings:
         SIM_ATT_RATE_TC, the modelled rate loop, and SIM_ATT_LATENCY, the model's pure delay [s];
         with zero acceleration limits and 0 here the response is the first-order lag of
         ``attitude_tc_s``.
+    attitude_rate_ff : bool
+        Whether the setpoint's body rates feed that model forward (PX4 flavour SIM_ATT_RATE_FF).
     gcs_loss_action : int
         The ground-station (data-link) loss failsafe: ArduPilot FS_GCS_ENABLE,
         PX4 NAV_DLL_ACT; 0 = off.
@@ -159,6 +161,7 @@ class FlavourSettings:
     attitude_angle_p: tuple[float, float] = (4.5, 4.5)
     attitude_rate_tc_s: float = 0.0
     attitude_latency_s: float = 0.0
+    attitude_rate_ff: bool = True
     gcs_loss_action: int = 0
     gcs_loss_timeout_s: float = math.inf
     gcs_sysid: int = 255
@@ -244,6 +247,12 @@ class Flavour:
             accel_cd = math.degrees(model.accel_max_rad_s2) * 100.0
             out += [("ATC_ACCEL_R_MAX", accel_cd), ("ATC_ACCEL_P_MAX", accel_cd),
                     ("ATC_ANG_RLL_P", model.angle_p), ("ATC_ANG_PIT_P", model.angle_p)]
+            if not model.rate_feedforward:
+                raise ValueError(f"{self.name} flavour always feeds the body rates forward")
+        elif {"SIM_ATT_ACCEL", "SIM_ATT_RATE_FF"} <= names:
+            if model.angle_p > 0.0 and model.rate_tc_s > 0.0:
+                raise ValueError(f"{self.name} flavour has no attitude-loop gain parameter")
+            out += [("SIM_ATT_ACCEL", model.accel_max_rad_s2), ("SIM_ATT_RATE_FF", int(model.rate_feedforward))]
         elif not model.first_order:
             raise ValueError(f"{self.name} flavour has no square-root shaping parameters")
         if not model.first_order:
@@ -499,8 +508,10 @@ class Px4Flavour(Flavour):
             accel_xy_m_s2=p.get("MPC_ACC_HOR"),
             loss_action=int(p.get("COM_OBL_RC_ACT")),
             attitude_tc_s=p.get("SIM_ATT_TC"),
+            attitude_accel_max_rad_s2=(_get(p, "SIM_ATT_ACCEL", 0.0),) * 2,
             attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
             attitude_latency_s=_get(p, "SIM_ATT_LATENCY", 0.0),
+            attitude_rate_ff=bool(_get(p, "SIM_ATT_RATE_FF", 1)),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
             gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
         )

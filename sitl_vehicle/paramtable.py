@@ -178,6 +178,11 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
     ParamSpec("MPC_XY_VEL_P_ACC", 1.8, REAL32, 1.2, 5.0, "horizontal velocity gain of hold [1/s]"),
     ParamSpec("MPC_Z_P", 1.0, REAL32, 0.1, 1.5, "vertical position gain of hold and land [1/s]"),
     ParamSpec("MPC_Z_VEL_P_ACC", 4.0, REAL32, 2.0, 15.0, "vertical velocity gain of hold and land [1/s]"),
+    ParamSpec("SIM_ATT_ACCEL", 0.0, REAL32, 0.0, 1000.0,
+              "roll and pitch acceleration limit of the square-root attitude response model [rad/s^2]; "
+              "0 = none (docs/identification.md)"),
+    ParamSpec("SIM_ATT_RATE_FF", 1, INT32, 0, 1,
+              "1: the setpoint's body rates feed the attitude response model forward; 0: ignored (PX4)"),
     ParamSpec("SIM_ATT_TC", 0.0, REAL32, 0.0, 1.0,
               "attitude response time constant [s] ahead of eq. (3) (PX4: 1/MC_ROLL_P = 0.154 s with "
               "--attitude-response px4); 0 = the paper's loop"),

@@ -59,6 +59,9 @@ class ResponseParams(NamedTuple):
         shaped target exactly.
     latency_s : float
         The vehicle's pure delay from a setpoint's arrival to its effect on the attitude [s].
+    rate_feedforward : bool
+        Whether the setpoint's body rates feed the shaping forward (ArduCopter: yes; PX4 takes
+        the attitude and ignores the rates when both are given).
     """
 
     input_tc_s: float
@@ -66,6 +69,7 @@ class ResponseParams(NamedTuple):
     angle_p: float = 0.0
     rate_tc_s: float = 0.0
     latency_s: float = 0.0
+    rate_feedforward: bool = True
 
     @property
     def first_order(self) -> bool:
@@ -100,15 +104,31 @@ ARDUCOPTER_DEFAULTS = ResponseParams(0.15, math.radians(1100.0), 4.5, 0.02)
 ARDUPILOT_RESPONSE = ResponseParams(ARDUPILOT_INPUT_TC_S, ARDUPILOT_ACCEL_MAX_RAD_S2, ARDUPILOT_ANGLE_P,
                                     ARDUPILOT_RATE_TC_S, ARDUPILOT_LATENCY_S)
 
-#: ``--attitude-response NAME`` -> the model.  ``paper``: none; ``px4``: first-order 1/MC_ROLL_P
-#: (6.5); ``ardupilot``: the fitted square-root shaping and attitude loop above;
-#: ``ardupilot-first-order``: the former preset, ArduCopter's default ATC_INPUT_TC = 0.15 s as a
-#: plain first-order lag (what ``gcs compare``'s ardupilot conditions and the compiled engine model).
+# Fitted on the recorded PX4 SITL identification flight (PX4 main of 2025-07-24, SIH, stock
+# parameters, MC_ROLL_P 4; tests/data/README.md) by ``gcs identify
+# tests/data/px4_identification.npz --models first-order,sqrt-no-ff``: PX4 has no square-root
+# shaping, but the same structure without the rate feed-forward (PX4 takes the attitude and
+# ignores the body rates when both are given) fits its recorded ATTITUDE best of the models tried:
+# 11.3 % over all blocks (12-13 % on the doublets, 10-12 % on the chirps) against 13.5 % for the
+# best first order (0.200 s, 34 ms) (docs/identification.md).  Its attitude-loop stage fitted to
+# nothing (T_r 1.5e-9 s; its P 5.7 then acts on nothing), so it is off.
+PX4_INPUT_TC_S = 0.1868
+PX4_ACCEL_MAX_RAD_S2 = 8.881
+PX4_LATENCY_S = 0.0309
+PX4_RESPONSE = ResponseParams(PX4_INPUT_TC_S, PX4_ACCEL_MAX_RAD_S2, 0.0, 0.0, PX4_LATENCY_S, rate_feedforward=False)
+#: Where ``gcs identify`` starts the fit without feed-forward (a PX4-like guess: T 0.2 s, MC_ROLL_P 4).
+PX4_GUESS = ResponseParams(0.2, 10.0, 4.0, 0.03, 0.0, rate_feedforward=False)
+
+#: ``--attitude-response NAME`` -> the model.  ``paper``: none; ``ardupilot`` and ``px4``: the
+#: models fitted above; ``ardupilot-first-order`` and ``px4-first-order``: the former presets,
+#: first-order lags of ArduCopter's default ATC_INPUT_TC = 0.15 s and of 1/MC_ROLL_P = 1/6.5 s
+#: (what ``gcs compare``'s ardupilot conditions and the compiled engine model).
 ATTITUDE_RESPONSE_MODELS = {
     "paper": ResponseParams(0.0),
     "ardupilot": ARDUPILOT_RESPONSE,
     "ardupilot-first-order": ResponseParams(0.15),
-    "px4": ResponseParams(1.0 / 6.5),
+    "px4": PX4_RESPONSE,
+    "px4-first-order": ResponseParams(1.0 / 6.5),
 }
 
 
@@ -226,7 +246,7 @@ class SqrtShaping:
         target = reference.target
         if target is None:
             return reference
-        given = target.euler_rates
+        given = target.euler_rates if self.params.rate_feedforward else None
         ff = tuple(0.0 if given is None or given[i] is None else float(given[i]) for i in range(2))  # type: ignore
         # a new setpoint: a new arrival, or new angles (the SITL's own hold rewrites them in place)
         inp = (reference.received_at, reference.angles[0], reference.angles[1], ff)
@@ -258,14 +278,15 @@ def make_shaping(params: ResponseParams) -> FirstOrderShaping | SqrtShaping:
 
 
 def roll_pitch_shaping(input_tc_s: float, accel_max_rad_s2: tuple[float, float], angle_p: tuple[float, float],
-                       rate_tc_s: float, latency_s: float = 0.0) -> FirstOrderShaping | SqrtShaping:
+                       rate_tc_s: float, latency_s: float = 0.0,
+                       rate_feedforward: bool = True) -> FirstOrderShaping | SqrtShaping:
     """The stage of the SITL's parameters (ATC_INPUT_TC, ATC_ACCEL_R/P_MAX, ATC_ANG_RLL/PIT_P, SIM_ATT_RATE_TC,
     SIM_ATT_LATENCY).
 
     Zero acceleration limits, rate time constant and latency: the first-order lag of ``input_tc_s`` (0: none).
     """
-    roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s, latency_s)
-    pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s, latency_s)
+    roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s, latency_s, rate_feedforward)
+    pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s, latency_s, rate_feedforward)
     if input_tc_s <= 0.0 or (roll.first_order and pitch.first_order):
         return FirstOrderShaping(input_tc_s)
     return SqrtShaping(roll, pitch)
@@ -299,6 +320,8 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
     import numpy as np  # offline use only: the 1 kHz loop does without numpy
 
     delay_s = delay_s + params.latency_s
+    if not params.rate_feedforward:
+        ff = np.zeros(len(cmd))
     grid = np.arange(t_cmd[0] + delay_s, max(t_out[-1], t_cmd[0] + delay_s) + 2.0 * dt, dt)
     idx = np.clip(np.searchsorted(t_cmd + delay_s, grid, side="right") - 1, 0, len(t_cmd) - 1)
     state = (float(cmd[0]),) * 2 + (0.0, float(cmd[0]), 0.0)

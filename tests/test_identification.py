@@ -7,7 +7,8 @@ its SITL, and PX4's.  Nothing here compares against numbers of our own output:
   ATTITUDE, and against a first-order fit made here on the same data;
 * the replay: the recorded SET_ATTITUDE_TARGET sequence fed, with explicit time, through the
   emulator's attitude response, its eq. (2)-(3) onboard loop and its eq. (1) plant; the emulated
-  attitude against the recorded ATTITUDE, block by block;
+  attitude against the recorded ATTITUDE, block by block (ArduCopter with ``ardupilot``, PX4 with
+  ``px4``, each against the former first-order preset too);
 * ``gcs identify`` on the recording, ``gcs simulate --engine fast`` refusing the model it lacks.
 """
 
@@ -118,6 +119,8 @@ def test_sqrt_shaping_step_is_acceleration_limited() -> None:
 def test_sqrt_shaping_latency_and_in_place_setpoints() -> None:
     """The model sees a setpoint latency_s late; angles rewritten in place (the SITL's hold) count as new."""
     shaping = SqrtShaping(ResponseParams(0.15, 19.0, 0.0, 0.0, 0.025))
+    assert not ATTITUDE_RESPONSE_MODELS["px4"].rate_feedforward
+    assert ATTITUDE_RESPONSE_MODELS["ardupilot"].rate_feedforward
     ref = AttitudeReference()
     ref.receive(0.0, AttitudeTarget(0.0, 0.0, 0.0, None, 0.0))
     dt = 1e-3
@@ -128,6 +131,38 @@ def test_sqrt_shaping_latency_and_in_place_setpoints() -> None:
     for _ in range(60):
         moved.append(shaping.apply(dt, ref).angles[0] != 0.0)
     assert moved.index(True) == 25  # 25 steps of 1 ms in the line, then the first step toward 0.1
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("flavour_name, response", [("ardupilot", "ardupilot"), ("ardupilot", "ardupilot-first-order"),
+                                                    ("px4", "px4"), ("px4", "px4-first-order"), ("px4", "paper")])
+def test_sitl_parameters_carry_the_preset(flavour_name: str, response: str) -> None:
+    """``sitl_vehicle --attitude-response NAME`` sets parameters from which the SITL builds that very model."""
+    from sitl_vehicle.flavour import FLAVOURS
+    from sitl_vehicle.paramtable import ParamTable
+    from sitl_vehicle.response import roll_pitch_shaping
+
+    flavour = FLAVOURS[flavour_name]
+    model = ATTITUDE_RESPONSE_MODELS[response]
+    table = ParamTable(flavour.param_specs, flavour.hover_param)
+    for name, value in flavour.response_params(model):
+        table.set(name, value)
+    cfg = flavour.settings(table)
+    stage = roll_pitch_shaping(cfg.attitude_tc_s, cfg.attitude_accel_max_rad_s2, cfg.attitude_angle_p,
+                               cfg.attitude_rate_tc_s, cfg.attitude_latency_s, cfg.attitude_rate_ff)
+    if model.first_order or model.input_tc_s <= 0.0:
+        assert isinstance(stage, FirstOrderShaping)
+        assert stage.time_constant_s == pytest.approx(model.input_tc_s, rel=1e-6)
+    else:
+        assert isinstance(stage, SqrtShaping)
+        got = stage.params
+        assert got.input_tc_s == pytest.approx(model.input_tc_s, rel=1e-6)
+        assert got.accel_max_rad_s2 == pytest.approx(model.accel_max_rad_s2, rel=1e-5)
+        assert got.latency_s == pytest.approx(model.latency_s, rel=1e-6)
+        assert got.rate_tc_s == model.rate_tc_s and got.rate_feedforward == model.rate_feedforward
+    if flavour_name == "px4" and response == "px4":
+        with pytest.raises(ValueError):
+            FLAVOURS["ardupilot"].response_params(model)  # ArduCopter always uses the rates
 
 
 @pytest.mark.unit
@@ -243,19 +278,16 @@ def test_replay_of_the_recorded_ardupilot_flight(ardupilot) -> None:
 
 
 def test_replay_of_the_recorded_px4_flight() -> None:
-    """``--attitude-response px4`` (first-order 1/MC_ROLL_P) against PX4's own recording: reported, bounded."""
+    """``--attitude-response px4`` (fitted on PX4's recording): within 15 % of PX4's attitude on every block."""
     log, schedule = read_compact(PX4)
     table = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["px4"], 0.0)
-    print("\nreplay of the PX4 identification flight (px4 preset), RMS(emulated - recorded) / RMS(excitation):")
-    for k, v in table.items():
-        print(f"  {k:28s} {v:6.1%}")
+    old = replay_table(log, schedule, ATTITUDE_RESPONSE_MODELS["px4-first-order"], 0.0)  # the former preset
+    print("\nreplay of the PX4 identification flight, RMS(emulated - recorded) / RMS(excitation):")
+    for k in table:
+        print(f"  {k:28s} px4 {table[k]:6.1%}   first-order 1/6.5 s {old[k]:6.1%}")
     assert len(table) == 8
-    assert all(v <= PX4_REPLAY_LIMIT for v in table.values()), table
-
-
-#: The PX4 preset's limit (docs/identification.md: the preset is a first order without latency; PX4's
-#: own response is slower and 34 ms late, beyond what the ArduPilot model's 15 % allows).
-PX4_REPLAY_LIMIT = 0.5
+    assert all(v <= REPLAY_LIMIT for v in table.values()), table
+    assert all(table[k] < old[k] for k in table)
 
 
 # ------------------------------------------------------------------ the commands

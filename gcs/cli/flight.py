@@ -85,11 +85,11 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
     demo.add_argument(
         "--attitude-response",
-        choices=("paper", "ardupilot", "ardupilot-first-order", "px4"),
+        choices=("paper", "ardupilot", "ardupilot-first-order", "px4", "px4-first-order"),
         default="paper",
         help="the SITL's attitude response ahead of eq. (3): paper (none), ardupilot (fitted square-root "
-        "shaping, docs/identification.md), ardupilot-first-order (first-order 0.15 s), px4 (first-order "
-        "1/6.5 s) (default paper)",
+        "shaping, docs/identification.md), ardupilot-first-order (first-order 0.15 s), px4 (fitted on PX4), "
+        "px4-first-order (first-order 1/6.5 s) (default paper)",
     )
     demo.add_argument(
         "--autopilot",

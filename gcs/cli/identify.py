@@ -33,7 +33,9 @@ def add_parser(sub) -> None:
     p.add_argument("--config-out", metavar="FILE.toml", default=None,
                    help="also write a [controller] table with the fitted first-order attitude lag")
     p.add_argument("--models", default="first-order,second-order,ardupilot",
-                   help="comma-separated models to fit (default first-order,second-order,ardupilot)")
+                   help="comma-separated models to fit: first-order, second-order, ardupilot (square-root "
+                   "shaping with the rate feed-forward), sqrt-no-ff (without it, as PX4) "
+                   "(default first-order,second-order,ardupilot)")
     p.add_argument("--export-npz", metavar="FILE.npz", default=None,
                    help="also write the identification's columns over the schedule's span, compact "
                    "(float32, a few hundred kB: what tests/data holds)")
@@ -41,16 +43,21 @@ def add_parser(sub) -> None:
                    help="simulations per fit (Nelder-Mead budget, default 600)")
 
 
-def _ardupilot_model():
-    """The square-root shaping model of :mod:`sitl_vehicle.response` as a fit target."""
+def _shaping_model(rate_feedforward: bool = True):
+    """The square-root shaping model of :mod:`sitl_vehicle.response` as a fit target.
+
+    With ``rate_feedforward`` False the setpoints' body rates are ignored (PX4) and the search
+    starts from :data:`sitl_vehicle.response.PX4_GUESS`, else from ArduCopter's defaults.
+    """
     from gcs.control.identification import ResponseModel
-    from sitl_vehicle.response import ARDUCOPTER_DEFAULTS, ResponseParams, simulate_axis
+    from sitl_vehicle.response import ARDUCOPTER_DEFAULTS, PX4_GUESS, ResponseParams, simulate_axis
 
     def simulate(params, t_cmd, cmd, ff, t_out, delay_s):
-        return simulate_axis(ResponseParams(*params), t_cmd, cmd, ff, t_out, delay_s)
+        return simulate_axis(ResponseParams(*params, 0.0, rate_feedforward), t_cmd, cmd, ff, t_out, delay_s)
 
-    return ResponseModel("ardupilot sqrt shaping", ("input_tc_s", "accel_max_rad_s2", "angle_p", "rate_tc_s"),
-                         tuple(ARDUCOPTER_DEFAULTS), simulate)
+    start = ARDUCOPTER_DEFAULTS if rate_feedforward else PX4_GUESS
+    name = "ardupilot sqrt shaping" if rate_feedforward else "sqrt shaping, no rate feed-forward"
+    return ResponseModel(name, ("input_tc_s", "accel_max_rad_s2", "angle_p", "rate_tc_s"), tuple(start[:4]), simulate)
 
 
 def _whole_flight(setpoints: dict) -> list[tuple[str, float]]:
@@ -110,12 +117,13 @@ def run_identify(args: argparse.Namespace) -> dict:
         raise ConfigError("no roll or pitch block with setpoints and ATTITUDE in it")
     models = {"first-order": FIRST_ORDER, "second-order": SECOND_ORDER}
     wanted = [m.strip() for m in args.models.split(",") if m.strip()]
-    unknown = set(wanted) - set(models) - {"ardupilot"}
+    unknown = set(wanted) - set(models) - {"ardupilot", "sqrt-no-ff"}
     if unknown:
-        raise ConfigError(f"unknown models {sorted(unknown)} (known: first-order, second-order, ardupilot)")
+        raise ConfigError(f"unknown models {sorted(unknown)} (known: first-order, second-order, ardupilot, "
+                          "sqrt-no-ff)")
     fits = {}
     for name in wanted:
-        model = _ardupilot_model() if name == "ardupilot" else models[name]
+        model = _shaping_model(name != "sqrt-no-ff") if name in ("ardupilot", "sqrt-no-ff") else models[name]
         print(f"fitting {model.name} on {len(blocks)} blocks ...", file=sys.stderr, flush=True)
         fits[name] = fit_model(model, blocks, max_evals=int(args.max_evals))
     per_block_fo = {}
