@@ -13,14 +13,12 @@ import json
 import os
 import socket
 import subprocess
-import sys
 import threading
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from interop_support import PY, ROOT, Proc, free_udp_port, running, start_link, start_sitl  # noqa: E402
+from tests.support import PY, ROOT, Proc, free_udp_port, running, start_link, start_sitl
 
 pytestmark = [
     pytest.mark.process,
@@ -86,9 +84,9 @@ def bound_addresses(pid: int) -> list[tuple[str, int]]:
 @pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="needs Linux /proc to check MAVProxy's sockets")
 def test_gcs_keeps_its_streams_behind_mavproxy(tmp_path: Path) -> None:
     router_in, router_out, ground = free_udp_port(), free_udp_port(), free_udp_port()
-    sitl, _ = start_sitl("ardupilot", f"udpout:127.0.0.1:{router_in}")
+    sitl = start_sitl(url=f"udpout:127.0.0.1:{router_in}")
     mavproxy = start_mavproxy(tmp_path, router_in, router_out)
-    link = start_link(ground, router_out, 0.1, 0.0)
+    link = start_link(ground, router_out, "--uplink-delay", "0.1", "--downlink-delay", "0")
     out = tmp_path / "fly"
     with running(sitl, mavproxy, link):
         mavproxy.wait_for("online system 1", 40.0)
@@ -128,9 +126,9 @@ def test_a_router_that_keeps_cutting_the_streams_ends_the_mission(tmp_path: Path
     the ground's re-assertions do not hold, and 3 s after the first it ends the mission naming the rate
     and lands, exit 3."""
     router_in, router_out, ground = free_udp_port(), free_udp_port(), free_udp_port()
-    sitl, _ = start_sitl("ardupilot", f"udpout:127.0.0.1:{router_in}")
+    sitl = start_sitl(url=f"udpout:127.0.0.1:{router_in}")
     mavproxy = start_mavproxy(tmp_path, router_in, router_out, interactive=True)
-    link = start_link(ground, router_out, 0.1, 0.0)
+    link = start_link(ground, router_out, "--uplink-delay", "0.1", "--downlink-delay", "0")
     out = tmp_path / "fly"
     done = threading.Event()
 

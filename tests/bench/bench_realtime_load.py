@@ -4,8 +4,8 @@ Usage
 -----
 ::
 
-    python tests/bench/bench_realtime_load.py                  # 3 repetitions of every case (about 15 min)
-    python tests/bench/bench_realtime_load.py --reps 1 --link-duration 3 --flight-duration 10
+    python -m tests.bench.bench_realtime_load                 # 3 repetitions of every case (about 15 min)
+    python -m tests.bench.bench_realtime_load --reps 1 --link-duration 3 --flight-duration 10
 
 Four cases, in one run: quiet or with a CPU hog on every core, each without and with ``--realtime``.
 Per case and repetition:
@@ -38,11 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-import bench_link  # noqa: E402  (tests/bench/bench_link.py)
-import rtmode  # noqa: E402
+import link.rtmode as rtmode
+from tests.bench import bench_link
 
 ROOT = Path(__file__).resolve().parents[2]
 #: SCHED_FIFO priority of the traffic generator (below the programs').
