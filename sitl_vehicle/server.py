@@ -82,7 +82,8 @@ RECV_BUFSIZE = 65535
 #: Counters that are not rejections (the rest appear in the rate-limited "rejected" log line).
 NOT_REJECTIONS = frozenset({
     "arm", "disarm", "mode_change", "param_set", "setpoint_accepted", "setpoint_timeout", "lean_limited",
-    "gcs_heartbeat", "crash", "nonfinite_state", "signing_ok", "signing_unsigned_allowed", "mavlink1_frame",
+    "gcs_heartbeat", "gcs_failsafe", "gcs_failsafe_cleared", "crash", "nonfinite_state", "signing_ok",
+    "signing_unsigned_allowed", "mavlink1_frame",
 })
 #: The roll and pitch of Assumption 1 must stay inside (-pi/2, pi/2); the float32 quaternion on the wire
 #: resolves a pitch near 90 deg only to about 5e-4 rad, so the last milliradian counts as beyond.
