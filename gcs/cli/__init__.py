@@ -1,4 +1,4 @@
-"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,fly,demo}``.
+"""Command line of the ground station: ``python -m gcs {simulate,sweep,compare,fly,demo,replay}``.
 
 Every configuration problem ends in one line on stderr and exit code 2,
 never a traceback.
@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     from gcs.cli import flight as flight_cli  # the MAVLink commands (fly, demo)
 
     flight_cli.add_parsers(sub, add_controller_options)
+    from gcs.cli import replay as replay_cli  # gcs replay FILE.tlog
+
+    replay_cli.add_parser(sub)
     return parser
 
 
@@ -116,6 +119,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from gcs.sim.compare import cmd_compare
 
             return cmd_compare(args)
+        if args.command == "replay":
+            from gcs.cli.replay import cmd_replay
+
+            return cmd_replay(args)
         from gcs.cli import flight as flight_cli
 
         return flight_cli.run(args)
