@@ -80,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-ms", type=float, default=0.6, metavar="MS",
                    help="upper bound of the adaptive busy-wait before each release "
                    "(default 0.6; 0 = never spin)")
+    p.add_argument("--monitor", default=None, metavar="udpout:HOST:PORT",
+                   help="copy the vehicle's downlink, as released to the ground (delayed, after loss and "
+                   "duplication), to a second ground station (QGroundControl, MAVProxy) watching the flight; "
+                   "udpin:HOST:PORT binds and answers whoever sends first")
+    p.add_argument("--monitor-commands", action="store_true",
+                   help="forward what the monitor sends to the vehicle (through the uplink's impairments); "
+                   "by default it is dropped and counted in the statistics")
     p.add_argument("--links", type=int, default=1, metavar="N",
                    help=f"run N independent links (1..{MAX_LINKS}, default 1) in this process: link K "
                    "(0-based) uses the --ground and --vehicle ports + K, seed --seed + K and, with "
@@ -140,6 +147,8 @@ def _config(args: argparse.Namespace) -> LinkConfig:
         spin_ms=args.spin_ms,
         blackouts=tuple(parse_blackout(b) for b in args.blackout),
         blackout_direction=args.blackout_direction,
+        monitor=parse_endpoint(args.monitor, "monitor") if args.monitor else None,
+        monitor_commands=args.monitor_commands,
     )
     cfg.validate()
     return cfg

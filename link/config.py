@@ -224,6 +224,13 @@ class LinkConfig:
         a blackout by hand as well.
     blackout_direction : str
         ``both``, ``uplink`` or ``downlink``.
+    monitor : Endpoint or None
+        A second ground station (QGroundControl, MAVProxy) that gets a copy of every downlink
+        datagram as it is released to the ground (delayed, after loss and duplication: what the
+        ground sees); ``udpout`` sends to a fixed address, ``udpin`` binds and learns it.
+    monitor_commands : bool
+        Forward what the monitor sends to the vehicle (through the uplink's impairments, like the
+        ground's); by default it is dropped and counted.
     """
 
     ground: Endpoint
@@ -240,6 +247,8 @@ class LinkConfig:
     spin_ms: float = 0.6
     blackouts: tuple[tuple[float, float], ...] = ()
     blackout_direction: str = "both"
+    monitor: Endpoint | None = None
+    monitor_commands: bool = False
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` if any setting is out of range."""
@@ -258,12 +267,19 @@ class LinkConfig:
             same = (self.vehicle.ip, self.vehicle.port) == (self.ground.ip, self.ground.port)
             if same and self.ground.port != 0:
                 raise ConfigError("--ground and --vehicle cannot bind the same address")
+        if self.monitor is not None:
+            for ep, what in ((self.ground, "--ground"), (self.vehicle, "--vehicle")):
+                if (ep.ip, ep.port) == (self.monitor.ip, self.monitor.port) and ep.port != 0:
+                    raise ConfigError(f"--monitor {self.monitor} is the address of {what}")
+        elif self.monitor_commands:
+            raise ConfigError("--monitor-commands needs --monitor")
 
     def to_dict(self) -> dict[str, Any]:
         """Return all settings as a JSON-serialisable dictionary."""
         out = asdict(self)
         out["ground"] = str(self.ground)
         out["vehicle"] = str(self.vehicle)
+        out["monitor"] = str(self.monitor) if self.monitor is not None else None
         return out
 
 
@@ -286,7 +302,7 @@ def numbered_path(path: str, number: int) -> str:
 def replicate_links(cfg: LinkConfig, count: int) -> list[LinkConfig]:
     """Configurations of ``--links count`` independent links derived from *cfg*.
 
-    Link ``k`` (0-based) uses the ground and vehicle ports ``+ k`` (a ``udpin`` port 0
+    Link ``k`` (0-based) uses the ground, vehicle (and monitor) ports ``+ k`` (a ``udpin`` port 0
     stays 0: every link gets its own free port), seed ``cfg.seed + k`` and, for
     ``count > 1``, the stats file :func:`numbered_path` ``(cfg.stats_json, k + 1)``.
     ``count == 1`` returns ``[cfg]`` unchanged.
@@ -300,8 +316,8 @@ def replicate_links(cfg: LinkConfig, count: int) -> list[LinkConfig]:
     check_link_count(count)
     if count == 1:
         return [cfg]
-    for ep, what in ((cfg.ground, "ground"), (cfg.vehicle, "vehicle")):
-        if ep.port and ep.port + count - 1 > 65535:
+    for ep, what in ((cfg.ground, "ground"), (cfg.vehicle, "vehicle"), (cfg.monitor, "monitor")):
+        if ep is not None and ep.port and ep.port + count - 1 > 65535:
             raise ConfigError(f"invalid --{what} {ep}: port {ep.port} + {count - 1} exceeds 65535 "
                               f"with --links {count}")
     if _ranges_overlap(cfg.ground, cfg.vehicle, count):
@@ -312,6 +328,7 @@ def replicate_links(cfg: LinkConfig, count: int) -> list[LinkConfig]:
             cfg,
             ground=_shifted(cfg.ground, k),
             vehicle=_shifted(cfg.vehicle, k),
+            monitor=_shifted(cfg.monitor, k) if cfg.monitor is not None else None,
             seed=cfg.seed + k,
             stats_json=numbered_path(cfg.stats_json, k + 1) if cfg.stats_json else None,
         )

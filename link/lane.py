@@ -43,7 +43,7 @@ class Lane:
     __slots__ = (
         "name", "cfg", "random", "fifo", "sock", "dest", "stats", "heap", "delay",
         "jitter", "loss", "duplicate", "last_release", "seq_in", "order", "max_seq_out",
-        "decoder",
+        "decoder", "mirror_sock", "mirror_dest", "mirror_out", "mirror_errors",
     )
 
     def __init__(
@@ -72,6 +72,11 @@ class Lane:
         self.order = 0
         self.max_seq_out = -1
         self.decoder: MessageCounter | None = None
+        #: a second ground station's copy of every release (``link --monitor``): socket and address
+        self.mirror_sock: socket.socket | None = None
+        self.mirror_dest: Address | None = None
+        self.mirror_out = 0
+        self.mirror_errors = 0
 
     def ingest(self, data: bytes, stamp: float) -> None:
         """Apply loss/jitter/duplication to one arrived datagram and queue it.
@@ -136,6 +141,12 @@ class Lane:
         sendto = self.sock.sendto
         while heap and heap[0][0] <= now:
             release, _order, seq, stamp, data = heapq.heappop(heap)
+            if self.mirror_dest is not None:  # the monitor sees what the ground is sent, when it is sent
+                try:
+                    self.mirror_sock.sendto(data, self.mirror_dest)
+                    self.mirror_out += 1
+                except OSError:
+                    self.mirror_errors += 1
             dest = self.dest
             if dest is None:
                 st.no_destination += 1

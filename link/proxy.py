@@ -183,6 +183,8 @@ class LinkProxy:
         self._blackout_windows: list[tuple[float, float]] = []
         self._blackout_dropped = {"uplink": 0, "downlink": 0}
         self._blackout_possible = bool(config.blackouts)
+        self.monitor_address: Endpoint | None = config.monitor
+        self._monitor_in = {"dropped": 0, "forwarded": 0, "socket_errors": 0}
 
     # ------------------------------------------------------------------ setup
     @property
@@ -217,9 +219,19 @@ class LinkProxy:
         except ConfigError:
             self.close()
             raise
+        msock = None
+        if cfg.monitor is not None:
+            try:
+                msock, self.monitor_address = self._open_side(cfg.monitor, "monitor")
+            except ConfigError:
+                self.close()
+                raise
         fifo = not cfg.reorder
         self.up = Lane("uplink", cfg.uplink, cfg.seed, fifo, vsock, _peer(cfg.vehicle))
         self.down = Lane("downlink", cfg.downlink, cfg.seed, fifo, gsock, _peer(cfg.ground))
+        if msock is not None:
+            self.down.mirror_sock = msock
+            self.down.mirror_dest = _peer(cfg.monitor)
         if cfg.decode:
             for lane in (self.up, self.down):
                 lane.decoder = MessageCounter(lane.stats.messages)
@@ -283,8 +295,10 @@ class LinkProxy:
 
     def ready_line(self) -> str:
         """The startup line (printed once the sockets are bound)."""
+        monitor = "" if self.monitor_address is None else (
+            f", monitor {self.monitor_address} (commands {'forwarded' if self.config.monitor_commands else 'dropped'})")
         return (f"link: ground {self.ground_address} <-> vehicle {self.vehicle_address}, "
-                f"{self.settings_text()}")
+                f"{self.settings_text()}{monitor}")
 
     def settings_text(self, seed: str | None = None) -> str:
         """The impairment part of the startup line (delays, then any extras and the seed).
@@ -340,13 +354,16 @@ class LinkProxy:
     def readers(self) -> list[tuple[socket.socket, Callable[[], None]]]:
         """This link's sockets, each with the call that drains it into its lane."""
         assert self.up is not None and self.down is not None
-        gsock, vsock = self._socks
+        gsock, vsock = self._socks[:2]
         learn_ground = self.config.ground.mode == "udpin"
         learn_vehicle = self.config.vehicle.mode == "udpin"
-        return [
+        out = [
             (gsock, partial(self._drain, gsock, self.up, self.down if learn_ground else None)),
             (vsock, partial(self._drain, vsock, self.down, self.up if learn_vehicle else None)),
         ]
+        if len(self._socks) > 2:
+            out.append((self._socks[2], partial(self._drain_monitor, self._socks[2])))
+        return out
 
     def service(self, now: float) -> float:
         """Release what is due on both lanes and queue housekeeping if its time has come.
@@ -448,6 +465,48 @@ class LinkProxy:
             if learner is not None:
                 learner.dest = addr
             lane.ingest(data, stamp)
+
+    def _drain_monitor(self, sock: socket.socket) -> None:
+        """Read up to :data:`RECV_BATCH` datagrams from the monitor: forward them up the uplink
+        (``--monitor-commands``) or drop and count them; a ``udpin`` monitor is answered at its address."""
+        assert self.up is not None and self.down is not None
+        learn = self.config.monitor is not None and self.config.monitor.mode == "udpin"
+        forward = self.config.monitor_commands
+        counts = self._monitor_in
+        for _ in range(RECV_BATCH):
+            try:
+                data, addr = sock.recvfrom(RECV_BUFSIZE)
+            except BlockingIOError:
+                return
+            except OSError:  # e.g. ICMP port unreachable: nobody listens at the monitor's address yet
+                counts["socket_errors"] += 1
+                continue
+            if learn:
+                self.down.mirror_dest = addr
+            now = time.monotonic()
+            if not forward:
+                counts["dropped"] += 1
+                continue
+            if self._blackout_possible and self._blacked_out(self.up, now):
+                self._blackout_dropped["uplink"] += 1
+                continue
+            counts["forwarded"] += 1
+            self.up.ingest(data, now)
+
+    def monitor_stats(self) -> dict[str, Any] | None:
+        """The monitor's counters (None without ``--monitor``)."""
+        if self.config.monitor is None or self.down is None:
+            return None
+        return {
+            "endpoint": str(self.monitor_address),
+            "commands": "forwarded" if self.config.monitor_commands else "dropped",
+            "packets_out": self.down.mirror_out,
+            "send_errors": self.down.mirror_errors,
+            "packets_in": self._monitor_in["dropped"] + self._monitor_in["forwarded"],
+            "commands_dropped": self._monitor_in["dropped"],
+            "commands_forwarded": self._monitor_in["forwarded"],
+            "receive_errors": self._monitor_in["socket_errors"],
+        }
 
     # ------------------------------------------------------------------ idle work
     def _queue_housekeeping(self, now: float) -> None:
@@ -569,6 +628,7 @@ class LinkProxy:
                 "active_by_signal": self._blackout_manual,
                 "dropped": dict(self._blackout_dropped),
             },
+            "monitor": self.monitor_stats(),
             "cpu": {
                 "user_s": round(cpu.user - self._cpu0.user, 3),
                 "system_s": round(cpu.system - self._cpu0.system, 3),
@@ -604,6 +664,11 @@ class LinkProxy:
                 )
                 self._log(f"{self.label}: {self.up.stats.final_line()}")
                 self._log(f"{self.label}: {self.down.stats.final_line()}")
+                monitor = self.monitor_stats()
+                if monitor is not None:
+                    self._log(f"{self.label}: monitor {monitor['endpoint']}: {monitor['packets_out']} datagrams out, "
+                              f"{monitor['packets_in']} in ({monitor['commands_dropped']} dropped, "
+                              f"{monitor['commands_forwarded']} forwarded)")
             if self.config.stats_json:
                 try:
                     write_json_atomic(self.config.stats_json, self.stats_doc(final=True))
