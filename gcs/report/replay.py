@@ -40,7 +40,7 @@ MISSIONS = ("auto", "paper", "none")
 #: Messages decoded (the others are skipped by their id without decoding).
 _WANTED = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
            mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
-           mavlink.MAVLINK_MSG_ID_STATUSTEXT}
+           mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_TIMESYNC}
 #: Plausible tlog stamps: 2001 .. 2100 [µs].
 _STAMP_RANGE = (978_307_200 * 10**6, 4_102_444_800 * 10**6)
 #: A flight is the paper's mission (``--mission auto``) when, on one axis at least, its displacement from the
@@ -76,6 +76,8 @@ class TlogFlight:
     statustexts : list of (float, str)
     frames : int
         Frames read; ``skipped_bytes`` bytes were not frames.
+    round_trip_s : float or None
+        Median round trip of the TIMESYNC requests the ground station logged and the answers it logged [s].
     """
 
     sysid: int
@@ -87,6 +89,7 @@ class TlogFlight:
     statustexts: list = field(default_factory=list)
     frames: int = 0
     skipped_bytes: int = 0
+    round_trip_s: float | None = None
 
 
 def _frame_length(buf: bytes, i: int) -> int | None:
@@ -172,6 +175,8 @@ def read_tlog(path: str | Path) -> TlogFlight:
     pos, att, sp, hb, texts = [], [], [], [], []
     frames, covered, last_end = 0, 0, 0
     pending: list[tuple[float, object]] = []  # vehicle messages seen before its first HEARTBEAT
+    timesync: dict[int, float] = {}  # ts1 of a request -> when it was logged
+    rtts: list[float] = []
     for stamp, msg_id, frame, offset in iter_frames(data):
         frames += 1
         covered += 8 + len(frame)
@@ -184,6 +189,12 @@ def read_tlog(path: str | Path) -> TlogFlight:
             msgs = []
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
+                continue
+            if msg.get_type() == "TIMESYNC":
+                if msg.tc1 == 0:
+                    timesync[msg.ts1] = stamp
+                elif msg.ts1 in timesync and sysid is not None and msg.get_srcSystem() == sysid:
+                    rtts.append(stamp - timesync[msg.ts1])
                 continue
             if sysid is None and msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS \
                     and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
@@ -203,7 +214,7 @@ def read_tlog(path: str | Path) -> TlogFlight:
         raise TlogError(f"vehicle {sysid} sent no LOCAL_POSITION_NED or no ATTITUDE: nothing to replay")
     return TlogFlight(sysid, autopilot, np.array(pos, float), np.array(att, float),
                       np.array(sp, float).reshape(-1, 6), np.array(hb, float), texts, frames,
-                      max(0, last_end - covered))
+                      max(0, last_end - covered), float(np.median(rtts)) if rtts else None)
 
 
 def _take(msg, stamp: float, sysid: int, pos: list, att: list, sp: list, hb: list, texts: list) -> None:  # noqa: ANN001
@@ -302,14 +313,71 @@ def _tick_period(sent: np.ndarray) -> float:
     return 1.0 / round(rate) if abs(rate - round(rate)) < 0.02 * rate else period
 
 
-def _grid_start(sent: np.ndarray, period: float) -> float:
-    """Time 0 of a fixed-rate loop (tick n due at t0 + n period, late ones skipped) from its send times [s].
+def _phase_edge(values: np.ndarray, period: float, bins: int = 200, floor: float = 0.02) -> float:
+    """The lower edge, modulo ``period``, of the crowd of ``values`` just after one phase.
 
-    Each setpoint leaves after its slot (lateness plus the tick's computation): t0 is the earliest of
-    ``sent_k - n_k period``, n_k the slot nearest to it.
+    Ticks leave just after their slot: the phases of their times crowd just after the slots' phase, and
+    the few very late ones spread over the rest of the period.  The edge is the lowest phase below the
+    densest bin whose bins all hold at least ``floor`` of that bin's count; the earliest value there.
     """
-    n = np.round((sent - sent[0]) / period)
-    return float(np.min(sent - n * period))
+    phase = np.mod(values, period)
+    counts, edges = np.histogram(phase, bins=bins, range=(0.0, period))
+    mode = int(np.argmax(counts))
+    k = mode
+    for _ in range(bins - 1):
+        below = (k - 1) % bins
+        if counts[below] < floor * counts[mode]:
+            break
+        k = below
+    rel = np.mod(phase - edges[k], period)  # from the edge bin's start, wrapping
+    span = np.mod(edges[mode + 1] - edges[k], period) or period
+    inside = rel[rel <= span]
+    return float(np.mod(edges[k] + (np.min(inside) if len(inside) else 0.0), period))
+
+
+def _grid_start(sent: np.ndarray, period: float) -> float:
+    """Time 0 of a fixed-rate loop (tick n due at t0 + n period; a tick later than a period skips slots)
+    from its send times [s], to within the loop's shortest lateness: the newest instant at the lower
+    edge of the send phases (:func:`_phase_edge`) not after the first send."""
+    edge = _phase_edge(sent - sent[0], period)
+    return float(sent[0] - np.mod(-edge, period))
+
+
+def _yaw_ticks(cmd: np.ndarray, t_rough: np.ndarray, mission: LemniscateMission, horizon: float,
+               min_rate: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """The exact mission times of the ticks whose yaw setpoint is the heading psi_d(t + horizon) of eq. (17).
+
+    ``gcs fly`` sends the desired heading ``horizon`` ahead (``yaw_mode`` desired); where psi_d changes
+    faster than ``min_rate`` [rad/s] its inverse gives the tick's own time to the float32 precision of the
+    quaternion (about a microsecond).
+
+    Returns
+    -------
+    index : numpy.ndarray
+        Rows of ``cmd`` solved.
+    t : numpy.ndarray
+        Their mission times [s].
+    """
+    idx, out = [], []
+    lo, hi = mission.start_s + 0.2, mission.end_s - 0.2
+    for k in np.flatnonzero((t_rough + horizon > lo) & (t_rough + horizon < hi)):
+        s = float(t_rough[k] + horizon)
+        d = mission.derivatives(s, order=1)
+        if abs(d[1][3]) < min_rate:
+            continue
+        yaw = unwrap_to(float(cmd[k, 3]), d[0][3])
+        for _ in range(4):
+            d = mission.derivatives(s, order=1)
+            if abs(d[1][3]) < min_rate:
+                break
+            step = (d[0][3] - yaw) / d[1][3]
+            s -= step
+            if abs(step) < 1e-9:
+                break
+        if abs(s - (t_rough[k] + horizon)) < 0.02:  # (a yaw the law did not send: left out)
+            idx.append(int(k))
+            out.append(s - horizon)
+    return np.array(idx, dtype=int), np.array(out, dtype=float)
 
 
 def _before_gap(flight: TlogFlight, first_wall: float, look_back_s: float = 0.5) -> float:
@@ -412,7 +480,7 @@ def replay_flight(flight: TlogFlight, mission_mode: str = "auto", tau: float = 0
     ih = _latest(hb[:, 0], rows_wall, strict=False) if len(hb) else np.full(len(rows_wall), -1)
 
     def build(t0_wall: float, origin: tuple[float, float, float] | None) -> np.ndarray:
-        t = rows_wall - t0_wall
+        t = rows_wall - t0_wall if tick_t is None else tick_t
         t_meas = taken[ip] - t0_wall
         if origin is not None:
             desired = _desired(replace(base_mission, origin=origin), t_meas)
@@ -432,7 +500,14 @@ def replay_flight(flight: TlogFlight, mission_mode: str = "auto", tau: float = 0
 
     origin = _state_at(flight, origin_wall, yaw_u)
     mission = replace(base_mission, origin=origin) if origin is not None else None
-    if cmd is None and mission is not None and mission_mode != "none":
+    tick_t = None
+    horizon_from = "--tau" if tau > 0 else "none given"
+    if cmd is not None and mission is not None and mission_mode != "none":
+        t0, tick_t, horizon, how = _clock_from_yaw(flight, rows_wall, cmd, ip, ia, t0, mission, tau, period)
+        if horizon is not None:
+            time_from = "the ticks' yaw setpoints psi_d(t + h) and the telemetry each tick read"
+            tau, horizon_from = horizon, how
+    elif cmd is None and mission is not None and mission_mode != "none":
         t0 = _search_start(flight, taken, ip, t0, mission)
         time_from += " + the best-fitting start within 3 s"
     series = build(t0, origin if mission_mode != "none" else None)
@@ -450,7 +525,63 @@ def replay_flight(flight: TlogFlight, mission_mode: str = "auto", tau: float = 0
         series[:, [col["x_d"], col["y_d"], col["z_d"], col["psi_d"]]] = np.nan
     summary = _summary(flight, series, mission if is_paper else None, tau, correlation, mission_mode,
                        time_from, t0, period, cmd is not None)
+    summary["horizon_from"] = horizon_from
     return Replay(series, summary, mission if is_paper else None)
+
+
+def _clock_from_yaw(flight: TlogFlight, rows_wall: np.ndarray, cmd: np.ndarray, ip: np.ndarray, ia: np.ndarray,
+                    t0: float, mission: LemniscateMission, tau: float,
+                    period: float) -> tuple[float, np.ndarray, float | None, str]:
+    """Mission time 0 on the tlog's clock, each tick's mission time and the horizon, from the yaw setpoints.
+
+    A tick sends psi_d(t_k + h): solving gives t_k + h.  Ticks are due every period and run late by
+    less than one, so ``(t_k + h) - n_k period`` is h plus the tick's lateness: its minimum over the
+    flight is h to within the shortest lateness (tens of microseconds).  ``tau`` (``--tau``) is taken
+    for h when it agrees with that to 0.3 ms (a ``--measure-delay`` flight flies its measured
+    round trip instead).  A tick at t_k read all the telemetry logged before it and none after, so t0
+    is at least ``logged - t_k`` for the newest position and attitude each tick read; the largest of
+    these is t0 to within the shortest gap between a message and a tick (microseconds).
+
+    Returns
+    -------
+    t0 : float
+        [s, tlog clock] (the one given when the yaw setpoints do not solve: another yaw mode).
+    t : numpy.ndarray
+        Every tick's mission time [s] (the solved ones exact, the others their send time less the median
+        send delay of the solved ones).
+    horizon : float or None
+        h [s], None when not solved.
+    how : str
+        Where h came from.
+    """
+    t_rough = rows_wall - t0
+    k, s_plus = _yaw_ticks(cmd, t_rough, mission, tau or 0.1)
+    if len(k) < 20:
+        return t0, t_rough, None, "not solved"
+    s_plus = s_plus + (tau or 0.1)  # t_k + h
+    # t_k = n_k period + lateness: the phases of t_k + h crowd just after h's phase; its whole periods are
+    # those of the guess (--tau, else the TIMESYNC round trip, which --measure-delay flies)
+    guess = tau or _round_trip(flight) or 0.1
+    edge = _phase_edge(s_plus, period)
+    h_grid = edge + period * round((guess - edge) / period)
+    if tau > 0 and -2e-4 <= h_grid - tau <= 3e-4:
+        horizon, how = tau, "--tau, as the yaw setpoints show"
+    else:
+        horizon, how = h_grid, "the yaw setpoints against the tick grid"
+    t_exact = s_plus - horizon
+    read = np.maximum(flight.position[ip[k], 0], flight.attitude[ia[k], 0])
+    t0_new = float(np.max(read - t_exact))
+    send_delay = rows_wall[k] - t0_new - t_exact
+    if np.min(send_delay) < -1e-4 or abs(t0_new - t0) > 0.05:  # not this ground station's clock: keep the grid
+        return t0, t_rough, None, "not solved"
+    t = rows_wall - t0_new - float(np.median(send_delay))
+    t[k] = t_exact
+    return t0_new, t, horizon, how
+
+
+def _round_trip(flight: TlogFlight) -> float | None:
+    """Median TIMESYNC round trip of the ground station that wrote the tlog [s] (None without answers)."""
+    return flight.round_trip_s
 
 
 def _in_window(t: np.ndarray, mission: LemniscateMission) -> np.ndarray:
