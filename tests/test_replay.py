@@ -104,9 +104,15 @@ def test_sample_times_take_the_fastest_transit() -> None:
 
 @pytest.mark.process
 @pytest.mark.realtime
-def test_replay_of_a_demo_reproduces_its_metrics_within_one_percent(tmp_path: Path) -> None:
+@pytest.mark.parametrize("response, rel", [
+    ("ardupilot", 0.01),  # an autopilot's attitude lag: centimetres of error, replayed to 0.01 %
+    # eq. (3) itself: a few tenths of a millimetre of error, where the ~17 us the replayed clock may lie
+    # behind the ground station's (docs/replay-and-monitor.md) are 1-2.5 % of it
+    ("paper", 0.03),
+])
+def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str, rel: float) -> None:
     out = tmp_path / "demo"
-    proc = run_demo(out, "--duration", "20", "--no-offline", timeout=240)
+    proc = run_demo(out, "--duration", "20", "--no-offline", "--attitude-response", response, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     flown = json.loads((out / "summary.json").read_text())
     replayed_dir = tmp_path / "replay"
@@ -114,7 +120,9 @@ def test_replay_of_a_demo_reproduces_its_metrics_within_one_percent(tmp_path: Pa
     assert proc.returncode == 0, proc.stderr
     replayed = json.loads((replayed_dir / "summary.json").read_text())
     assert replayed["mission"] == "paper"  # detected
-    for key in ("rms_position_error_m", "max_position_error_m", "max_tilt_deg"):
-        assert replayed[key] == pytest.approx(flown[key], rel=0.01), (key, flown[key], replayed[key])
+    assert replayed["horizon_from"].startswith("--tau")  # the setpoints agree with the horizon flown
+    for key in ("rms_position_error_m", "max_position_error_m"):
+        assert replayed[key] == pytest.approx(flown[key], rel=rel), (key, flown[key], replayed[key])
+    assert replayed["max_tilt_deg"] == pytest.approx(flown["max_tilt_deg"], rel=1e-6)
     for name in ("fig3.png", "fig4.png", "fig5.png", "flight.png", "timeseries.csv"):
         assert (replayed_dir / name).exists(), name
