@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from gcs.cli import main
-from gcs.report.replay import REPLAY_COLUMNS, TlogError, read_tlog, replay_flight, sample_times
+from gcs.report.replay import REPLAY_COLUMNS, TlogError, iter_frames, read_tlog, replay_flight, sample_times
 from tests.support import run_demo, run_module
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -126,3 +126,20 @@ def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str, 
     assert replayed["max_tilt_deg"] == pytest.approx(flown["max_tilt_deg"], rel=1e-6)
     for name in ("fig3.png", "fig4.png", "fig5.png", "flight.png", "timeseries.csv"):
         assert (replayed_dir / name).exists(), name
+
+
+@pytest.mark.unit
+def test_a_second_ground_stations_log_without_setpoints_is_placed_by_its_best_fit(tmp_path: Path) -> None:
+    # what a monitor's log holds of the same flight: the downlink only (the setpoints taken out)
+    data = ARDUPILOT_CUT.read_bytes()
+    kept = bytearray()
+    for _stamp, msg_id, frame, offset in iter_frames(data):
+        if msg_id != 82:  # SET_ATTITUDE_TARGET
+            kept += data[offset:offset + 8 + len(frame)]
+    downlink = tmp_path / "monitor.tlog"
+    downlink.write_bytes(bytes(kept))
+    replay = replay_flight(read_tlog(downlink), "paper", 0.1)
+    summary = replay.summary
+    assert summary["rows"] == "positions received" and summary["mission_time_zero"]["from"].startswith("arming")
+    assert summary["rms_position_error_m"] == pytest.approx(ARDUPILOT_CUT_GCS["rms_position_error_m"], rel=0.1)
+    assert summary["max_tilt_deg"] == pytest.approx(ARDUPILOT_CUT_GCS["max_tilt_deg"], rel=0.01)

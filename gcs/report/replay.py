@@ -590,20 +590,25 @@ def _in_window(t: np.ndarray, mission: LemniscateMission) -> np.ndarray:
 
 def _search_start(flight: TlogFlight, taken: np.ndarray, ip: np.ndarray, t0: float,
                   mission: LemniscateMission) -> float:
-    """Mission time 0 within 3 s after ``t0`` [s] that makes the tracking error in the window smallest."""
+    """Mission time 0 within 3 s after ``t0`` [s] that makes the tracking error in the window smallest
+    (10 ms, then 0.2 ms, then 10 us steps)."""
     grid = np.arange(-1.0, mission.duration_s + 4.0, 0.002)
     desired = _desired(mission, grid)
     pos = flight.position[ip][:, 2:5]
-    best, best_t0 = math.inf, t0
-    for shift in np.arange(0.0, 3.0, 0.01):
-        tm = taken[ip] - (t0 + shift)
+    def cost(start: float) -> float:
+        tm = taken[ip] - start
         m = (tm >= mission.start_s) & (tm <= mission.end_s)
         if not m.any():
-            continue
+            return math.inf
         d = np.column_stack([np.interp(tm[m], grid, desired[:, j]) for j in range(3)])
-        err = float(np.mean(np.sum((d - pos[m]) ** 2, axis=1)))
-        if err < best:
-            best, best_t0 = err, t0 + shift
+        return float(np.mean(np.sum((d - pos[m]) ** 2, axis=1)))
+
+    best_t0 = t0
+    for lo, hi, step in ((0.0, 3.0, 0.01), (-0.01, 0.01, 2e-4), (-2e-4, 2e-4, 1e-5)):  # coarse to fine
+        centre = best_t0
+        shifts = np.arange(lo, hi + step / 2, step)
+        costs = [cost(centre + sh) for sh in shifts]
+        best_t0 = centre + float(shifts[int(np.argmin(costs))])
     return best_t0
 
 
