@@ -25,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "the flown path follows it (default auto)",
     )
     replay.add_argument("--tau", type=nonnegative_float, default=0.0,
-                        help="the ground station's prediction horizon [s], reported and used by the figures")
+                        help="the horizon the ground station flew with [s] (its summary's horizon_s): taken when its yaw "
+                        "setpoints agree with it, else the one they show; reported and used by the figures")
     replay.add_argument("--no-figures", action="store_true", help="skip the figures")
 
 

@@ -14,7 +14,8 @@ maps it) and, when the flight is the Section 5 mission, the desired state at tha
 
 How the mission is placed (as :meth:`gcs.flight.mission.MissionFlight.prepare` places it): its origin
 is the vehicle's (x, y, heading) when it was armed and the ground station started the mission; its
-time 0 is the first setpoint with thrust after the idle (zero-thrust) ones.  Without setpoints (a
+time 0 is that of the tick grid of the setpoints with thrust, refined to microseconds by their yaw
+(``gcs fly`` sends the heading psi_d(t + h)) and the telemetry each tick read.  Without setpoints (a
 second ground station's log) time 0 is searched within 3 s after arming for the smallest tracking error.
 """
 
@@ -438,8 +439,9 @@ def replay_flight(flight: TlogFlight, mission_mode: str = "auto", tau: float = 0
         ``auto`` (the paper's mission when the flown path follows it on one axis, :data:`PAPER_CORRELATION`),
         ``paper`` or ``none`` (no tracking errors).
     tau : float
-        The ground station's prediction horizon [s] (reported, and the figures' horizon; a tlog holds no
-        prediction).
+        The horizon the ground station flew with [s] (0: unknown): taken when its yaw setpoints agree with
+        it, else the one they show (:func:`_clock_from_yaw`); reported, and the figures' horizon (a tlog
+        holds no prediction).
     base_mission : LemniscateMission or None
         The mission's timing (default: the paper's); its origin is found in the tlog.
 
