@@ -24,9 +24,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="paper: score the tracking against the Section 5 mission; none: no tracking errors; auto: paper when "
         "the flown path follows it (default auto)",
     )
-    replay.add_argument("--tau", type=nonnegative_float, default=0.0,
-                        help="the horizon the ground station flew with [s] (its summary's horizon_s): taken when its yaw "
-                        "setpoints agree with it, else the one they show; reported and used by the figures")
+    replay.add_argument("--tau", type=nonnegative_float, default=0.0, metavar="S",
+                        help="the horizon the ground station flew with [s] (its summary's horizon_s): taken when "
+                        "its yaw setpoints agree with it, else the one they show; reported and used by the figures")
     replay.add_argument("--no-figures", action="store_true", help="skip the figures")
 
 
