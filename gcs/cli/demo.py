@@ -288,6 +288,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),
+        ("--live", getattr(args, "live", None)),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]

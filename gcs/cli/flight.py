@@ -148,6 +148,9 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         help="beyond the paper: horizon = measured TIMESYNC round trip (uplink + downlink)",
     )
     p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve a read-only live page of the flight on http://127.0.0.1:PORT/ (default port 8765; "
+                   "0 = any free port, printed)")
     p.add_argument(
         "--laps",
         type=positive_int,
@@ -273,6 +276,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),
         quiet=args.quiet,
+        live_port=args.live,
     )
 
 

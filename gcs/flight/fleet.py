@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, mavlink, readable_clients
 from gcs.flight.mission import (
     FLIGHT_COLUMNS,
@@ -148,7 +149,10 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
     stop: _StopRequest | None = None
     skipped = [0] * len(flights)
     cpu0 = None
+    live = None
     try:
+        live = start_live(flights, lead.live_port, lambda text: None if lead.quiet else print(
+            f"gcs: {text}", file=sys.stderr, flush=True))
         errors = _prepare_all(flights)
         if errors:
             with ThreadPoolExecutor(max_workers=len(flights)) as pool:
@@ -197,6 +201,8 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
         with ThreadPoolExecutor(max_workers=len(flights)) as pool:
             list(pool.map(MissionFlight.wind_down, flights))
     finally:
+        if live is not None:
+            live.stop()
         if stop is not None:
             stop.restore()
         for flight in flights:

@@ -33,6 +33,7 @@ from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
 from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss
+from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.report.metrics import COLUMNS, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
@@ -109,6 +110,9 @@ class FlightConfig:
         Set the autopilot's own link-loss failsafe to land before take-off (else refuse to fly without it).
     restore_failsafe : bool
         Put the failsafe parameters back to their previous values after landing.
+    live_port : int or None
+        Serve the read-only live page on 127.0.0.1:PORT (0: any free port) during the flight
+        (:mod:`gcs.flight.live`); None: no page.
     """
 
     connect: str = "udpout:127.0.0.1:14550"
@@ -137,6 +141,7 @@ class FlightConfig:
     landing_timeout_s: float = 90.0
     set_failsafe: bool = True
     restore_failsafe: bool = False
+    live_port: int | None = None
 
     def __post_init__(self) -> None:
         if self.on_link_loss not in LINK_LOSS_ACTIONS:
@@ -738,6 +743,10 @@ class MissionFlight:
         self.closed = False
         #: The whole time series (FLIGHT_COLUMNS), read back by :meth:`results`.
         self.series = np.empty((0, len(FLIGHT_COLUMNS)))
+        #: The live page's feed (gcs.flight.live.start_live sets it): one append per tick, never waits.
+        self.live = None
+        self.live_label = ""
+        self._live_next = 0.0
 
     def say(self, text: str) -> None:
         """A progress line (unless quiet), prefixed with the vehicle's label."""
@@ -966,7 +975,21 @@ class MissionFlight:
         if t <= self.config.identify_window_s[1] + 1.0:
             self.rows.append(row)
         self.series_file.write(",".join(f"{v:.9g}" for v in row) + "\n")
+        if self.live is not None:
+            self._feed_live(t, row, tilt, age)
         return tilt, desired_meas
+
+    def _feed_live(self, t: float, row: tuple, tilt: float, age: float) -> None:
+        """The live page's sample of this tick (and, ten times a second, the vehicle's status)."""
+        err = math.dist(row[1:4], row[5:8])
+        self.live.append(self.live_label, (t, *row[1:4], *row[5:8], *row[9:12], err, tilt))
+        if t >= self._live_next:
+            tel, rtts = self.client.telemetry, self.client.rtt_samples
+            mode = self.profile.mode_name(tel.custom_mode or 0) if self.profile is not None else tel.custom_mode
+            self.live.set_status(self.live_label, {"mode": mode, "armed": tel.armed, "late_ticks": self.late_ticks,
+                                                   "rtt_ms": rtts[-1] * 1000 if rtts else None,
+                                                   "telemetry_age_ms": age * 1000})
+            self._live_next = t + 0.1
 
     def _tilted_over(self, t: float, tilt: float) -> bool:
         """True (mission over) past :data:`CRASH_TILT_DEG` of measured tilt [deg]."""
@@ -1131,7 +1154,9 @@ def _fly_once(config: FlightConfig) -> dict:
     stop: _StopRequest | None = None
     clock: TickClock | None = None
     cpu0 = None
+    live = None
     try:
+        live = start_live([flight], config.live_port, flight.say)
         flight.prepare()
         with frozen_heap():  # (its one full collection before the clock starts)
             t0 = time.monotonic()
@@ -1155,5 +1180,7 @@ def _fly_once(config: FlightConfig) -> dict:
     finally:
         if stop is not None:
             stop.restore()
+        if live is not None:
+            live.stop()
         flight.close()
     return flight.results(clock.skipped if clock is not None else 0, cpu0)

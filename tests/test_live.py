@@ -1,0 +1,96 @@
+"""``gcs fly --live``: the read-only page and its data endpoint (gcs.flight.live).
+
+The page's JavaScript is not run here (no browser in these tests): the data it draws is fetched with
+urllib, from a feed filled in-process and from a real flight of the three processes.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from gcs.flight.live import SAMPLE_COLUMNS, LiveFeed, LiveServer
+from tests.support import free_udp_port, running, start_fly, start_link, start_sitl
+
+
+def _get(url: str) -> bytes:
+    with urllib.request.urlopen(url, timeout=5) as reply:  # noqa: S310 - 127.0.0.1 only
+        return reply.read()
+
+
+@pytest.mark.unit
+def test_feed_and_server_give_new_samples_only_and_stay_bounded() -> None:
+    feed = LiveFeed(maxlen=50)
+    feed.add_vehicle("vehicle 1")
+    server = LiveServer(feed, 0).start()
+    try:
+        assert server.url.startswith("http://127.0.0.1:")
+        page = _get(server.url).decode()
+        assert "<canvas" in page and "/data?since=" in page and "http" not in page.split("<script>")[1]
+        for k in range(120):
+            feed.append("vehicle 1", (k * 0.01, 0.0, 0.0, -1.0, 0.0, 0.0, -1.0, 0.0, 0.0, -1.0, 0.0, float("nan")))
+        feed.set_status("vehicle 1", {"mode": "GUIDED_NOGPS", "armed": True})
+        doc = json.loads(_get(server.url + "data?since=0"))
+        assert doc["columns"] == list(SAMPLE_COLUMNS)
+        rows = doc["vehicles"]["vehicle 1"]["samples"]
+        assert len(rows) == 50 and rows[-1][0] == doc["seq"] == 120  # bounded: the newest 50
+        assert rows[-1][-1] is None  # NaN travels as null (JSON has no NaN)
+        assert doc["vehicles"]["vehicle 1"]["status"] == {"mode": "GUIDED_NOGPS", "armed": True}
+        again = json.loads(_get(server.url + f"data?since={doc['seq']}"))
+        assert again["vehicles"]["vehicle 1"]["samples"] == [] and again["seq"] == 120
+        assert _get(server.url + "health") == b"ok"
+    finally:
+        server.stop()
+
+
+@pytest.mark.unit
+def test_a_busy_port_is_a_one_line_error() -> None:
+    feed = LiveFeed()
+    first = LiveServer(feed, 0)
+    try:
+        with pytest.raises(ValueError, match="cannot listen on 127.0.0.1"):
+            LiveServer(feed, first.port)
+    finally:
+        first.httpd.server_close()
+
+
+@pytest.mark.process
+@pytest.mark.realtime
+def test_live_page_follows_a_flight_at_10_hz(tmp_path: Path) -> None:
+    sitl = start_sitl(autopilot="ardupilot")
+    ground_port = free_udp_port()
+    link = start_link(ground_port, sitl.port, "--uplink-delay", "0.1")
+    out = tmp_path / "fly"
+    with running(sitl, link):
+        fly = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--duration", "12", "--live", "0")
+        with running(fly):
+            line = fly.wait_line(lambda ln: "live page on http://127.0.0.1:" in ln, 30.0)[1]
+            url = re.search(r"http://127\.0\.0\.1:\d+/", line).group(0)
+            seq, polls, samples, statuses = 0, 0, 0, []
+            end = time.monotonic() + 40.0
+            while fly.alive() and time.monotonic() < end:
+                try:
+                    doc = json.loads(_get(url + f"data?since={seq}"))
+                except OSError:  # (the page closes when the flight has landed)
+                    break
+                vehicle = doc["vehicles"]["vehicle 1"]
+                samples += len(vehicle["samples"])
+                if vehicle["samples"]:
+                    assert vehicle["samples"][0][0] > seq  # only new ones
+                seq = doc["seq"]
+                statuses.append(vehicle["status"])
+                polls += 1
+                time.sleep(0.1)
+            assert fly.wait(60.0) == 0, fly.text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bounded"] is True
+    assert samples >= 0.9 * summary["setpoints_sent"]  # every tick's sample reached the page
+    assert any(s.get("mode") == "GUIDED_NOGPS" and s.get("armed") for s in statuses)
+    assert any(s.get("rtt_ms") and 90 < s["rtt_ms"] < 130 for s in statuses)
+    assert polls > 50
+    assert 95.0 < summary["achieved_rate_hz"] < 105.0  # the page did not slow the loop
