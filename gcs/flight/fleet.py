@@ -151,8 +151,7 @@ def run_fleet(configs: list[FlightConfig], out: Path) -> dict:
     cpu0 = None
     live = None
     try:
-        live = start_live(flights, lead.live_port, lambda text: None if lead.quiet else print(
-            f"gcs: {text}", file=sys.stderr, flush=True))
+        live = start_live(flights, lead.live_port)
         errors = _prepare_all(flights)
         if errors:
             with ThreadPoolExecutor(max_workers=len(flights)) as pool:

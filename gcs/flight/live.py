@@ -17,6 +17,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import sys
 import threading
 from collections import deque
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -211,8 +212,9 @@ poll();
 """
 
 
-def start_live(flights: list, port: int | None, say) -> LiveServer | None:  # noqa: ANN001
-    """Serve the page for these flights (``MissionFlight``s, their ``live`` set) if ``port`` is not None.
+def start_live(flights: list, port: int | None) -> LiveServer | None:
+    """Serve the page for these flights (``MissionFlight``s, their ``live`` set) if ``port`` is not None;
+    its address goes to stderr even with ``--quiet``.
 
     Returns
     -------
@@ -227,5 +229,5 @@ def start_live(flights: list, port: int | None, say) -> LiveServer | None:  # no
         feed.add_vehicle(label)
         flight.live, flight.live_label = feed, label
     server = LiveServer(feed, port).start()
-    say(f"live page on {server.url} (read-only)")
+    print(f"gcs: live page on {server.url} (read-only)", file=sys.stderr, flush=True)
     return server

@@ -1156,7 +1156,7 @@ def _fly_once(config: FlightConfig) -> dict:
     cpu0 = None
     live = None
     try:
-        live = start_live([flight], config.live_port, flight.say)
+        live = start_live([flight], config.live_port)
         flight.prepare()
         with frozen_heap():  # (its one full collection before the clock starts)
             t0 = time.monotonic()
