@@ -94,3 +94,61 @@ def test_live_page_follows_a_flight_at_10_hz(tmp_path: Path) -> None:
     assert any(s.get("rtt_ms") and 90 < s["rtt_ms"] < 130 for s in statuses)
     assert polls > 50
     assert 95.0 < summary["achieved_rate_hz"] < 105.0  # the page did not slow the loop
+
+
+NODE_HARNESS = r"""
+const BASE = process.argv[2];
+const cells = []; let strokes = 0, polls = 0;
+const ctx = new Proxy({}, {get: (o, k) => k === "stroke" ? () => { strokes++; } : (k in o ? o[k] : () => {}),
+                           set: (o, k, v) => { o[k] = v; return true; }});
+function cell() { return {_t: "", set textContent(v) { this._t = String(v); }, get textContent() { return this._t; }}; }
+const table = {rows: [{}], deleteRow() { this.rows.pop(); },
+               insertRow() { const r = {cells: [], insertCell() { const c = cell(); this.cells.push(c); return c; }};
+                 this.rows.push(r); cells.push(r.cells); return r; }};
+globalThis.document = {getElementById: id => id === "tab" ? table : {getContext: () => ctx}};
+const realFetch = globalThis.fetch;
+globalThis.fetch = (u, o) => realFetch(BASE + u, o);
+const realSetTimeout = globalThis.setTimeout;
+globalThis.setTimeout = (f, ms, ...rest) => {
+  if (ms !== 100) return realSetTimeout(f, ms, ...rest);  // (Node's own timers)
+  polls++;
+  if (polls < 3) return realSetTimeout(f, 0);
+  const last = table.rows.slice(1).map(r => r.cells.map(c => c.textContent));
+  console.log(JSON.stringify({polls, strokes, last}));
+  process.exit(0);
+};
+"""
+
+
+@pytest.mark.unit
+def test_the_pages_script_draws_and_tabulates_the_data(tmp_path: Path) -> None:
+    """The page's own JavaScript, run by Node.js with a stub document against the real server."""
+    import shutil
+    import subprocess
+
+    from gcs.flight.live import PAGE
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("no node")
+    feed = LiveFeed()
+    for label in ("vehicle 1", "vehicle 2"):
+        feed.add_vehicle(label)
+        for k in range(200):
+            t = k * 0.01
+            feed.append(label, (t, 0.1 * t, 0.0, -t / 2, 0.1 * t, 0.0, -t / 2, 0.1 * t, 0.0, -t / 2, 0.0123, 4.5))
+        feed.set_status(label, {"mode": "GUIDED_NOGPS", "armed": True, "rtt_ms": 101.25, "late_ticks": 0})
+    script = tmp_path / "page.js"
+    script.write_text(NODE_HARNESS + PAGE.split("<script>")[1].split("</script>")[0])
+    server = LiveServer(feed, 0).start()
+    try:
+        out = subprocess.run([node, str(script), server.url.rstrip("/")], capture_output=True, text=True, timeout=30)
+    finally:
+        server.stop()
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["strokes"] >= 12  # six curves per vehicle, drawn
+    assert result["last"] == [
+        ["vehicle 1", "2.0", "12.3", "4.5", "GUIDED_NOGPS", "armed", "101.3", "-", "0"],
+        ["vehicle 2", "2.0", "12.3", "4.5", "GUIDED_NOGPS", "armed", "101.3", "-", "0"],
+    ]
