@@ -85,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "the time, RLIMIT_RTTIME watchdog (where not permitted: one warning line, normal scheduler)")
     p.add_argument("--cpu", type=_cpu, default=None, metavar="N",
                    help="pin the process to CPU N (with or without --realtime)")
+    p.add_argument("--monitor", default=None, metavar="udpout:HOST:PORT",
+                   help="copy the vehicle's downlink, as released to the ground (delayed, after loss and "
+                   "duplication), to a second ground station (QGroundControl, MAVProxy) watching the flight; "
+                   "udpin:HOST:PORT binds and answers whoever sends first")
+    p.add_argument("--monitor-commands", action="store_true",
+                   help="forward what the monitor sends to the vehicle (through the uplink's impairments); "
+                   "by default it is dropped and counted in the statistics")
     p.add_argument("--links", type=int, default=1, metavar="N",
                    help=f"run N independent links (1..{MAX_LINKS}, default 1) in this process: link K "
                    "(0-based) uses the --ground and --vehicle ports + K, seed --seed + K and, with "
@@ -158,6 +165,8 @@ def _config(args: argparse.Namespace) -> LinkConfig:
         spin_ms=args.spin_ms,
         blackouts=tuple(parse_blackout(b) for b in args.blackout),
         blackout_direction=args.blackout_direction,
+        monitor=parse_endpoint(args.monitor, "monitor") if args.monitor else None,
+        monitor_commands=args.monitor_commands,
     )
     cfg.validate()
     return cfg

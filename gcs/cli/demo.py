@@ -298,6 +298,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--fail-tilt-time", config.failure_criterion.tilt_time_s),
         ("--fail-window", config.failure_criterion.window_s),
         ("--geofence-margin", config.failure_criterion.geofence_margin_m),
+        ("--live", getattr(args, "live", None)),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]
