@@ -219,7 +219,7 @@ def test_attacker_without_the_key_is_refused_while_the_signed_gcs_flies(tmp_path
     assert summary["rms_position_error_m"] < 0.03
     # the strangers changed nothing: one arming, GUIDED_NOGPS then LAND (both the GCS's), no crash
     assert counters["arm"] == 1 and counters["mode_change"] == 2 and vehicle_counter(counters, "crash") == 0
-    assert vehicle_counter(counters, "param_set") == 1  # GUID_OPTIONS, by the ground station
+    assert vehicle_counter(counters, "param_set") == 2  # GUID_OPTIONS and FS_GCS_ENABLE, by the ground station
     # ... every refusal counted, by reason, and reported (rate-limited STATUSTEXT)
     assert counters["signing_unsigned"] > 50 and counters["signing_bad_signature"] > 50
     assert counters["signing_replay"] > 0.5 * replayed
