@@ -102,15 +102,23 @@ def test_sample_times_take_the_fastest_transit() -> None:
     assert taken[1:] == pytest.approx(1000.0 + stamps[1:] + 0.02)
 
 
+#: The replayed clock may lie up to this far behind the ground station's (the tlog stamps frames after the
+#: poll that read them, docs/replay-and-monitor.md: ~17 us seen) [s] ...
+CLOCK_OFFSET_BOUND_S = 50e-6
+#: ... and the lemniscate of eq. (17) moves at most this fast (0.5 (pi/5, 2 pi/5, pi/10) m/s; faster only
+#: briefly in its 3 s envelope blends) [m/s],
+#: so the replayed tracking error may differ by up to their product, whatever the error's size.
+MISSION_SPEED_BOUND_M_S = 0.72
+
+
 @pytest.mark.process
 @pytest.mark.realtime
-@pytest.mark.parametrize("response, rel", [
-    ("ardupilot", 0.01),  # an autopilot's attitude lag: centimetres of error, replayed to 0.01 %
-    # eq. (3) itself: a few tenths of a millimetre of error, where the ~17 us the replayed clock may lie
-    # behind the ground station's (docs/replay-and-monitor.md) are 1-2.5 % of it
-    ("paper", 0.03),
+@pytest.mark.parametrize("response", [
+    "ardupilot",  # an autopilot's attitude lag: centimetres of error
+    "paper",  # eq. (3) itself: a tenth of a millimetre, where the clock offset's 6-30 um show
 ])
-def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str, rel: float) -> None:
+def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str) -> None:
+    rel, offset_m = 0.01, CLOCK_OFFSET_BOUND_S * MISSION_SPEED_BOUND_M_S
     out = tmp_path / "demo"
     proc = run_demo(out, "--duration", "20", "--no-offline", "--attitude-response", response, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -122,7 +130,7 @@ def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str, 
     assert replayed["mission"] == "paper"  # detected
     assert replayed["horizon_from"].startswith("--tau")  # the setpoints agree with the horizon flown
     for key in ("rms_position_error_m", "max_position_error_m"):
-        assert replayed[key] == pytest.approx(flown[key], rel=rel), (key, flown[key], replayed[key])
+        assert replayed[key] == pytest.approx(flown[key], rel=rel, abs=offset_m), (key, flown[key], replayed[key])
     assert replayed["max_tilt_deg"] == pytest.approx(flown["max_tilt_deg"], rel=1e-6)
     for name in ("fig3.png", "fig4.png", "fig5.png", "flight.png", "timeseries.csv"):
         assert (replayed_dir / name).exists(), name
