@@ -84,12 +84,15 @@ def describe(state: dict) -> str:
             f"altitude {alt}, last message {age}")
 
 
+def resting_on_ground(position: tuple[float, ...] | None) -> bool:
+    """True when LOCAL_POSITION_NED (x, y, z, vx, vy, vz) [m, m/s, NED] shows the vehicle resting on the ground."""
+    return position is not None and position[2] > LANDED_Z_M and abs(position[5]) < LANDED_SPEED_M_S
+
+
 def on_ground_disarmed(client: VehicleClient) -> bool:
     """True when the newest telemetry shows the vehicle disarmed and resting on the ground."""
     tel = client.telemetry
-    if tel.armed or tel.position is None:
-        return False
-    return tel.position[2] > LANDED_Z_M and abs(tel.position[5]) < LANDED_SPEED_M_S
+    return not tel.armed and resting_on_ground(tel.position)
 
 
 def _heard_since(client: VehicleClient, t: float) -> bool:
@@ -139,8 +142,7 @@ def wait_for_vehicle(client: VehicleClient, profile: AutopilotProfile, lost_at: 
         client.pump(0.05)
 
 
-def land_and_watch(client: VehicleClient, profile: AutopilotProfile, timeout_s: float,
-                   telemetry_timeout_s: float, say=print) -> bool:  # noqa: ANN001
+def land_and_watch(client: VehicleClient, profile: AutopilotProfile, timeout_s: float) -> bool:
     """Ask for the land mode until the vehicle is in it, then watch until it is on the ground and disarmed.
 
     HEARTBEATs continue every second; the LAND request is repeated every second while the vehicle is
@@ -165,7 +167,7 @@ def land_and_watch(client: VehicleClient, profile: AutopilotProfile, timeout_s: 
 
 
 def after_link_loss(client: VehicleClient, profile: AutopilotProfile, action: str, wait_s: float,
-                    landing_timeout_s: float, telemetry_timeout_s: float, say=print) -> LinkLossOutcome:  # noqa: ANN001
+                    landing_timeout_s: float, say=print) -> LinkLossOutcome:  # noqa: ANN001
     """The whole policy after the telemetry timeout fired (module docstring).
 
     Parameters
@@ -178,8 +180,6 @@ def after_link_loss(client: VehicleClient, profile: AutopilotProfile, action: st
         ``--link-loss-wait`` [s].
     landing_timeout_s : float
         How long a landing may take once asked for [s].
-    telemetry_timeout_s : float
-        The flight's telemetry timeout [s].
     say : callable
         Progress lines.
     """
@@ -209,7 +209,7 @@ def after_link_loss(client: VehicleClient, profile: AutopilotProfile, action: st
                                f"({action})", outage, state)
     why = "landing it" if action == "land" else f"it left {profile.attitude_mode} (its own failsafe): landing it"
     say(f"vehicle back after {outage:.1f} s ({describe(last_known_state(client, profile))}): {why}")
-    landed = land_and_watch(client, profile, landing_timeout_s, telemetry_timeout_s, say=say)
+    landed = land_and_watch(client, profile, landing_timeout_s)
     state = last_known_state(client, profile)
     if landed:
         return LinkLossOutcome("landed", f"vehicle back after {outage:.1f} s, landed and disarmed", outage, state)
@@ -225,5 +225,6 @@ __all__ = [
     "land_and_watch",
     "last_known_state",
     "on_ground_disarmed",
+    "resting_on_ground",
     "wait_for_vehicle",
 ]

@@ -33,7 +33,7 @@ from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
-from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss
+from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, resting_on_ground
 from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.flight.stream_watch import FAIL, REASSERT, WATCHED_STREAMS, StreamRateWatch
@@ -563,7 +563,7 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
     """After the mission: idle on the ground, or hand over to the autopilot's LAND mode if airborne."""
     tel = client.telemetry
     client.poll()
-    on_ground = tel.position is not None and tel.position[2] > -0.05 and abs(tel.position[5]) < 0.1
+    on_ground = resting_on_ground(tel.position)
     if on_ground:  # (idle thrust in the air would drop the vehicle, whatever the HEARTBEAT says)
         for _ in range(5):
             client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
@@ -574,8 +574,7 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
     if stale and not summary.get("interrupted"):
         # the link is gone: stay, keep it alive, and see the vehicle onto the ground (gcs.flight.link_loss)
         outcome = after_link_loss(client, profile, config.on_link_loss, config.link_loss_wait_s,
-                                  config.landing_timeout_s, config.telemetry_timeout_s,
-                                  say=lambda text: _say(config, text))
+                                  config.landing_timeout_s, say=lambda text: _say(config, text))
         _say(config, outcome.message)
         summary["link_loss"] = {"ended": outcome.ended, "message": outcome.message, "outage_s": outcome.outage_s,
                                 "last_state": outcome.last_state, "on_link_loss": config.on_link_loss,
