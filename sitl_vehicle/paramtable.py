@@ -103,6 +103,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_ATT_KP_PIT", _G.kp_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_RLL", _G.kp_roll, REAL32, 1e-6, _BIG, "onboard roll k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_YAW", _G.kp_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_p [1/s^2]"),
+    ParamSpec("SIM_GPS1_LCKTIME", 0, INT16, 0, 3600,
+              "seconds after boot before the GPS has a 3D fix and the EKF uses it (ArduPilot SITL's name); "
+              "until then GPS_RAW_INT, EKF_STATUS_REPORT and SYS_STATUS say so (docs/wire.md)"),
     ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),
     ParamSpec("SIM_IXX", _V.ixx, REAL32, 1e-9, _BIG, "inertia I_xx [kg m^2]"),
     ParamSpec("SIM_IYY", _V.iyy, REAL32, 1e-9, _BIG, "inertia I_yy [kg m^2]"),

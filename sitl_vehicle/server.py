@@ -103,6 +103,7 @@ _SENSORS = (
     | _m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
     | _m.MAV_SYS_STATUS_AHRS
     | _m.MAV_SYS_STATUS_PREARM_CHECK
+    | _m.MAV_SYS_STATUS_SENSOR_GPS
 )
 _CAPABILITIES = (
     _m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -738,6 +739,8 @@ class SitlServer:
             enabled = _SENSORS | (_m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if ap.armed else 0)
             # ArduPilot reports GEOFENCE healthy while no fence has failed (MAVProxy reads it)
             health = 0 if ap.crashed else _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _m.MAV_SYS_STATUS_GEOFENCE
+            if not globalpos.gps_locked(ap, t):  # no fix yet: GPS and the pre-arm checks unhealthy (ArduCopter)
+                health &= ~(_m.MAV_SYS_STATUS_SENSOR_GPS | _m.MAV_SYS_STATUS_PREARM_CHECK)
             mav.sys_status_send(
                 _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, enabled, health,
                 min(int(self.cpu_frac * 1000), 1000), 12600, -1, -1, 0,

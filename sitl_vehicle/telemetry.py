@@ -14,11 +14,13 @@ from dataclasses import dataclass
 MSG_IDS: dict[str, int] = {
     "HEARTBEAT": 0,
     "SYS_STATUS": 1,
+    "GPS_RAW_INT": 24,
     "ATTITUDE": 30,
     "ATTITUDE_QUATERNION": 31,
     "LOCAL_POSITION_NED": 32,
     "GLOBAL_POSITION_INT": 33,
     "ATTITUDE_TARGET": 83,
+    "EKF_STATUS_REPORT": 193,
     "HOME_POSITION": 242,
     "EXTENDED_SYS_STATE": 245,
 }
@@ -42,8 +44,9 @@ def default_intervals(stream_rate_hz: float) -> dict[str, float | None]:
 
     HEARTBEAT 1 Hz, SYS_STATUS 2 Hz, ATTITUDE_TARGET min(50 Hz, rate),
     GLOBAL_POSITION_INT min(10 Hz, rate), EXTENDED_SYS_STATE 1 Hz, HOME_POSITION
-    0.5 Hz (PX4 streams it; ArduPilot sends it on request), the others
-    ``stream_rate_hz`` (0 turns those off, and GLOBAL_POSITION_INT).
+    0.5 Hz (PX4 streams it; ArduPilot sends it on request), GPS_RAW_INT and
+    EKF_STATUS_REPORT off until asked for (MAV_CMD_SET_MESSAGE_INTERVAL), the
+    others ``stream_rate_hz`` (0 turns those off, and GLOBAL_POSITION_INT).
     """
     fast = None if stream_rate_hz <= 0 else max(1.0 / stream_rate_hz, MIN_INTERVAL_S)
     target = None if fast is None else max(fast, 1.0 / 50.0)
@@ -57,6 +60,8 @@ def default_intervals(stream_rate_hz: float) -> dict[str, float | None]:
         "GLOBAL_POSITION_INT": None if fast is None else max(fast, 0.1),
         "EXTENDED_SYS_STATE": 1.0,
         "HOME_POSITION": 2.0,
+        "GPS_RAW_INT": None,
+        "EKF_STATUS_REPORT": None,
     }
 
 

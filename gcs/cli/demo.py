@@ -11,6 +11,9 @@ writes a side-by-side (comparison.png, keys ``offline_*`` in summary.json).
 With ``--vehicles N`` it is still three processes: ``sitl_vehicle --vehicles N`` (ports V..V+N-1),
 ``link --links N`` (ground ports G..G+N-1) and one ``gcs fly`` with N ``--connect`` (:mod:`gcs.flight.fleet`);
 no offline side-by-side then.
+
+With ``--ardupilot-sitl PATH`` a user's ArduCopter SITL build takes the place of ``sitl_vehicle``
+(:mod:`gcs.cli.ardupilot_sitl`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +78,8 @@ class Child:
     #: CPU time (user + system) last seen in /proc [s], and the wall time it ran until then [s].
     cpu_s: float | None = None
     wall_s: float | None = None
+    #: Working directory of the process (None: the demo's own).
+    cwd: Path | None = None
 
     def start(self, echo: bool) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -85,6 +91,7 @@ class Child:
             text=True,
             env=env,
             bufsize=1,
+            cwd=self.cwd,
         )
         threading.Thread(target=self._pump, args=(echo,), daemon=True).start()
         threading.Thread(target=self._watch_memory, daemon=True).start()
@@ -184,6 +191,10 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         130 interrupted; 4 a process died, no summary, or a child other than the ground station exited
         unclean; else the ground station's exit code.
     """
+    if getattr(args, "ardupilot_sitl", None) is not None:  # a user's ArduCopter SITL build instead of sitl_vehicle
+        from gcs.cli.ardupilot_sitl import run_ardupilot_demo
+
+        return run_ardupilot_demo(args, config)
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
@@ -368,18 +379,26 @@ def watch_until_exit(ground: Child, others: list[Child]) -> None:
     time.sleep(0.2)  # let the echo thread drain
 
 
-def run_processes(vehicle: Child, links: list[Child], ground: Child, where: str, echo: bool) -> ProcessRun:
+def run_processes(vehicle: Child, links: list[Child], ground: Child, where: str, echo: bool,
+                  start_order: Sequence[Child] | None = None,
+                  before_ground: Callable[[], None] | None = None) -> ProcessRun:
     """Start the vehicle and the links, then the ground station; watch them; stop all of them.
 
-    The ground station is stopped first, with 15 s to hand over to LAND and write its records;
-    the others get 5 s each (SIGTERM, then SIGKILL).
+    ``start_order`` (default: the vehicle, then the links) is the order they are started in, each
+    after the previous one's ready line; ``before_ground`` runs after that, before the ground
+    station starts (a RuntimeError from it stops everything, as a death does).  The ground station
+    is stopped first, with 15 s to hand over to LAND and write its records; the others get 5 s each
+    (SIGTERM, then SIGKILL), in the reverse order of their start.
     """
-    children = [vehicle, *links]
+    order = list(start_order) if start_order is not None else [vehicle, *links]
+    children = list(order)
     died = None
     interrupted = False
     try:
-        for child in (vehicle, *links):
+        for child in order:
             start_when_ready(child, echo)
+        if before_ground is not None:
+            before_ground()
         print(where, file=sys.stderr)
         ground.start(echo=True)
         children.append(ground)
@@ -500,12 +519,16 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
 
 
 def _link_child(args: argparse.Namespace, out: Path, uplink: float, ground_port: int, vehicle_port: int,
-                count: int) -> Child:
-    """The link process: ``count`` links from ground ports ``ground_port + k`` to ``vehicle_port + k``."""
+                count: int, vehicle_mode: str = "udpout") -> Child:
+    """The link process: ``count`` links from ground ports ``ground_port + k`` to ``vehicle_port + k``.
+
+    ``vehicle_mode`` ``udpin``: the link listens on the vehicle port (a vehicle that sends first, like
+    ArduCopter's ``--serial0 udpclient:``).
+    """
     argv = [
         sys.executable, "-m", "link",
         "--ground", f"udpin:127.0.0.1:{ground_port}",
-        "--vehicle", f"udpout:127.0.0.1:{vehicle_port}",
+        "--vehicle", f"{vehicle_mode}:127.0.0.1:{vehicle_port}",
         "--uplink-delay", str(uplink),
         "--downlink-delay", str(args.downlink_delay),
         "--stats-json", str(out / "link_stats.json"),

@@ -245,3 +245,17 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         onboard=dataclass_from_mapping(OnboardGains, onboard),
         failure_criterion=failure_criterion(args, ctrl),
     )
+
+
+def add_ardupilot_sitl_options(p: argparse.ArgumentParser) -> None:
+    """``gcs demo``'s options for flying a user's ArduCopter SITL build (:mod:`gcs.cli.ardupilot_sitl`)."""
+    g = p.add_argument_group("a real ArduPilot", "fly ArduPilot's own ArduCopter SITL in place of sitl_vehicle "
+                             "(README: Flying a real ArduPilot)")
+    g.add_argument("--ardupilot-sitl", nargs="?", const="", default=None, metavar="PATH",
+                   help="run this ArduCopter SITL executable (ARDUPILOT/build/sitl/bin/arducopter) behind the link "
+                   "instead of sitl_vehicle; without PATH the ARDUPILOT_SITL environment variable names it")
+    g.add_argument("--ardupilot-defaults", default=None, metavar="FILE",
+                   help="ArduCopter's defaults file (--defaults; default: Tools/autotest/default_params/copter.parm "
+                   "of the ArduPilot tree the executable was built in)")
+    g.add_argument("--ardupilot-ready-timeout", type=positive_float, default=90.0, metavar="S",
+                   help="how long to wait for ArduCopter's EKF to use GPS before giving up (default 90 s)")
