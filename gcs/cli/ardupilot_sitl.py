@@ -1,5 +1,8 @@
 """``gcs demo --ardupilot-sitl PATH``: a user's ArduCopter SITL build in place of ``sitl_vehicle``.
 
+Its command line, its options' checks and the wait for its EKF; the launch itself is
+:func:`gcs.cli.demo.run_ardupilot_demo`.
+
     gcs fly --connect udpout:127.0.0.1:G  ->  link (G -> V, uplink tau, --vehicle udpin:127.0.0.1:V)
         ->  PATH --serial0 udpclient:127.0.0.1:V  (ArduCopter's own SITL, in a temporary working directory)
 
@@ -21,12 +24,7 @@ port (``--rc-in-port``) and says so once (README, "Flying a real ArduPilot").
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import shutil
-import signal
-import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -319,102 +317,3 @@ def _take(state: ReadyState, name: str, msg: object) -> None:
         # ArduPilot sets the bit present and enabled, and healthy when its pre-arm checks pass
         state.prearm_healthy = (not present) or bool(msg.onboard_control_sensors_enabled & bit
                                                     and msg.onboard_control_sensors_health & bit)
-
-
-# ------------------------------------------------------------------ the run
-def run_ardupilot_demo(args: argparse.Namespace, config: FlightConfig) -> int:
-    """The link, ArduCopter, the wait for its EKF, then the ground station; everything stopped at the end.
-
-    Returns
-    -------
-    int
-        2 bad options; 130 interrupted; 4 a process died, ArduCopter did not become ready, no summary, or
-        the link or ArduCopter exited unclean; else the ground station's exit code.
-    """
-    from gcs.cli import demo
-
-    executable = resolve_executable(args.ardupilot_sitl)
-    defaults = resolve_defaults(args.ardupilot_defaults, executable)
-    check_options(args, config)
-    out = config.out
-    out.mkdir(parents=True, exist_ok=True)
-    vehicle_port, ground_ports = demo.allocate_ports(1)
-    rc_in_port = demo.free_udp_port()
-    uplink = config.controller.tau if args.uplink_delay is None else args.uplink_delay
-    workdir = Path(tempfile.mkdtemp(prefix="gcs-demo-arducopter-"))
-    argv = arducopter_argv(executable, defaults, vehicle_port, rc_in_port)
-    link = demo._link_child(args, out, uplink, ground_ports[0], vehicle_port, 1, vehicle_mode="udpin")
-    vehicle = demo.Child("arducopter", argv, None, out / "arducopter.log", cwd=workdir)
-    ground = demo._ground_child(args, config, ground_ports, "ardupilot", None)
-    print(f"demo: ArduCopter {executable} in {workdir} (defaults {defaults}), MAVLink to "
-          f"udpclient:127.0.0.1:{vehicle_port}; link ground udpin:127.0.0.1:{ground_ports[0]} "
-          f"(uplink {uplink * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)", file=sys.stderr)
-    print(f"demo: note: ArduPilot binds its RC-input UDP port on every interface (no option sets its address); "
-          f"moved to {rc_in_port}", file=sys.stderr)
-    ready: dict = {}
-
-    def wait() -> None:
-        def check_alive() -> None:
-            for child in (link, vehicle):
-                if not child.alive():
-                    raise RuntimeError(demo._why(child))
-
-        try:
-            ready.update(wait_until_ready(f"udpout:127.0.0.1:{ground_ports[0]}", args.ardupilot_ready_timeout,
-                                          check_alive, lambda line: print(line, file=sys.stderr, flush=True)))
-        except NotReady as exc:
-            raise RuntimeError(str(exc)) from None
-
-    try:
-        run = demo.run_processes(vehicle, [link], ground, "demo: ArduCopter ready; starting the ground station",
-                                 echo=not args.quiet, start_order=(link, vehicle), before_ground=wait)
-    finally:
-        logs = _keep_logs(workdir, out)
-        shutil.rmtree(workdir, ignore_errors=True)
-    record = {"executable": str(executable), "argv": argv, "defaults": str(defaults), "workdir": str(workdir),
-              "rc_in_port": rc_in_port, "ready": ready or None, "logs": str(logs) if logs else None}
-    (out / "ardupilot_sitl.json").write_text(json.dumps(record, indent=1) + "\n")
-    if run.interrupted:
-        return 130
-    if run.died:
-        return 4
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
-        print(f"demo: the ground station wrote no summary: {demo._why(ground)} (exit codes {run.codes})",
-              file=sys.stderr)
-        return 4
-    from gcs.report.results import write_json
-
-    summary = json.loads(summary_path.read_text())
-    summary["exit_codes"] = run.codes
-    summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in run.children}
-    summary["cpu_percent"] = {c.name: c.cpu_percent for c in run.children}
-    summary["ardupilot_sitl"] = record
-    link_stats = out / "link_stats.json"
-    if link_stats.exists():
-        summary["link_stats"] = json.loads(link_stats.read_text())
-    write_json(summary_path, summary)
-    rms = summary.get("rms_position_error_m")
-    rms_text = "n/a" if rms is None else f"{rms * 1000:.1f} mm"
-    print(f"demo: ArduCopter: RMS position error {rms_text}, max "
-          f"{(summary.get('max_position_error_m') or 0) * 1000:.1f} mm, max tilt "
-          f"{summary.get('max_tilt_deg') or 0:.1f} deg, bounded {summary.get('bounded')}; exit codes {run.codes}; "
-          f"results in {out}/")
-    return exit_code(run.codes)
-
-
-def exit_code(codes: dict[str, int | None]) -> int:
-    """The ground station's code if the link exited 0 and ArduCopter 0 or by our SIGTERM; else 4."""
-    clean = codes.get("link") == 0 and codes.get("arducopter") in (0, -signal.SIGTERM)
-    return codes.get("gcs", 1) if clean else 4
-
-
-def _keep_logs(workdir: Path, out: Path) -> Path | None:
-    """Move ArduCopter's own logs (``logs/`` of its working directory) to ``out/ardupilot-logs``."""
-    logs = workdir / "logs"
-    if not logs.is_dir():
-        return None
-    target = out / "ardupilot-logs"
-    shutil.rmtree(target, ignore_errors=True)
-    shutil.move(str(logs), str(target))
-    return target
