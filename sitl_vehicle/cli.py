@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
-from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
+from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -48,6 +48,7 @@ VEHICLE_OPTIONS = {
     "izz": "SIM_IZZ",
     "gravity": "SIM_GRAVITY",
     "max_thrust": "SIM_THRUST_MAX",
+    "drag": "SIM_DRAG",
 }
 GAIN_OPTIONS = {
     "kp_roll": "SIM_ATT_KP_RLL",
@@ -141,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--gravity", type=float, default=None, metavar="M_S2", help="g (SIM_GRAVITY, 9.81)")
     v.add_argument("--max-thrust", type=float, default=None, metavar="N",
                    help="largest total thrust; normalised thrust = f / this (SIM_THRUST_MAX, 19.62)")
+    v.add_argument("--drag", type=float, default=None, metavar="PER_S",
+                   help="linear air drag c [1/s], acceleration -c v (SIM_DRAG; default 0, or the "
+                   "--attitude-response preset's airframe: ardupilot 0.245, px4 1.0)")
     v.add_argument("--max-torque", default=None, metavar="X,Y,Z",
                    help="torque limits [N m] (SIM_TRQ_MAX_X/Y/Z, 2,2,0.5)")
     g = p.add_argument_group("onboard attitude loop, eq. (3) (also SIM_ATT_* parameters)")
@@ -260,6 +264,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
         flavour = FLAVOURS.get(str(pick("autopilot", "ardupilot")), FLAVOURS["ardupilot"])
         try:
             params[:0] = flavour.response_params(ATTITUDE_RESPONSE_MODELS[response])
+            if response in AIRFRAME_DRAG_PER_S:  # the preset's airframe (an explicit --drag comes later and wins)
+                params.insert(0, ("SIM_DRAG", AIRFRAME_DRAG_PER_S[response]))
         except ValueError as exc:
             raise UsageError(f"--attitude-response {response}: {exc}") from None
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():

@@ -84,6 +84,8 @@ class RigidBody(NamedTuple):
         Principal moments of inertia [kg m^2] (body frame).
     gravity_m_s2 : float
         g [m/s^2] (NED: +z down).
+    drag_per_s : float
+        Linear air drag c [1/s] (beyond eq. 1: acceleration -c v; 0 = eq. 1).
     """
 
     mass_kg: float
@@ -91,11 +93,12 @@ class RigidBody(NamedTuple):
     iyy: float
     izz: float
     gravity_m_s2: float
+    drag_per_s: float = 0.0
 
 
 def rigid_body(params: VehicleParams) -> RigidBody:
     """The eq. (1) constants of a :class:`~sitl_vehicle.params.VehicleParams`."""
-    return RigidBody(params.mass_kg, params.ixx, params.iyy, params.izz, params.gravity_m_s2)
+    return RigidBody(params.mass_kg, params.ixx, params.iyy, params.izz, params.gravity_m_s2, params.drag_per_s)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -134,6 +137,10 @@ def state_derivative(s, thrust_n: float, tq0: float, tq1: float, tq2: float, bod
     ax = -a * (cpsi * s1 + spsi * sphi)
     ay = -a * (spsi * s1 - cpsi * sphi)
     az = body.gravity_m_s2 - a * ctheta * cphi
+    if body.drag_per_s > 0.0:  # beyond eq. (1): linear air drag (docs/paper-notes.md B6)
+        ax -= body.drag_per_s * vx
+        ay -= body.drag_per_s * vy
+        az -= body.drag_per_s * vz
     # eq. (1), rotational: I w' = (I w) x w + nu, omega = H rho_dot
     p = dphi - stheta * dpsi
     q = cphi * dtheta + ctheta * sphi * dpsi

@@ -30,6 +30,11 @@ class VehicleParams:
         Normalised thrust on the wire is f / max_thrust_n.
     max_torque_nm : tuple of float
         Largest |torque| about body x, y, z [N m].
+    drag_per_s : float
+        Linear translational drag c [1/s]: an air force -m c v on the velocity v (NED, all three
+        axes).  Beyond the paper's eq. (1), which has none (docs/paper-notes.md B6): both real
+        autopilot simulators have it (ArduPilot's momentum drag, PX4 SIH's SIH_KDV / SIH_MASS).
+        0 (default) is eq. (1).
     """
 
     mass_kg: float = 1.0
@@ -39,6 +44,7 @@ class VehicleParams:
     gravity_m_s2: float = GRAVITY_M_S2
     max_thrust_n: float = 2.0 * 1.0 * GRAVITY_M_S2
     max_torque_nm: tuple[float, float, float] = (2.0, 2.0, 0.5)
+    drag_per_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n"):
@@ -47,6 +53,8 @@ class VehicleParams:
                 raise ValueError(f"vehicle parameter {name} must be positive and finite, got {value}")
         if len(self.max_torque_nm) != 3 or not all(t > 0 for t in self.max_torque_nm):
             raise ValueError(f"max_torque_nm must be three positive numbers, got {self.max_torque_nm}")
+        if not (0.0 <= self.drag_per_s < 100.0):
+            raise ValueError(f"drag_per_s must be in [0, 100) 1/s, got {self.drag_per_s}")
 
     @property
     def hover_thrust(self) -> float:

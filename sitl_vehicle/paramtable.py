@@ -54,6 +54,7 @@ VEHICLE_FIELDS = {
     "SIM_IZZ": "izz",
     "SIM_GRAVITY": "gravity_m_s2",
     "SIM_THRUST_MAX": "max_thrust_n",
+    "SIM_DRAG": "drag_per_s",
 }
 TORQUE_PARAMS = ("SIM_TRQ_MAX_X", "SIM_TRQ_MAX_Y", "SIM_TRQ_MAX_Z")
 #: Parameter name -> OnboardGains field.
@@ -103,6 +104,8 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_ATT_KP_PIT", _G.kp_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_RLL", _G.kp_roll, REAL32, 1e-6, _BIG, "onboard roll k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_YAW", _G.kp_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_p [1/s^2]"),
+    ParamSpec("SIM_DRAG", _V.drag_per_s, REAL32, 0.0, 99.0,
+              "linear air drag of the airframe [1/s] (acceleration -c v; 0 = the paper's eq. 1)"),
     ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),
     ParamSpec("SIM_IXX", _V.ixx, REAL32, 1e-9, _BIG, "inertia I_xx [kg m^2]"),
     ParamSpec("SIM_IYY", _V.iyy, REAL32, 1e-9, _BIG, "inertia I_yy [kg m^2]"),

@@ -333,3 +333,12 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
         last = i
         out[k] = state[which]
     return np.interp(t_out, grid, out)
+
+
+#: The airframe's linear air drag [1/s] that goes with each preset (``--plant-drag`` default; beyond eq. 1,
+#: docs/paper-notes.md B6), fitted on the recorded ground-station flights of the real vehicles by
+#: :func:`gcs.control.identification.fit_translational_drag` (tests/data/drag_flights.npz; docs/robust.md):
+#: ardupilot 0.255 1/s (ArduPilot's SITL multicopter frame has momentum drag, libraries/SITL/SIM_Motor.cpp,
+#: linear in the airspeed: 0.245 1/s at hover from its formula), px4 0.957 1/s (PX4 SIH's D = -SIH_KDV v,
+#: SIH_KDV = 1 N s/m on SIH_MASS = 1 kg: 1.0 1/s; src/modules/simulation/simulator_sih/sih.cpp).
+AIRFRAME_DRAG_PER_S = {"ardupilot": 0.255, "px4": 0.957}

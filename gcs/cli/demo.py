@@ -246,6 +246,8 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     if args.attitude_response != "paper":
         vehicle_argv += ["--attitude-response", args.attitude_response]
+    if getattr(args, "plant_drag", None) is not None:
+        vehicle_argv += ["--drag", str(args.plant_drag)]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
     if args.realtime:
@@ -293,6 +295,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),
+        ("--drag", getattr(args, "drag", None)),
         ("--fail-position-error", config.failure_criterion.max_position_error_m),
         ("--fail-position-time", config.failure_criterion.position_error_time_s),
         ("--fail-tilt-time", config.failure_criterion.tilt_time_s),
@@ -305,6 +308,8 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
     for flag, on in (
         ("--quiet", args.quiet),
         ("--estimate-bias", args.estimate_bias),
+        ("--estimate-drag", getattr(args, "estimate_drag", None)),
+        ("--robust", getattr(args, "robust", None)),
         ("--measure-delay", args.measure_delay),
         ("--identify-attitude-lag", args.identify_attitude_lag),
         ("--no-set-failsafe", args.no_set_failsafe),
@@ -427,6 +432,8 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
             "mass_error": args.mass_error,
             "noise_pos": args.noise_pos,
             "attitude_response": args.attitude_response,
+            "drag_per_s": args.plant_drag,
+            "autopilot": args.autopilot,
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
@@ -447,15 +454,23 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     """Simulate the flight's settings offline; comparison.png and offline_* keys."""
     import numpy as np
 
+    from gcs.control.robust import robust_controller, vehicle_model_for
     from gcs.flight.mission import FLIGHT_COLUMNS
     from gcs.report.metrics import COLUMNS
     from gcs.report.results import write_json, write_series
     from gcs.sim.offline import SimulationConfig, config_summary, simulate
-    from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
+    from sitl_vehicle.params import VehicleParams
+    from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
 
-    model = ATTITUDE_RESPONSE_MODELS[plant.get("attitude_response", "paper")]
+    response = plant.get("attitude_response", "paper")
+    model = ATTITUDE_RESPONSE_MODELS[response]
+    drag = plant.get("drag_per_s")
+    controller = config.controller
+    if config.robust:  # as the flight does once it knows the autopilot (gcs.flight.mission)
+        controller = robust_controller(controller, vehicle_model_for(plant.get("autopilot", "ardupilot")))
     sim_config = SimulationConfig(
-        controller=config.controller,
+        controller=controller,
+        vehicle=VehicleParams(drag_per_s=AIRFRAME_DRAG_PER_S.get(response, 0.0) if drag is None else drag),
         duration_s=config.duration_s,
         control_rate_hz=config.rate_hz,
         uplink_delay_s=plant.get("uplink"),
@@ -463,7 +478,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         jitter_s=plant.get("jitter", 0.0),
         mass_error=plant.get("mass_error", 0.0),
         noise_pos_m=plant.get("noise_pos", 0.0),
-        measure_delay=config.measure_delay,
+        measure_delay=config.measure_delay or config.robust,
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
         failure_criterion=config.failure_criterion,

@@ -93,6 +93,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         "shaping, docs/identification.md), ardupilot-first-order (first-order 0.15 s), px4 (fitted on PX4), "
         "px4-first-order (first-order 1/6.5 s) (default paper)",
     )
+    demo.add_argument("--plant-drag", type=nonnegative_float, default=None, metavar="C",
+                      help="the SITL airframe's linear air drag c [1/s] (beyond eq. 1; default: the "
+                      "--attitude-response preset's airframe, ardupilot 0.245, px4 1.0, otherwise 0)")
     demo.add_argument(
         "--autopilot",
         choices=("ardupilot", "px4"),
@@ -269,7 +272,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
     """FlightConfig from the parsed options."""
     from dataclasses import replace
 
-    from gcs.cli.options import controller_config, failure_criterion
+    from gcs.cli.options import controller_config, failure_criterion, wants_robust
     from gcs.control.trajectory import LemniscateMission
     from gcs.flight.mission import FlightConfig
     from gcs.protocol.signing import key_file_warning, load_key
@@ -310,7 +313,8 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         stream_rate_grace_s=args.stream_rate_grace,
         hover_thrust=args.hover_thrust,
         set_thrust_option=not args.no_set_thrust_option,
-        measure_delay=args.measure_delay,
+        measure_delay=args.measure_delay or wants_robust(args, toml),
+        robust=wants_robust(args, toml),
         identify_attitude_lag=args.identify_attitude_lag,
         connect_timeout_s=args.connect_timeout,
         out=Path(args.out or f"runs/{args.command}"),

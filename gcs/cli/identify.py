@@ -158,6 +158,15 @@ def run_identify(args: argparse.Namespace) -> dict:
         thrust = fit_thrust_map(log.setpoints["t"], log.setpoints["thrust"], log.position["t"],
                                 log.position["vz"], t0, t1, tilt=tilt)
     doc["thrust"] = thrust.as_dict() if thrust else None
+    drag = None
+    if log.position and "vx" in log.position and log.attitude:  # beyond eq. (1): the airframe's air drag
+        from gcs.control.identification import fit_translational_drag
+
+        t_first, t_last = float(log.setpoints["t"][0]), float(log.setpoints["t"][-1])
+        fit = fit_translational_drag(log.attitude, log.position, t_first + 5.0, t_last - 5.0)
+        if fit is not None and fit.speed_rms_m_s >= 0.1:  # standing still shows no drag
+            drag = fit
+    doc["drag"] = drag.as_dict() if drag else None
     ages = {}
     for name, cols in (("ATTITUDE", log.attitude), ("LOCAL_POSITION_NED", log.position),
                        ("ATTITUDE_TARGET", log.target)):
@@ -176,7 +185,10 @@ def run_identify(args: argparse.Namespace) -> dict:
                  f"gain {fo.params['gain']:.2f}, delay {fo.delay_s * 1e3:.0f} ms, residual {fo.residual:.1%})"]
         if thrust:
             lines.append(f"# hover thrust {thrust.hover_thrust:.3f} (gcs fly --hover-thrust)")
-        lines += ["[controller]", f"attitude_lag = {fo.params['time_constant_s']:.4f}", ""]
+        lines += ["[controller]", f"attitude_lag = {fo.params['time_constant_s']:.4f}"]
+        if drag:
+            lines.append(f"drag = {drag.drag_per_s:.4f}  # linear air drag [1/s] (--drag)")
+        lines.append("")
         Path(args.config_out).write_text("\n".join(lines))
         print(f"wrote {args.config_out}")
     return doc
@@ -213,6 +225,10 @@ def _print_table(doc: dict, blocks) -> None:
         print(f"thrust: a_up = {t['slope_m_s2']:.2f} m/s^2 x thrust cos(tilt) {t['intercept_m_s2']:+.2f} m/s^2, "
               f"hover thrust {t['hover_thrust']:.3f}, lag {t['delay_s'] * 1e3:.0f} ms, "
               f"residual {t['residual_m_s2']:.2f} m/s^2")
+    if doc.get("drag"):
+        d = doc["drag"]
+        print(f"air drag: {d['drag_per_s']:.3f} 1/s (acceleration -c v; residual {d['residual_m_s2']:.3f} m/s^2, "
+              f"{d['residual_without_drag_m_s2']:.3f} without drag; RMS speed {d['speed_rms_m_s']:.2f} m/s; --drag)")
     for name, age in doc["telemetry_age"].items():
         if age:
             print(f"telemetry age beyond the freshest {name}: median {age['median_s'] * 1e3:.1f} ms, "

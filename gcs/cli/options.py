@@ -16,6 +16,7 @@ from gcs.config import (
 )
 from gcs.control.backstepping import BacksteppingGains
 from gcs.control.controller import SCHEMES, ControllerConfig, SafetyLimits
+from gcs.control.robust import robust_controller, vehicle_model_for
 
 
 class Progress:
@@ -89,6 +90,15 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    help="beyond the paper: low-pass the predictor's measurement correction (critically damped, "
                    "cut-off HZ, e.g. 5) so that position noise is not differentiated into the commands; "
                    "stability checked like Lemma 3 (default 0 = off, the paper's predictor)")
+    p.add_argument("--drag", type=nonnegative_float, default=None, metavar="C",
+                   help="beyond the paper: the vehicle's linear air drag c [1/s] in the predictor, cancelled by the "
+                   "law (ArduPilot's SITL quad about 0.25, PX4's SIH quad 1.0; `gcs identify` measures it; with "
+                   "--estimate-drag the estimate's start; default 0 = eqs. (7) and (15) as published)")
+    p.add_argument("--estimate-drag", action="store_true", default=None,
+                   help="beyond the paper: estimate the linear drag online from the predictor's velocity error")
+    p.add_argument("--robust", action="store_true", default=None,
+                   help="everything a real vehicle needs (docs/robust.md): --estimate-bias --estimate-drag "
+                   "--measure-delay (default off: the paper's scheme as published)")
     add_failure_options(p)
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
 
@@ -137,10 +147,18 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--iyy", type=positive_float, default=None, help="Iyy [kg m^2] (default 0.0082)")
     g.add_argument("--izz", type=positive_float, default=None, help="Izz [kg m^2] (default 0.0164)")
     g.add_argument("--max-thrust", type=positive_float, default=None, help="largest thrust [N] (default 2 m g)")
+    g.add_argument("--plant-drag", type=nonnegative_float, default=None, metavar="C",
+                   help="the airframe's linear air drag c [1/s] (beyond eq. 1; default: the --attitude-response "
+                   "preset's airframe, ardupilot 0.25, px4 1.0, otherwise 0)")
     g.add_argument("--kp-att", type=positive_float, default=None, help="k_p of eq. (3), roll and pitch (default 900)")
     g.add_argument("--kd-att", type=positive_float, default=None, help="k_d of eq. (3), roll and pitch (default 60)")
     g.add_argument("--kp-yaw", type=positive_float, default=None, help="heading loop k_p (default 400)")
     g.add_argument("--kd-yaw", type=positive_float, default=None, help="heading loop k_d (default 40)")
+
+
+def wants_robust(args: argparse.Namespace, toml: dict) -> bool:
+    """``--robust`` given, or ``robust = true`` in the config file's [controller] table."""
+    return bool(pick(getattr(args, "robust", None), toml.get("controller", {}), "robust", False))
 
 
 def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
@@ -156,8 +174,11 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     estimate_bias = bool(pick(args.estimate_bias, table, "estimate_bias", False))
     attitude_lag = float(pick(args.attitude_lag, table, "attitude_lag", 0.0))
     measurement_filter = float(pick(getattr(args, "measurement_filter", None), table, "measurement_filter", 0.0))
+    drag = float(pick(getattr(args, "drag", None), table, "drag", 0.0))
+    estimate_drag = bool(pick(getattr(args, "estimate_drag", None), table, "estimate_drag", False))
+    drag_gain = table.get("drag_gain")
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
-                            "attitude_lag", "measurement_filter"}
+                            "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -170,6 +191,9 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         estimate_bias=estimate_bias,
         attitude_lag_s=attitude_lag,
         measurement_filter_hz=measurement_filter,
+        drag_per_s=drag,
+        estimate_drag=estimate_drag,
+        drag_gain=None if drag_gain is None else float(drag_gain),
     )
 
 
@@ -177,13 +201,14 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     """Build the SimulationConfig (imports the offline simulator, which joins sitl_vehicle)."""
     from gcs.sim.offline import SimulationConfig
     from sitl_vehicle.params import OnboardGains, VehicleParams, dataclass_from_mapping
-    from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
+    from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
 
     sim = dict(toml.get("simulation", {}))
     vehicle = dataclass_overrides(
         VehicleParams,
         toml.get("vehicle", {}),
-        {"mass_kg": args.mass, "ixx": args.ixx, "iyy": args.iyy, "izz": args.izz, "max_thrust_n": args.max_thrust},
+        {"mass_kg": args.mass, "ixx": args.ixx, "iyy": args.iyy, "izz": args.izz, "max_thrust_n": args.max_thrust,
+         "drag_per_s": args.plant_drag},
     )
     onboard = dataclass_overrides(
         OnboardGains,
@@ -226,6 +251,12 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     if response not in ATTITUDE_RESPONSE_MODELS:
         raise ConfigError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSE_MODELS)})")
     model = ATTITUDE_RESPONSE_MODELS[response]
+    if "drag_per_s" not in vehicle:  # the preset's airframe (sitl_vehicle.response.AIRFRAME_DRAG_PER_S)
+        vehicle["drag_per_s"] = AIRFRAME_DRAG_PER_S.get(response, 0.0)
+    measure_delay = bool(pick(args.measure_delay, sim, "measure_delay", False))
+    if wants_robust(args, toml):  # the emulated autopilot's model (docs/robust.md)
+        ctrl = robust_controller(ctrl, vehicle_model_for(response))
+        measure_delay = True
     return SimulationConfig(
         controller=ctrl,
         duration_s=float(pick(args.duration, sim, "duration", 50.0)),
@@ -238,7 +269,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         noise_vel_m_s=float(pick(args.noise_vel, sim, "noise_vel", 0.0)),
         seed=int(pick(args.seed, sim, "seed", 0)),
         jitter_s=float(pick(args.jitter, sim, "jitter", 0.0)),
-        measure_delay=bool(pick(args.measure_delay, sim, "measure_delay", False)),
+        measure_delay=measure_delay,
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),

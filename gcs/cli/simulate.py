@@ -78,6 +78,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary["engine"] = engine
     summary["realtime_factor"] = result.series[-1, 0] / result.sim_wall_s if result.series.size else None
     summary.update(result.counters)
+    summary.update(result.estimates)
     write_series(out / "timeseries.csv", result.series, COLUMNS)
     figures = [] if args.no_figures else write_figures(out, result.series, COLUMNS, config.controller.horizon)
     summary["files"] = ["summary.json", "timeseries.csv", *figures]

@@ -25,13 +25,14 @@ from gcs.control.backstepping import (
     ControlOutput,
     backstepping_control,
 )
-from gcs.control.predictor import OpenLoopPredictor, StatePredictor
+from gcs.control.predictor import OpenLoopPredictor, StatePredictor, drag_compensated_bias
 from gcs.control.reduced_model import GRAVITY_M_S2, attitude_from_inputs, inputs_from_attitude
 from gcs.control.stability import (
     check_bias_gains,
     check_innovation_filter,
     check_predictor_gains,
     default_bias_gain,
+    default_drag_gain,
     paper_predictor_gain,
 )
 from gcs.control.trajectory import LemniscateMission
@@ -91,6 +92,19 @@ class ControllerConfig:
         predictor's injected measurement error (noise robustness; ``paper``
         scheme only; checked by :func:`gcs.control.stability.check_innovation_filter`).
         0 (default) is the paper's predictor.
+    drag_per_s : float
+        Beyond the paper (docs/paper-notes.md B6): the vehicle's linear air drag c [1/s], in the
+        predictor's acceleration rows and cancelled by the law (``paper`` scheme only); with
+        ``estimate_drag`` the estimate's start value.  0 (default): eq. (7) and (15) as published.
+    estimate_drag : bool
+        Beyond the paper: estimate c online from the predictor's velocity error
+        (:func:`gcs.control.predictor.drag_estimate_step`).
+    drag_gain : float or None
+        gamma [1/m^2] of the drag estimate; None: :func:`default_drag_gain`.
+    vehicle_latency_s : float
+        Beyond the paper: the vehicle's own delay from a setpoint's arrival to its effect [s];
+        where the link's delay is measured (``--measure-delay``) the horizon is the measured
+        round trip plus this (:meth:`measured_horizon`).  0 (default): the round trip alone.
     """
 
     scheme: str = "paper"
@@ -104,6 +118,10 @@ class ControllerConfig:
     bias_gains: tuple[float, ...] | None = None
     attitude_lag_s: float = 0.0
     measurement_filter_hz: float = 0.0
+    drag_per_s: float = 0.0
+    estimate_drag: bool = False
+    drag_gain: float | None = None
+    vehicle_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -114,6 +132,12 @@ class ControllerConfig:
             raise ValueError(f"tau must be a finite delay >= 0 s, got {self.tau}")
         if not (0.0 <= self.attitude_lag_s < 2.0):
             raise ValueError(f"attitude lag must be in [0, 2) s, got {self.attitude_lag_s}")
+        if not (0.0 <= self.vehicle_latency_s < 1.0):
+            raise ValueError(f"vehicle latency must be in [0, 1) s, got {self.vehicle_latency_s}")
+        if not (0.0 <= self.drag_per_s < 100.0):
+            raise ValueError(f"drag must be in [0, 100) 1/s, got {self.drag_per_s}")
+        if self.drag_gain is not None and not (self.drag_gain >= 0.0 and math.isfinite(self.drag_gain)):
+            raise ValueError(f"drag gain must be a finite number >= 0, got {self.drag_gain}")
         if not (self.measurement_filter_hz >= 0.0 and math.isfinite(self.measurement_filter_hz)):
             raise ValueError(f"measurement filter cut-off must be >= 0 Hz, got {self.measurement_filter_hz}")
         if self.uses_predictor:
@@ -135,6 +159,24 @@ class ControllerConfig:
             return tuple(self.bias_gains)
         k = self.resolved_predictor_gains
         return tuple(default_bias_gain(v) for v in (k[2], k[3], k[6], k[7]))
+
+    def measured_horizon(self, round_trip_s: float) -> float:
+        """The horizon for a measured round trip [s]: it plus the vehicle's own latency."""
+        return round_trip_s + self.vehicle_latency_s
+
+    @property
+    def resolved_drag_gain(self) -> float:
+        """gamma of the online drag estimate (0: c fixed, or no predictor)."""
+        if not (self.estimate_drag and self.uses_predictor):
+            return 0.0
+        if self.drag_gain is not None:
+            return float(self.drag_gain)
+        return default_drag_gain(self.resolved_predictor_gains[6])
+
+    @property
+    def models_drag(self) -> bool:
+        """True when the predictor and the law carry a drag term (fixed or estimated)."""
+        return self.uses_predictor and (self.drag_per_s > 0.0 or self.estimate_drag)
 
     @property
     def uses_predictor(self) -> bool:
@@ -224,6 +266,8 @@ class GroundController:
                 bias_gains=cfg.resolved_bias_gains,
                 attitude_lag_s=cfg.attitude_lag_s,
                 innovation_filter_hz=cfg.measurement_filter_hz,
+                drag_per_s=cfg.drag_per_s if cfg.models_drag else 0.0,
+                drag_gain=cfg.resolved_drag_gain,
             )
         if cfg.scheme == "fsa":
             self.open_loop = OpenLoopPredictor(cfg.tau, cfg.gravity)
@@ -300,6 +344,8 @@ class GroundController:
         horizon = cfg.horizon
         desired = self.mission.derivatives(t + horizon, order=2)  # a_d(t) = s_d(t + tau)
         bias = self.predictor.bias if self.predictor is not None and cfg.estimate_bias else None
+        if self.predictor is not None and cfg.models_drag:  # beyond the paper (B6): cancel the drag too
+            bias = drag_compensated_bias(bias or (0.0,) * 4, fed, self.predictor.drag_per_s)
         control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias)
         if control.assumption5_violated:
             self.assumption5_count += 1

@@ -367,6 +367,121 @@ def fit_thrust_map(t_cmd: np.ndarray, thrust: np.ndarray, t_pos: np.ndarray, vz_
 
 
 @dataclass(frozen=True)
+class DragFit:
+    """Horizontal acceleration against the attitude and the velocity: a = gain a_tilt - c v + b (beyond eq. 1).
+
+    Attributes
+    ----------
+    drag_per_s : float
+        c [1/s]: the linear air drag (docs/robust.md).
+    gain : float
+        Scale of the attitude-implied acceleration a_tilt (1: the attitude and the vertical
+        acceleration explain the thrust exactly).
+    bias_m_s2 : tuple of float
+        (b_x, b_y) [m/s^2, NED].
+    lag_s : float
+        The acceleration's lag behind the attitude that fits best [s].
+    residual_m_s2 : float
+        RMS residual [m/s^2].
+    residual_without_drag_m_s2 : float
+        The same fit with c = 0 [m/s^2]: how much the drag term explains.
+    speed_rms_m_s : float
+        RMS horizontal speed over the window [m/s] (the excitation).
+    samples : int
+    """
+
+    drag_per_s: float
+    gain: float
+    bias_m_s2: tuple[float, float]
+    lag_s: float
+    residual_m_s2: float
+    residual_without_drag_m_s2: float
+    speed_rms_m_s: float
+    samples: int
+
+    def as_dict(self) -> dict:
+        """JSON-ready."""
+        return {"drag_per_s": self.drag_per_s, "gain": self.gain, "bias_m_s2": list(self.bias_m_s2),
+                "lag_s": self.lag_s, "residual_m_s2": self.residual_m_s2,
+                "residual_without_drag_m_s2": self.residual_without_drag_m_s2,
+                "speed_rms_m_s": self.speed_rms_m_s, "samples": self.samples}
+
+
+def fit_translational_drag(attitude: dict, position: dict, t0: float, t1: float, smooth_s: float = 0.2,
+                           gravity: float = 9.81, lags_s=None) -> DragFit | None:
+    """Fit a linear air drag to a flight: LOCAL_POSITION_NED's acceleration against ATTITUDE and its velocity.
+
+    Eq. (1)'s translational rows with a drag term, the thrust per mass taken from the vertical
+    row: f/m = (g - z'') / (cos phi cos theta), and then (NED)::
+
+        x'' = -(f/m) (cos psi sin theta cos phi + sin psi sin phi) - c x' + b_x
+        y'' = -(f/m) (sin psi sin theta cos phi - cos psi sin phi) - c y' + b_y
+
+    fitted by least squares in (gain, c, b_x, b_y) over both axes together, the attitude shifted by
+    each candidate lag (the best kept).
+
+    Parameters
+    ----------
+    attitude : dict
+        ATTITUDE columns ``t``, ``roll``, ``pitch``, ``yaw`` [s, rad].
+    position : dict
+        LOCAL_POSITION_NED columns ``t``, ``vx``, ``vy``, ``vz`` [s, m/s, NED].
+    t0, t1 : float
+        The window [s] (in flight, moving).
+    smooth_s : float
+        Accelerations are centred differences of the velocity over this window [s].
+    gravity : float
+    lags_s : array or None
+        Candidate lags of the acceleration behind the attitude [s] (default -0.05 to 0.15 s by 10 ms).
+
+    Returns
+    -------
+    DragFit or None
+        None when the window holds fewer than 100 samples.
+    """
+    tp = position["t"]
+    m = (tp >= t0 + smooth_s) & (tp < t1 - smooth_s)
+    if m.sum() < 100:
+        return None
+    t = tp[m]
+    half = 0.5 * smooth_s
+
+    def accel(v):
+        return (np.interp(t + half, tp, v) - np.interp(t - half, tp, v)) / smooth_s
+
+    def mean_over(v):  # the velocity averaged over the difference's window (its mid-point value)
+        return 0.5 * (np.interp(t + half, tp, v) + np.interp(t - half, tp, v))
+
+    ax, ay, az = accel(position["vx"]), accel(position["vy"]), accel(position["vz"])
+    vx, vy = mean_over(position["vx"]), mean_over(position["vy"])
+    ta = attitude["t"]
+    yaw = np.unwrap(attitude["yaw"])
+    best = None
+    for lag in (np.arange(-0.05, 0.155, 0.01) if lags_s is None else lags_s):
+        phi = np.interp(t - lag, ta, attitude["roll"])
+        theta = np.interp(t - lag, ta, attitude["pitch"])
+        psi = np.interp(t - lag, ta, yaw)
+        f_m = (gravity - az) / (np.cos(phi) * np.cos(theta))
+        tx = -f_m * (np.cos(psi) * np.sin(theta) * np.cos(phi) + np.sin(psi) * np.sin(phi))
+        ty = -f_m * (np.sin(psi) * np.sin(theta) * np.cos(phi) - np.cos(psi) * np.sin(phi))
+        n = len(t)
+        zeros, ones = np.zeros(n), np.ones(n)
+        a = np.concatenate([ax, ay])
+        x = np.column_stack([np.concatenate([tx, ty]), -np.concatenate([vx, vy]),
+                             np.concatenate([ones, zeros]), np.concatenate([zeros, ones])])
+        coef, *_ = np.linalg.lstsq(x, a, rcond=None)
+        r = float(np.sqrt(np.mean((x @ coef - a) ** 2)))
+        x0 = x[:, [0, 2, 3]]
+        coef0, *_ = np.linalg.lstsq(x0, a, rcond=None)
+        r0 = float(np.sqrt(np.mean((x0 @ coef0 - a) ** 2)))
+        if best is None or r < best[0]:
+            best = (r, r0, float(lag), coef)
+    r, r0, lag, coef = best
+    speed = float(np.sqrt(np.mean(vx * vx + vy * vy)))
+    return DragFit(float(coef[1]), float(coef[0]), (float(coef[2]), float(coef[3])), lag, r, r0, speed, int(m.sum()))
+
+
+@dataclass(frozen=True)
 class TelemetryAge:
     """How late telemetry arrives, from its receive stamps against the vehicle's own stamps.
 

@@ -60,7 +60,7 @@ def _interpolate(times: deque[float], states: deque[list[float]], t: float) -> l
 
 def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float,
                    attitude_roll: float, attitude_pitch: float, k, attitude_lag_s: float, gravity: float,
-                   dt: float, has_bias: bool, bias_gains) -> tuple:
+                   dt: float, has_bias: bool, bias_gains, drag_per_s: float = 0.0) -> tuple:
     """One step ``dt`` [s] of the predictor (7), inputs and injected error held (leaf function).
 
     Plain Python on floats and tuples, numba-compilable: :class:`StatePredictor` and the compiled
@@ -90,6 +90,9 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
         Integrate the bias states d' = l e_p(t - tau).
     bias_gains : indexable of 4 floats
         l for (z, psi, x, y).
+    drag_per_s : float
+        The vehicle's linear air drag c [1/s] (beyond the paper, docs/paper-notes.md B6): the
+        acceleration rows of z, x, y get -c times the predicted velocity.  0: eq. (7).
 
     Returns
     -------
@@ -114,6 +117,10 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
     hx, hy = horizontal_accel(g + (u1_z - g) * thrust_scale, a[1], u2, g)
     acc_x = hx + k[6] * e[6] + d[2]
     acc_y = hy + k[7] * e[7] + d[3]
+    if drag_per_s > 0.0:  # linear air drag on the predicted velocity (beyond the paper, B6)
+        acc_z -= drag_per_s * a[2]
+        acc_x -= drag_per_s * a[6]
+        acc_y -= drag_per_s * a[7]
     bias = (d[0], d[1], d[2], d[3])
     if has_bias:
         bias = (d[0] + bias_gains[0] * e[2] * dt, d[1] + bias_gains[1] * e[3] * dt,
@@ -129,6 +136,55 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
         a[7] + acc_y * dt,
     )
     return new, bias, attitude
+
+
+def drag_compensated_bias(bias, ap, drag_per_s: float) -> tuple:
+    """The acceleration offsets the law (15) cancels: the estimated bias plus the drag on a_p (leaf).
+
+    Beyond the paper (docs/paper-notes.md B6).  The drag -c v at the predicted velocity is an
+    offset of the same kind as the bias, so the law cancels ``bias - c v_p``: its commanded
+    acceleration gains + c v_p (on z through the law's thrust-scale form, exact to c v_z / g).
+
+    Parameters
+    ----------
+    bias : indexable of 4 floats
+        Estimated bias (z, psi, x, y) [m/s^2, rad/s^2, m/s^2, m/s^2] (zeros without estimation).
+    ap : indexable of 8 floats
+        a_p (z, psi, dz, dpsi, x, y, dx, dy) fed to the law (NED).
+    drag_per_s : float
+        c [1/s].
+
+    Returns
+    -------
+    tuple
+        The 4 offsets.
+    """
+    return (bias[0] - drag_per_s * ap[2], bias[1], bias[2] - drag_per_s * ap[6], bias[3] - drag_per_s * ap[7])
+
+
+def drag_estimate_step(drag_per_s: float, e, v_x: float, v_y: float, gain: float, dt: float) -> float:
+    """One step of the online drag estimate c' = -gamma (e_dx v_x + e_dy v_y) (leaf; beyond the paper, B6).
+
+    A gradient law on the horizontal velocity rows of the injected error e_p(t - tau): with the
+    predictor's c above the vehicle's, the vehicle outruns the prediction along its velocity
+    (e_v . v > 0) and c is lowered.  Kept in [0, 3] 1/s (three times the stiffest airframe measured).
+
+    Parameters
+    ----------
+    drag_per_s : float
+        The current estimate c [1/s].
+    e : indexable of 8 floats
+        e_p(t - tau); rows 6, 7 are (dx, dy) [m/s].
+    v_x, v_y : float
+        The predicted horizontal velocity the error was made at [m/s].
+    gain : float
+        gamma [1/m^2].
+    dt : float
+        [s].
+    """
+    c = drag_per_s - gain * (e[6] * v_x + e[7] * v_y) * dt
+    c = 0.0 if c < 0.0 else c
+    return 3.0 if c > 3.0 else c
 
 
 def _low_pass(y: float, v: float, u: float, w: float, dt: float, decay: float) -> tuple:
@@ -169,7 +225,8 @@ def innovation_filter_step(y, v, u, cutoff_hz: float, dt: float) -> tuple:
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (history_position, predictor_step, _low_pass, innovation_filter_step)
+LEAVES = (history_position, predictor_step, drag_compensated_bias, drag_estimate_step, _low_pass,
+          innovation_filter_step)
 _NO_BIAS = (0.0, 0.0, 0.0, 0.0)
 
 
@@ -203,6 +260,11 @@ class StatePredictor:
         noise is not differentiated into the commands; the stability
         condition is :func:`gcs.control.stability.check_innovation_filter`.  0
         (default) is the paper's predictor.
+    drag_per_s : float
+        Beyond the paper (docs/paper-notes.md B6): the vehicle's linear air drag c [1/s] in the
+        acceleration rows (the estimate's start when ``drag_gain`` > 0).  0 (default): eq. (7).
+    drag_gain : float
+        gamma [1/m^2] of :func:`drag_estimate_step`; 0 (default) keeps c fixed.
 
     Notes
     -----
@@ -216,6 +278,8 @@ class StatePredictor:
     bias_gains: Sequence[float] | None = None
     attitude_lag_s: float = 0.0
     innovation_filter_hz: float = 0.0
+    drag_per_s: float = 0.0
+    drag_gain: float = 0.0
     #: Predicted (roll, pitch) of a vehicle whose attitude lags its target (first order) [rad].
     attitude: list[float] = field(default_factory=lambda: [0.0, 0.0])
     #: Estimated acceleration bias (z, psi, x, y) [m/s^2, rad/s^2, m/s^2, m/s^2].
@@ -230,12 +294,18 @@ class StatePredictor:
     #: With the innovation filter: the unfiltered e_p(t_m - tau) and the filter's rate state.
     _raw_injection: list[float] = field(default_factory=lambda: [0.0] * 8, repr=False)
     _injection_rate: list[float] = field(default_factory=lambda: [0.0] * 8, repr=False)
+    #: The predicted horizontal velocity the injected error was made at (the drag estimate's regressor).
+    _injection_velocity: tuple[float, float] = field(default=(0.0, 0.0), repr=False)
+    _drag_start: float = field(default=0.0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.gains = tuple(float(k) for k in self.gains)
         if len(self.gains) != 8:
             raise ValueError(f"eq. (7) needs 8 predictor gains, got {len(self.gains)}")
         check_predictor_gains(self.tau, self.gains)
+        if not (0.0 <= self.drag_per_s < 100.0 and self.drag_gain >= 0.0):
+            raise ValueError(f"drag must be in [0, 100) 1/s and its gain >= 0, got {self.drag_per_s}, {self.drag_gain}")
+        self._drag_start = self.drag_per_s
         if self.bias_gains is not None:
             from gcs.control.stability import check_bias_gains
 
@@ -262,6 +332,8 @@ class StatePredictor:
         self._raw_injection = [0.0] * 8
         self._injection_rate = [0.0] * 8
         self.bias = [0.0] * 4
+        self.drag_per_s = self._drag_start
+        self._injection_velocity = (0.0, 0.0)
         self.attitude = [0.0, 0.0]
         self._times = deque([t])
         self._history = deque([list(measured_state)])
@@ -286,6 +358,7 @@ class StatePredictor:
             return
         t_m, s = self._last_measurement
         old = self.prediction_at(t_m - self.tau)
+        self._injection_velocity = (old[6], old[7])
         # e_p(t_m - tau) = a(t_m - tau) - a_p(t_m - tau) = s(t_m) - a_p(t_m - tau)
         if self.innovation_filter_hz > 0.0:
             self._raw_injection = [a - b for a, b in zip(s, old)]  # filtered in step()
@@ -303,9 +376,12 @@ class StatePredictor:
         new, self.bias, self.attitude = predictor_step(
             self.predicted_state, self.injection, self.bias, u1[0], u1[1], u2[0], u2[1],
             self.attitude[0], self.attitude[1], self.gains, self.attitude_lag_s, self.gravity, dt,
-            has_bias, self.bias_gains if has_bias else _NO_BIAS,
+            has_bias, self.bias_gains if has_bias else _NO_BIAS, self.drag_per_s,
         )
         new = list(new)
+        if self.drag_gain > 0.0:
+            self.drag_per_s = drag_estimate_step(self.drag_per_s, self.injection, *self._injection_velocity,
+                                                 self.drag_gain, dt)
         if self.innovation_filter_hz > 0.0:
             self._filter_injection(dt)
         self.time += dt

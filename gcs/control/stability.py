@@ -217,6 +217,22 @@ def default_bias_gain(k: float) -> float:
     return 0.4 * k * k
 
 
+#: Reference speed of the drag estimate's default gain [m/s] (about the lemniscate's RMS speed).
+DRAG_REFERENCE_SPEED_M_S = 0.5
+
+
+def default_drag_gain(k: float) -> float:
+    """gamma = 0.5 l / v_ref^2 with l = :func:`default_bias_gain` (beyond the paper, docs/paper-notes.md B6).
+
+    The drag estimate acts on the velocity error like a second bias state whose gain is
+    gamma |v|^2: at the reference speed half the bias gain, so the bias settles first and the drag
+    estimate follows its residual.  A heuristic, not a proof (the estimate is nonlinear: its gain
+    moves with the speed).  Measured on the calibrated emulators offline (docs/robust.md): 4x this
+    gain still tracks, 14x diverges; at this gain a prior 2.5x off costs 2-5 mm RMS over the mission.
+    """
+    return 0.5 * default_bias_gain(k) / (DRAG_REFERENCE_SPEED_M_S * DRAG_REFERENCE_SPEED_M_S)
+
+
 def check_bias_gains(tau: float, velocity_gains: Sequence[float], bias_gains: Sequence[float]) -> None:
     """Refuse bias gains whose channel lambda^2 + (k lambda + l) e^(-tau lambda) has a root with Re >= 0.
 

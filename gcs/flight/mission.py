@@ -29,6 +29,7 @@ import numpy as np
 import link.rtmode as rtmode
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
+from gcs.control.robust import robust_controller, vehicle_model_for
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
@@ -79,6 +80,11 @@ class FlightConfig:
     measure_delay : bool
         Beyond the paper: set the predictor horizon to the TIMESYNC round trip
         (uplink + downlink) and follow it during the flight.
+    robust : bool
+        Beyond the paper (``--robust``, docs/robust.md): the controller becomes
+        :func:`gcs.control.robust.robust_controller` of the detected autopilot's model (bias and
+        drag estimated, its attitude lag predicted, horizon = measured round trip + its latency);
+        implies ``measure_delay``.
     identify_attitude_lag : bool
         Beyond the paper: fit the autopilot's first-order roll/pitch lag to
         ATTITUDE against the commands over ``identify_window_s`` (mission
@@ -139,6 +145,7 @@ class FlightConfig:
     hover_thrust: float | None = None
     set_thrust_option: bool = True
     measure_delay: bool = False
+    robust: bool = False
     identify_attitude_lag: bool = False
     identify_window_s: tuple[float, float] = (5.0, 12.0)
     out: Path = Path("runs/fly")
@@ -806,11 +813,23 @@ class MissionFlight:
             self.mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
         self.summary.update(attached=bool(attached), on_attach=config.on_attach if attached else None,
                             laps=config.laps)
-        controller = GroundController(config.controller, self.mission)
+        ctrl_config = config.controller
+        if config.robust:  # the detected autopilot's model (docs/robust.md)
+            ctrl_config = robust_controller(ctrl_config, vehicle_model_for(profile.name))
+            self.config = config = replace(config, controller=ctrl_config, measure_delay=True)
+            model = vehicle_model_for(profile.name)
+            self.say(f"--robust: {profile.name} model: attitude lag {model.attitude_lag_s * 1000:.0f} ms, latency "
+                     f"{model.latency_s * 1000:.0f} ms, drag estimate from {ctrl_config.drag_per_s:.2f} 1/s, "
+                     "bias estimated, horizon = measured round trip + latency")
+            self.summary["robust"] = {"autopilot_model": profile.name, "attitude_lag_s": ctrl_config.attitude_lag_s,
+                                      "vehicle_latency_s": ctrl_config.vehicle_latency_s,
+                                      "drag_prior_per_s": ctrl_config.drag_per_s}
+        controller = GroundController(ctrl_config, self.mission)
         rtt0 = client.measured_rtt()
         if config.measure_delay and rtt0 is not None:
-            controller.set_horizon(rtt0)
-            self.horizons.append((0.0, rtt0))
+            horizon = config.controller.measured_horizon(rtt0)  # + the vehicle's own latency (--robust)
+            controller.set_horizon(horizon)
+            self.horizons.append((0.0, horizon))
         if not attached:  # (re-attached: seeded in begin(), where the vehicle is at t0)
             controller.reset(0.0, start_state)
         self.controller = controller
@@ -1040,9 +1059,10 @@ class MissionFlight:
         config, client, controller = self.config, self.client, self.controller
         if t >= self.next_sync:
             rtt_now = client.measured_rtt()
-            if config.measure_delay and rtt_now is not None and abs(rtt_now - controller.config.tau) > 0.003:
-                controller.set_horizon(rtt_now)
-                self.horizons.append((t, rtt_now))
+            horizon = None if rtt_now is None else config.controller.measured_horizon(rtt_now)
+            if config.measure_delay and horizon is not None and abs(horizon - controller.config.tau) > 0.003:
+                controller.set_horizon(horizon)
+                self.horizons.append((t, horizon))
             client.send_timesync()
             client.send_heartbeat()
             self.series_file.flush()
@@ -1176,6 +1196,10 @@ class MissionFlight:
         )
         summary["identified_attitude_lag"] = _identify(list(series), (5.0, 45.0), rtt or config.controller.tau)
         summary["attitude_lag_s"] = config.controller.attitude_lag_s
+        summary["drag_per_s"] = config.controller.drag_per_s  # the model's (the estimate's start with estimate_drag)
+        summary["estimate_drag"] = config.controller.estimate_drag
+        predictor = self.controller.predictor if self.controller is not None else None
+        summary["drag_estimate_per_s"] = None if predictor is None else predictor.drag_per_s
         write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
         written = write_figures(out, series, FLIGHT_COLUMNS, horizon) if figures and len(series) > 10 else []
         summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *written]

@@ -682,6 +682,7 @@ MODELLED_FIELDS = {
         "bias_gains",
         "attitude_lag_s",
         "measurement_filter_hz",
+        "vehicle_latency_s",
     },
     "SafetyLimits": {"max_tilt_rad", "max_up_accel_m_s2"},
     "BacksteppingGains": {"b", "c"},
@@ -697,7 +698,7 @@ MODELLED_FIELDS = {
         "landing_z_m",
         "origin",
     },
-    "VehicleParams": {"mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n", "max_torque_nm"},
+    "VehicleParams": {"mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n", "max_torque_nm", "drag_per_s"},
     "OnboardGains": {"kp_roll", "kd_roll", "kp_pitch", "kd_pitch", "kp_yaw", "kd_yaw", "derivative_gap_s"},
 }
 
@@ -765,7 +766,7 @@ def pack(config: SimulationConfig) -> KernelArgs:
     lag = ctrl0.attitude_lag_s
     if config.measure_delay and ctrl0.scheme in ("paper", "fsa"):
         # GroundController.set_horizon(up + down): the round trip TIMESYNC measures
-        ctrl = replace(ctrl0, tau=config.plant_delay_s + config.downlink_delay_s)
+        ctrl = replace(ctrl0, tau=ctrl0.measured_horizon(config.plant_delay_s + config.downlink_delay_s))
     dt = config.dt
     steps = int(round(config.duration_s / dt))
     every = max(1, int(round(1.0 / (config.control_rate_hz * dt))))

@@ -153,6 +153,8 @@ class SimulationResult:
     metrics: FlightMetrics
     sim_wall_s: float
     counters: dict[str, int]
+    #: The ground's estimates at the end of the run (beyond the paper: bias, drag), when it has them.
+    estimates: dict[str, object] = field(default_factory=dict)
 
     def column(self, name: str) -> np.ndarray:
         """One column of the time series by name."""
@@ -238,7 +240,8 @@ class _ReferenceLoop:
         self.up_delay = config.plant_delay_s
         self.down_delay = config.downlink_delay_s
         if config.measure_delay and config.controller.scheme in ("paper", "fsa"):
-            self.ctrl.set_horizon(self.up_delay + self.down_delay)  # the round trip TIMESYNC measures
+            # the round trip TIMESYNC measures (plus the vehicle's own latency, --robust)
+            self.ctrl.set_horizon(config.controller.measured_horizon(self.up_delay + self.down_delay))
         # measured_time = arrival - stamp_offset: the exact sample time, or its arrival
         self.stamp_offset = 0.0 if (config.measure_delay or config.measurement_stamps == "arrival") \
             else self.down_delay
@@ -326,7 +329,13 @@ class _ReferenceLoop:
             "assumption5_violations": ctrl.assumption5_count,
         }
         metrics = run_metrics(self.config, series, ctrl.config.horizon, diverged_at, reason)
-        return SimulationResult(self.config, series, metrics, sim_wall, counters)
+        estimates: dict[str, object] = {}
+        if ctrl.predictor is not None:
+            if ctrl.config.estimate_bias:
+                estimates["bias_estimate"] = list(ctrl.predictor.bias)
+            if ctrl.config.models_drag:
+                estimates["drag_estimate_per_s"] = ctrl.predictor.drag_per_s
+        return SimulationResult(self.config, series, metrics, sim_wall, counters, estimates)
 
 
 def run_metrics(config: SimulationConfig, series: np.ndarray, horizon: float, diverged_at: float | None,
@@ -410,8 +419,12 @@ def config_summary(config: SimulationConfig) -> dict:
         "measurement_stamps": "arrival" if config.measure_delay else config.measurement_stamps,
         "estimate_bias": ctrl.estimate_bias,
         "attitude_lag_s": ctrl.attitude_lag_s,
+        "drag_per_s": ctrl.drag_per_s,
+        "estimate_drag": ctrl.estimate_drag,
+        "vehicle_latency_s": ctrl.vehicle_latency_s,
         "measurement_filter_hz": ctrl.measurement_filter_hz,
-        "horizon_s": ctrl.tau if not config.measure_delay else config.plant_delay_s + config.downlink_delay_s,
+        "horizon_s": ctrl.tau if not config.measure_delay
+        else ctrl.measured_horizon(config.plant_delay_s + config.downlink_delay_s),
         "seed": config.seed,
         "vehicle": asdict(config.vehicle),
         "onboard_gains": asdict(config.onboard),

@@ -1,0 +1,88 @@
+"""``--robust``: what the ground station adds to the paper's scheme for a real autopilot (beyond the paper).
+
+The paper's predictor (eq. 7) assumes the vehicle is the reduced model (5): a double integrator
+whose attitude *is* the commanded eq. (4) attitude, after exactly tau.  A real ArduCopter or PX4
+differs in three ways that the recorded flights measure (docs/robust.md):
+
+* its airframe has air drag, an acceleration -c v (fitted on the recorded flights: ArduPilot's SITL
+  0.255 1/s, PX4 SIH 0.957 1/s) that the double integrator does not have: the prediction error follows the
+  velocity, the paper's scheme tracks at tens of millimetres;
+* its attitude follows the target through its own shaping: ArduCopter, fed the body-rate
+  feed-forward, follows after a short latency; PX4 ignores the rates next to an attitude and
+  follows through a first-order lag of about 0.19 s;
+* its thrust is not exactly the hover thrust the ground believes, and the link's delay is not
+  exactly the tau it was given.
+
+:func:`robust_controller` turns these into one :class:`~gcs.control.controller.ControllerConfig`:
+bias estimation, drag in the predictor and the law with an online estimate started from the
+autopilot's prior, the autopilot's attitude lag in the predictor, and a horizon of the measured
+round trip plus the vehicle's own latency (``vehicle_latency_s``, used where the delay is measured).
+Everything else, gains included, stays the paper's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from gcs.control.controller import ControllerConfig
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """What ``--robust`` assumes of an autopilot before the flight corrects it.
+
+    Attributes
+    ----------
+    attitude_lag_s : float
+        First-order roll/pitch lag of the attitude behind the commanded target [s], with the
+        ground's body-rate feed-forward as sent (0: it follows, as ArduCopter does with the rates).
+    latency_s : float
+        The vehicle's own delay from a setpoint's arrival to its effect on the attitude [s]; added
+        to the measured round trip to make the prediction horizon.
+    drag_prior_per_s : float
+        Where the online drag estimate starts [1/s] (the autopilot simulator's airframe; a real
+        airframe differs, and the estimate moves to it in flight).
+    """
+
+    attitude_lag_s: float
+    latency_s: float
+    drag_prior_per_s: float
+
+
+#: Fitted on the recorded identification flights (``gcs identify``, docs/identification.md) and the
+#: recorded ground-station flights (drag, docs/robust.md).  ``paper``: the reduced model itself.
+#: The same numbers are the calibrated emulator's (sitl_vehicle.response); tests/test_robust.py
+#: checks that the two agree.
+VEHICLE_MODELS = {
+    "paper": VehicleModel(0.0, 0.0, 0.0),
+    "ardupilot": VehicleModel(0.0, 0.0248, 0.255),
+    "px4": VehicleModel(0.1868, 0.0309, 0.957),
+}
+
+
+def vehicle_model_for(name: str) -> VehicleModel:
+    """The model of an autopilot profile or an emulator preset (``ardupilot*`` / ``px4*``; else ``paper``)."""
+    for key in ("ardupilot", "px4"):
+        if name.startswith(key):
+            return VEHICLE_MODELS[key]
+    return VEHICLE_MODELS["paper"]
+
+
+def robust_controller(config: ControllerConfig, model: VehicleModel) -> ControllerConfig:
+    """The ``--robust`` version of ``config`` for a vehicle described by ``model``.
+
+    Bias and drag estimation on, the drag estimate starting at the model's prior unless ``config``
+    already gives a drag, the attitude lag unless ``config`` gives one, and the vehicle's latency
+    for the measured horizon.  Only the ``paper`` scheme has a predictor to extend; the others are
+    returned unchanged.
+    """
+    if config.scheme != "paper":
+        return config
+    return replace(
+        config,
+        estimate_bias=True,
+        estimate_drag=True,
+        drag_per_s=config.drag_per_s if config.drag_per_s > 0.0 else model.drag_prior_per_s,
+        attitude_lag_s=config.attitude_lag_s if config.attitude_lag_s > 0.0 else model.attitude_lag_s,
+        vehicle_latency_s=model.latency_s,
+    )
