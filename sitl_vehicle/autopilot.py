@@ -606,7 +606,10 @@ class Autopilot:
         if demand.hold_xy is not None:
             self._hold_attitude(demand.hold_xy, nu_z)
         a, pt, yw = ref.angles
-        ref.target = AttitudeTarget(a, pt, yw, None, nu_z)
+        # the setpoint's own rate feed-forward travels on to the attitude response (ArduCopter's input
+        # shaping adds it to its shaped rate); a hold or a rate-only demand has none
+        ff = ref.rates if demand.body_rates is not None and demand.hold_xy is None and not demand.rate_only else None
+        ref.target = AttitudeTarget(a, pt, yw, ff, nu_z)
         # the autopilot's own attitude response ahead of eq. (3) (ATC_INPUT_TC; 0 = the paper's loop)
         shaped = self.shaping.apply(self.dt, ref)
         return onboard_control(s, shaped, b, self.gains)
