@@ -14,7 +14,12 @@ come in a few "episodes" (distinct 100 ms windows with any late or skipped tick,
 does not grow with N when the fleet is not the cause.  The largest N that holds in every repetition is
 printed last; N = 1 shows the machine's own baseline.
 
-    python tests/bench/bench_fleet.py [--sizes 1,4,8,10,12] [--reps 1] [--duration 50]
+``--realtime`` passes ``--realtime`` to ``gcs demo``, which gives it to all three programs (SCHED_FIFO,
+locked memory: link/rtmode.py); the ``rt`` column says which of them ran at SCHED_FIFO to the end (from
+summary.json, the SITL's exit line and link_stats.json; ``off`` when none, ``demoted`` when the watchdog
+put one back on the normal scheduler).  The load average (1 min) is printed before every run.
+
+    python tests/bench/bench_fleet.py [--sizes 1,4,8,10,12] [--reps 1] [--duration 50] [--realtime]
 
 Not collected by pytest (file name bench_*).
 """
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -56,11 +62,26 @@ def stall_episodes(out: Path, rate: float, window_s: float = 0.1) -> int:
     return len(np.unique(np.floor(np.concatenate(times) / window_s)))
 
 
-def one_run(vehicles: int, duration: float, rate: float, out: Path) -> dict:
-    """Fly one fleet; return its figures."""
+def realtime_in_force(summary: dict, out: Path) -> str:
+    """Which programs ran at SCHED_FIFO to the end: ``gcs+sitl+link``, ``off``, or with ``demoted``."""
+    statuses = {"gcs": summary.get("realtime") or {}}
+    for line in (out / "sitl_vehicle.log").read_text().splitlines():
+        m = re.search(r"exit: realtime (\{.*\})", line)
+        if m:
+            statuses["sitl"] = json.loads(m.group(1))
+    for stats in sorted(out.glob("link_stats*.json"))[:1]:  # (one link process: its links share the status)
+        statuses["link"] = json.loads(stats.read_text()).get("realtime") or {}
+    active = [name for name, st in statuses.items() if st.get("active")]
+    demoted = [name for name, st in statuses.items() if st.get("demoted")]
+    text = "+".join(active) or "off"
+    return text + (f" (demoted: {'+'.join(demoted)})" if demoted else "")
+
+
+def one_run(vehicles: int, duration: float, rate: float, out: Path, realtime: bool = False) -> dict:
+    """Fly one fleet (``realtime``: ``gcs demo --realtime``); return its figures."""
     proc = subprocess.run(
         [sys.executable, "-m", "gcs", "demo", "--vehicles", str(vehicles), "--duration", str(duration),
-         "--rate", str(rate), "--no-offline", "--quiet", "--out", str(out)],
+         "--rate", str(rate), "--no-offline", "--quiet", "--out", str(out), *(["--realtime"] if realtime else [])],
         cwd=ROOT, capture_output=True, text=True, timeout=duration + 120 + 10 * vehicles,
     )
     path = out / "summary.json"
@@ -80,6 +101,7 @@ def one_run(vehicles: int, duration: float, rate: float, out: Path) -> dict:
     rss = summary.get("peak_rss_mib", {})
     result = {
         "vehicles": vehicles,
+        "rt": realtime_in_force(summary, out).replace(" ", "_"),
         "exit": proc.returncode,
         "bounded": sum(1 for v in per if v.get("bounded")),
         "worst_rms_mm": max((v.get("rms_position_error_m") or float("nan")) for v in per) * 1000,
@@ -120,9 +142,11 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=50.0)
     parser.add_argument("--rate", type=float, default=100.0)
     parser.add_argument("--keep", type=Path, default=None, help="keep the run directories here")
+    parser.add_argument("--realtime", action="store_true",
+                        help="gcs demo --realtime: the three programs at SCHED_FIFO with locked memory")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    keys = ("vehicles", "holds", "bounded", "worst_rms_mm", "min_rate_hz", "gcs_loop_cpu", "p50", "p99", "max",
+    keys = ("vehicles", "rt", "holds", "bounded", "worst_rms_mm", "min_rate_hz", "gcs_loop_cpu", "p50", "p99", "max",
             "late", "skipped", "late_fraction", "episodes", "sitl_cpu", "sitl_step_p99_max", "sitl_step_max",
             "links_cpu_total", "gcs_cpu", "rss_gcs", "rss_sitl", "exit")
     print(" ".join(keys), flush=True)
@@ -131,7 +155,8 @@ def main() -> int:
         base = args.keep or Path(tmp)
         for n in sizes:
             for rep in range(args.reps):
-                result = one_run(n, args.duration, args.rate, base / f"fleet{n}-{rep}")
+                print(f"# load average {os.getloadavg()[0]:.2f} before N = {n}, run {rep + 1}", flush=True)
+                result = one_run(n, args.duration, args.rate, base / f"fleet{n}-{rep}", args.realtime)
                 if "error" in result:
                     print(f"{n} failed (exit {result['exit']}): {result['error']}", flush=True)
                     held[n] = False
@@ -139,8 +164,9 @@ def main() -> int:
                 print(" ".join(_fmt(result[k]) for k in keys), flush=True)
                 held[n] = held.get(n, True) and result["holds"]
     holding = [n for n in sizes if held.get(n)]
-    print(f"largest fleet that holds at {args.rate:g} Hz: {max(holding) if holding else 'none'} "
-          f"(sizes tried {sizes}, {args.reps} run(s) each, {args.duration:g} s)")
+    print(f"largest fleet that holds at {args.rate:g} Hz{' with --realtime' if args.realtime else ''}: "
+          f"{max(holding) if holding else 'none'} (sizes tried {sizes}, {args.reps} run(s) each, "
+          f"{args.duration:g} s; load average {os.getloadavg()[0]:.2f} at the end)")
     return 0
 
 
