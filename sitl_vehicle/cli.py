@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
-from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
+from sitl_vehicle.response import AIRFRAMES, ATTITUDE_RESPONSE_MODELS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest total thrust; normalised thrust = f / this (SIM_THRUST_MAX, 19.62)")
     v.add_argument("--drag", type=float, default=None, metavar="PER_S",
                    help="linear air drag c [1/s], acceleration -c v (SIM_DRAG; default 0, or the "
-                   "--attitude-response preset's airframe: ardupilot 0.245, px4 1.0)")
+                   "--attitude-response preset's airframe: ardupilot 0.255, px4 0.957)")
     v.add_argument("--max-torque", default=None, metavar="X,Y,Z",
                    help="torque limits [N m] (SIM_TRQ_MAX_X/Y/Z, 2,2,0.5)")
     g = p.add_argument_group("onboard attitude loop, eq. (3) (also SIM_ATT_* parameters)")
@@ -264,8 +264,9 @@ def settings_from_args(argv: list[str] | None) -> Settings:
         flavour = FLAVOURS.get(str(pick("autopilot", "ardupilot")), FLAVOURS["ardupilot"])
         try:
             params[:0] = flavour.response_params(ATTITUDE_RESPONSE_MODELS[response])
-            if response in AIRFRAME_DRAG_PER_S:  # the preset's airframe (an explicit --drag comes later and wins)
-                params.insert(0, ("SIM_DRAG", AIRFRAME_DRAG_PER_S[response]))
+            if response in AIRFRAMES:  # the preset's airframe (an explicit --drag / --mass-error comes later and wins)
+                params[:0] = [("SIM_DRAG", AIRFRAMES[response].drag_per_s),
+                              ("SIM_MASS_ERR", AIRFRAMES[response].mass_error)]
         except ValueError as exc:
             raise UsageError(f"--attitude-response {response}: {exc}") from None
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():

@@ -335,10 +335,30 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
     return np.interp(t_out, grid, out)
 
 
-#: The airframe's linear air drag [1/s] that goes with each preset (``--plant-drag`` default; beyond eq. 1,
-#: docs/paper-notes.md B6), fitted on the recorded ground-station flights of the real vehicles by
-#: :func:`gcs.control.identification.fit_translational_drag` (tests/data/drag_flights.npz; docs/robust.md):
-#: ardupilot 0.255 1/s (ArduPilot's SITL multicopter frame has momentum drag, libraries/SITL/SIM_Motor.cpp,
-#: linear in the airspeed: 0.245 1/s at hover from its formula), px4 0.957 1/s (PX4 SIH's D = -SIH_KDV v,
-#: SIH_KDV = 1 N s/m on SIH_MASS = 1 kg: 1.0 1/s; src/modules/simulation/simulator_sih/sih.cpp).
-AIRFRAME_DRAG_PER_S = {"ardupilot": 0.255, "px4": 0.957}
+class Airframe(NamedTuple):
+    """The airframe that goes with an attitude-response preset (beyond eq. 1; docs/robust.md).
+
+    Attributes
+    ----------
+    drag_per_s : float
+        Linear air drag c [1/s] (docs/paper-notes.md B6).
+    mass_error : float
+        True mass = nominal x (1 + F) (SIM_MASS_ERR): the vehicle reports the nominal hover thrust
+        (MOT_THST_HOVER, MPC_THR_HOVER) but needs nominal x (1 + F).
+    """
+
+    drag_per_s: float
+    mass_error: float
+
+
+#: The airframe of each preset (``--plant-drag`` and ``--mass-error`` defaults), fitted on the recorded
+#: real flights (docs/robust.md).  Drag by :func:`gcs.control.identification.fit_translational_drag` on the
+#: recorded ground-station flights (tests/data/drag_flights.npz): ardupilot 0.255 1/s (ArduPilot's SITL
+#: multicopter frame has momentum drag, libraries/SITL/SIM_Motor.cpp, linear in the airspeed: 0.245 1/s at
+#: hover from its formula), px4 0.957 1/s (PX4 SIH's D = -SIH_KDV v, SIH_KDV = 1 N s/m on SIH_MASS = 1 kg:
+#: 1.0 1/s; src/modules/simulation/simulator_sih/sih.cpp).  Hover: the identification flights' thrust fit
+#: (docs/identification.md) against the hover thrust the vehicle reported: ArduCopter hovered at 0.369 while
+#: its MOT_THST_HOVER said 0.39 (0.369 / 0.39 - 1 = -0.054), PX4 at 0.496 with MPC_THR_HOVER 0.5 (-0.008).
+AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008)}
+#: The presets' drag alone (what the ground's --robust prior must equal; tests/test_robust.py).
+AIRFRAME_DRAG_PER_S = {name: a.drag_per_s for name, a in AIRFRAMES.items()}

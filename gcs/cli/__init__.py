@@ -43,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--uplink-delay", type=nonnegative_float, default=None, help="true command delay [s] (= --actual-tau)"
     )
     sim.add_argument("--downlink-delay", type=nonnegative_float, default=None, help="telemetry age [s] (default 0)")
-    sim.add_argument("--mass-error", type=finite_float, default=None, help="true mass = nominal x (1 + F) (default 0)")
+    sim.add_argument("--mass-error", type=finite_float, default=None,
+                     help="true mass = nominal x (1 + F) (default 0, or the --attitude-response preset's "
+                     "airframe: ardupilot -0.054, px4 -0.008, its hover thrust against the one it reports)")
     sim.add_argument("--noise-pos", type=nonnegative_float, default=None, help="position noise std [m] (default 0)")
     sim.add_argument("--noise-vel", type=nonnegative_float, default=None, help="velocity noise std [m/s] (default 0)")
     sim.add_argument("--seed", type=int, default=None, help="noise and jitter seed (default 0)")

@@ -240,7 +240,7 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
     vehicle_argv += ["--autopilot", autopilot]
     if key_file is not None:
         vehicle_argv += ["--signing-key-file", str(key_file)]
-    if args.mass_error:
+    if args.mass_error is not None:
         vehicle_argv += ["--mass-error", str(args.mass_error)]
     if args.noise_pos:
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
@@ -460,23 +460,25 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     from gcs.report.results import write_json, write_series
     from gcs.sim.offline import SimulationConfig, config_summary, simulate
     from sitl_vehicle.params import VehicleParams
-    from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
+    from sitl_vehicle.response import AIRFRAMES, ATTITUDE_RESPONSE_MODELS, Airframe
 
     response = plant.get("attitude_response", "paper")
     model = ATTITUDE_RESPONSE_MODELS[response]
     drag = plant.get("drag_per_s")
+    airframe = AIRFRAMES.get(response, Airframe(0.0, 0.0))  # as the SITL takes its preset (sitl_vehicle.cli)
+    mass_error = plant.get("mass_error")
     controller = config.controller
     if config.robust:  # as the flight does once it knows the autopilot (gcs.flight.mission)
         controller = robust_controller(controller, vehicle_model_for(plant.get("autopilot", "ardupilot")))
     sim_config = SimulationConfig(
         controller=controller,
-        vehicle=VehicleParams(drag_per_s=AIRFRAME_DRAG_PER_S.get(response, 0.0) if drag is None else drag),
+        vehicle=VehicleParams(drag_per_s=airframe.drag_per_s if drag is None else drag),
         duration_s=config.duration_s,
         control_rate_hz=config.rate_hz,
         uplink_delay_s=plant.get("uplink"),
         downlink_delay_s=plant.get("downlink", 0.0),
         jitter_s=plant.get("jitter", 0.0),
-        mass_error=plant.get("mass_error", 0.0),
+        mass_error=airframe.mass_error if mass_error is None else mass_error,
         noise_pos_m=plant.get("noise_pos", 0.0),
         measure_delay=config.measure_delay or config.robust,
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,

@@ -82,7 +82,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     demo.add_argument("--jitter", type=nonnegative_float, default=0.0, help="link jitter +-S, both directions [s]")
     demo.add_argument("--loss", type=probability, default=0.0, help="link loss probability, both directions")
     demo.add_argument("--duplicate", type=probability, default=0.0, help="link duplication probability")
-    demo.add_argument("--mass-error", type=float, default=0.0, help="the SITL's true mass = nominal x (1 + F)")
+    demo.add_argument("--mass-error", type=float, default=None,
+                      help="the SITL's true mass = nominal x (1 + F) (default 0, or the --attitude-response preset's "
+                      "airframe: ardupilot -0.054, px4 -0.008)")
     demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
     demo.add_argument(
@@ -95,7 +97,7 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     )
     demo.add_argument("--plant-drag", type=nonnegative_float, default=None, metavar="C",
                       help="the SITL airframe's linear air drag c [1/s] (beyond eq. 1; default: the "
-                      "--attitude-response preset's airframe, ardupilot 0.245, px4 1.0, otherwise 0)")
+                      "--attitude-response preset's airframe, ardupilot 0.255, px4 0.957, otherwise 0)")
     demo.add_argument(
         "--autopilot",
         choices=("ardupilot", "px4"),

@@ -149,7 +149,7 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-thrust", type=positive_float, default=None, help="largest thrust [N] (default 2 m g)")
     g.add_argument("--plant-drag", type=nonnegative_float, default=None, metavar="C",
                    help="the airframe's linear air drag c [1/s] (beyond eq. 1; default: the --attitude-response "
-                   "preset's airframe, ardupilot 0.25, px4 1.0, otherwise 0)")
+                   "preset's airframe, ardupilot 0.255, px4 0.957, otherwise 0)")
     g.add_argument("--kp-att", type=positive_float, default=None, help="k_p of eq. (3), roll and pitch (default 900)")
     g.add_argument("--kd-att", type=positive_float, default=None, help="k_d of eq. (3), roll and pitch (default 60)")
     g.add_argument("--kp-yaw", type=positive_float, default=None, help="heading loop k_p (default 400)")
@@ -201,7 +201,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     """Build the SimulationConfig (imports the offline simulator, which joins sitl_vehicle)."""
     from gcs.sim.offline import SimulationConfig
     from sitl_vehicle.params import OnboardGains, VehicleParams, dataclass_from_mapping
-    from sitl_vehicle.response import AIRFRAME_DRAG_PER_S, ATTITUDE_RESPONSE_MODELS
+    from sitl_vehicle.response import AIRFRAMES, ATTITUDE_RESPONSE_MODELS, Airframe
 
     sim = dict(toml.get("simulation", {}))
     vehicle = dataclass_overrides(
@@ -251,8 +251,9 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
     if response not in ATTITUDE_RESPONSE_MODELS:
         raise ConfigError(f"unknown attitude_response {response!r} (known: {sorted(ATTITUDE_RESPONSE_MODELS)})")
     model = ATTITUDE_RESPONSE_MODELS[response]
-    if "drag_per_s" not in vehicle:  # the preset's airframe (sitl_vehicle.response.AIRFRAME_DRAG_PER_S)
-        vehicle["drag_per_s"] = AIRFRAME_DRAG_PER_S.get(response, 0.0)
+    airframe = AIRFRAMES.get(response, Airframe(0.0, 0.0))  # the preset's airframe (docs/robust.md)
+    if "drag_per_s" not in vehicle:
+        vehicle["drag_per_s"] = airframe.drag_per_s
     measure_delay = bool(pick(args.measure_delay, sim, "measure_delay", False))
     if wants_robust(args, toml):  # the emulated autopilot's model (docs/robust.md)
         ctrl = robust_controller(ctrl, vehicle_model_for(response))
@@ -264,7 +265,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         control_rate_hz=float(pick(args.control_rate, sim, "control_rate_hz", 1000.0)),
         uplink_delay_s=None if uplink is None else float(uplink),
         downlink_delay_s=float(pick(args.downlink_delay, sim, "downlink_delay", 0.0)),
-        mass_error=float(pick(args.mass_error, sim, "mass_error", 0.0)),
+        mass_error=float(pick(args.mass_error, sim, "mass_error", airframe.mass_error)),
         noise_pos_m=float(pick(args.noise_pos, sim, "noise_pos", 0.0)),
         noise_vel_m_s=float(pick(args.noise_vel, sim, "noise_vel", 0.0)),
         seed=int(pick(args.seed, sim, "seed", 0)),
