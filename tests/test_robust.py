@@ -170,3 +170,29 @@ def test_drag_estimate_moves_from_a_wrong_prior_toward_the_airframe():
     end = result.estimates["drag_estimate_per_s"]
     assert abs(end - 0.6) < 0.5 * abs(start - 0.6)
     assert result.metrics.rms_position_error_m < 10e-3
+
+
+@pytest.mark.process
+@pytest.mark.realtime
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot, rms_mm, tilt_deg", [("ardupilot", 3.0, 10.0), ("px4", 5.0, 15.0)])
+def test_robust_through_the_three_processes(tmp_path: Path, autopilot: str, rms_mm: float, tilt_deg: float):
+    """``gcs demo --robust`` against the calibrated emulator of each autopilot, 25 s through the real link.
+
+    The ground station detects the autopilot from HEARTBEAT and takes its model; the summary says so, and the
+    drag estimate stays near the emulator's airframe.
+    """
+    import json
+
+    from tests.support import run_demo
+
+    out = tmp_path / "demo"
+    proc = run_demo(out, "--robust", "--autopilot", autopilot, "--attitude-response", autopilot, "--duration", "25",
+                    "--no-offline", timeout=240)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robust"]["autopilot_model"] == autopilot
+    assert summary["bounded"]
+    assert summary["rms_position_error_m"] < rms_mm * 1e-3, summary["rms_position_error_m"]
+    assert summary["max_tilt_deg"] < tilt_deg
+    assert summary["drag_estimate_per_s"] == pytest.approx(response.AIRFRAMES[autopilot].drag_per_s, abs=0.3)
