@@ -26,8 +26,10 @@ from tests.support import PY, ROOT, Proc, run_module
 FAKE = ROOT / "tests" / "support" / "fake_arducopter"
 #: The GPS fix (and the EKF's use of it) comes this long after the stand-in's vehicle boots [s].
 LOCK_TIME_S = 7
-#: The flags of the wait (EKF_STATUS_FLAGS): ArduPilot's EKF3 before GPS (AID_NONE: constant-position mode,
-#: no horizontal position) and navigating on GPS (AID_ABSOLUTE); docs/wire.md.
+#: The flags of the wait (EKF_STATUS_FLAGS) as ArduPilot's EKF3 sets them and a real ArduCopter V4.7.0-dev SITL
+#: reported them to the demo's wait (2026-12-18, README "Flying a real ArduPilot"): first uninitialised, then
+#: without GPS (AID_NONE: constant-position mode, no horizontal position), then navigating on GPS (AID_ABSOLUTE).
+EKF_UNINITIALISED = 0x0400
 EKF_NO_GPS = 0x00A7
 EKF_ON_GPS = 0x033F
 
@@ -157,6 +159,9 @@ def test_the_defaults_are_found_in_the_tree_the_build_sits_in(tmp_path: Path) ->
 
 @pytest.mark.unit
 def test_ready_means_the_ekf_navigates_on_gps_with_a_fix_and_pre_arm_passing() -> None:
+    state = ardupilot_sitl.ReadyState(ekf_flags=EKF_UNINITIALISED, gps_fix_type=0, satellites=0,
+                                      prearm_healthy=False)
+    assert state.missing()[1:] == ["EKF in uninitialized", "GPS fix_type 0 (< 3D)", "pre-arm checks failing"]
     state = ardupilot_sitl.ReadyState(ekf_flags=EKF_NO_GPS, gps_fix_type=1, satellites=0, prearm_healthy=False)
     missing = state.missing()
     assert missing == ["EKF lacks pos_horiz_rel, pos_horiz_abs, pred_pos_horiz_rel, pred_pos_horiz_abs",

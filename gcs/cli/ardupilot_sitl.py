@@ -292,7 +292,8 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
                                f"(--ardupilot-ready-timeout): {'; '.join(missing)}; last reports: {heard}"
                                + (f"; last pre-arm message: {prearm[-1]}" if prearm else ""))
             if now >= next_progress:
-                say(f"demo: still waiting ({now - start:.0f} s): {'; '.join(missing)}")
+                flags = "" if state.ekf_flags is None else f" (EKF flags 0x{state.ekf_flags:04x})"
+                say(f"demo: still waiting ({now - start:.0f} s): {'; '.join(missing)}{flags}")
                 next_progress = now + progress_every_s
             client.wait_readable(0.1)
     finally:
