@@ -60,7 +60,8 @@ GAIN_OPTIONS = {
 }
 #: Top-level keys a --config file may hold (besides the [vehicle], [onboard], [params] tables).
 CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", "noise_pos",
-               "noise_vel", "seed", "quiet", "status_interval", "attitude_response", "vehicles", "spacing")
+               "noise_vel", "seed", "quiet", "status_interval", "attitude_response", "vehicles", "spacing",
+               "measurement_model")
 #: Most vehicles one process flies (--vehicles).
 MAX_VEHICLES = 64
 #: Largest --spacing [m] (the fleet's east extent stays a local flat-Earth frame).
@@ -117,6 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "square-root input shaping and attitude loop, fitted on a recorded flight: sets "
                    "ATC_INPUT_TC, ATC_ACCEL_R_MAX/P_MAX, ATC_ANG_RLL_P/PIT_P, SIM_ATT_RATE_TC), px4 "
                    "(first-order, T = 1/MC_ROLL_P = 0.154 s: SIM_ATT_TC) (default paper)")
+    p.add_argument("--measurement-model", default=None, choices=("truth", "gps"),
+                   help="what LOCAL_POSITION_NED and ATTITUDE report: truth (the true state, plus --noise-pos/"
+                   "--noise-vel) or gps (a SIM_GPS1_HZ GPS with SIM_GPS1_LAG_MS lag fused with the 1 kHz IMU by "
+                   "an EKF-like estimator: SIM_GPS1_ENABLE 1; its parameters by --param, docs/measurement-model.md) "
+                   "(default truth)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter at start (repeatable, applied last)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="configuration file")
@@ -262,6 +268,11 @@ def settings_from_args(argv: list[str] | None) -> Settings:
             params[:0] = flavour.response_params(ATTITUDE_RESPONSE_MODELS[response])
         except ValueError as exc:
             raise UsageError(f"--attitude-response {response}: {exc}") from None
+    model = args.measurement_model or data.get("measurement_model")
+    if model is not None:
+        if model not in ("truth", "gps"):
+            raise UsageError(f"unknown measurement_model {model!r} (known: truth, gps)")
+        params.append(("SIM_GPS1_ENABLE", 1.0 if model == "gps" else 0.0))
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))

@@ -21,6 +21,14 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from sitl_vehicle.params import OnboardGains, VehicleParams
+from sitl_vehicle.sensors import (
+    BIAS_PARAMS,
+    ENABLE_PARAM,
+    PARAM_FIELDS,
+    MeasurementParams,
+    params_from_values,
+    params_to_values,
+)
 
 # MAV_PARAM_TYPE values
 INT8 = 2
@@ -45,6 +53,7 @@ class ParamSpec:
 
 _V = VehicleParams()
 _G = OnboardGains()
+_M = params_to_values(MeasurementParams())
 
 #: Parameter name -> VehicleParams field (torques handled separately).
 VEHICLE_FIELDS = {
@@ -145,11 +154,51 @@ SPECS: tuple[ParamSpec, ...] = (
               "climb rate at SET_ATTITUDE_TARGET thrust 1 (climb-rate mode) [cm/s]"),
 )
 
+#: The measurement model's parameters (sitl_vehicle.sensors, docs/measurement-model.md): names as ArduPilot's
+#: SITL (SIM_GPS1_*, SIM_ACC1_*, SIM_GYR1_RND), its GPS driver (GPS1_DELAY_MS) and EKF3 (EK3_*) where they exist.
+MEASUREMENT_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec(ENABLE_PARAM, 0, INT8, 0, 1,
+              "1: LOCAL_POSITION_NED from a GPS + IMU + EKF model, attitude with noise; 0: the true state"),
+    ParamSpec("SIM_GPS1_HZ", _M["SIM_GPS1_HZ"], REAL32, 0.5, 100.0, "GPS sample rate [Hz]"),
+    ParamSpec("SIM_GPS1_LAG_MS", _M["SIM_GPS1_LAG_MS"], REAL32, 0.0, 1000.0, "GPS lag [ms]"),
+    ParamSpec("SIM_GPS1_RND", _M["SIM_GPS1_RND"], REAL32, 0.0, 100.0, "GPS position white noise std [m]"),
+    ParamSpec("SIM_GPS1_DRIFT", _M["SIM_GPS1_DRIFT"], REAL32, 0.0, 10.0,
+              "GPS position random walk [m/sqrt(s)]"),
+    ParamSpec("SIM_GPS1_VERR", _M["SIM_GPS1_VERR"], REAL32, 0.0, 100.0, "GPS velocity white noise std [m/s]"),
+    ParamSpec("SIM_GPS1_QUANT", _M["SIM_GPS1_QUANT"], REAL32, 0.0, 10.0,
+              "GPS horizontal resolution [m] (1e-7 deg of latitude = 0.0111 m); 0 = none"),
+    ParamSpec("SIM_ACC1_RND", _M["SIM_ACC1_RND"], REAL32, 0.0, 100.0,
+              "accelerometer white noise std per IMU sample [m/s^2]"),
+    ParamSpec("SIM_ACC1_BIAS_X", 0.0, REAL32, -10.0, 10.0, "accelerometer bias, body x [m/s^2]"),
+    ParamSpec("SIM_ACC1_BIAS_Y", 0.0, REAL32, -10.0, 10.0, "accelerometer bias, body y [m/s^2]"),
+    ParamSpec("SIM_ACC1_BIAS_Z", 0.0, REAL32, -10.0, 10.0, "accelerometer bias, body z [m/s^2]"),
+    ParamSpec("SIM_GYR1_RND", _M["SIM_GYR1_RND"], REAL32, 0.0, 100.0, "reported rate white noise std [deg/s]"),
+    ParamSpec("SIM_ATT_RND", _M["SIM_ATT_RND"], REAL32, 0.0, 10.0, "reported attitude white noise std [deg]"),
+    ParamSpec("GPS1_DELAY_MS", _M["GPS1_DELAY_MS"], REAL32, 0.0, 1000.0,
+              "GPS delay the estimator assumes [ms]"),
+    ParamSpec("EK3_POSNE_M_NSE", _M["EK3_POSNE_M_NSE"], REAL32, 0.01, 10.0,
+              "estimator: GPS horizontal position noise [m]"),
+    ParamSpec("EK3_VELNE_M_NSE", _M["EK3_VELNE_M_NSE"], REAL32, 0.01, 5.0,
+              "estimator: GPS horizontal velocity noise [m/s]"),
+    ParamSpec("EK3_ALT_M_NSE", _M["EK3_ALT_M_NSE"], REAL32, 0.01, 100.0, "estimator: height noise [m]"),
+    ParamSpec("EK3_VELD_M_NSE", _M["EK3_VELD_M_NSE"], REAL32, 0.01, 5.0,
+              "estimator: GPS vertical velocity noise [m/s]"),
+    ParamSpec("EK3_ACC_P_NSE", _M["EK3_ACC_P_NSE"], REAL32, 0.01, 10.0,
+              "estimator: accelerometer process noise [m/s^2]"),
+    ParamSpec("EK3_ABIAS_P_NSE", _M["EK3_ABIAS_P_NSE"], REAL32, 0.0, 1.0,
+              "estimator: accelerometer bias process noise [m/s^3]"),
+    ParamSpec("EK3_TAU_OUTPUT", _M["EK3_TAU_OUTPUT"], REAL32, 1.0, 100.0,
+              "estimator: output predictor time constant [cs]"),
+)
+assert {s.name for s in MEASUREMENT_SPECS} == {ENABLE_PARAM, *PARAM_FIELDS, *BIAS_PARAMS}
+SPECS = SPECS + MEASUREMENT_SPECS
+
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
 assert all(len(s.name) <= 16 for s in SPECS)
 
-#: The airframe, onboard-loop and noise parameters every flavour carries.
-SIM_SPECS: tuple[ParamSpec, ...] = tuple(s for s in SPECS if s.name.startswith("SIM_"))
+#: The airframe, onboard-loop, noise and measurement-model parameters every flavour carries.
+SIM_SPECS: tuple[ParamSpec, ...] = tuple(s for s in SPECS if s.name.startswith("SIM_")) + tuple(
+    s for s in MEASUREMENT_SPECS if not s.name.startswith("SIM_"))
 
 #: PX4's own parameters the PX4 flavour honours (names and units as in PX4's
 #: commander and mc_pos_control), plus :data:`SIM_SPECS`, in name order.
@@ -252,6 +301,13 @@ class ParamTable:
         """The true airframe (nominal with SIM_MASS_ERR applied)."""
         return self.vehicle_params().with_mass_error(self._values["SIM_MASS_ERR"])
 
+    def measurement_params(self, values: dict[str, float] | None = None) -> MeasurementParams | None:
+        """The measurement model's settings (sitl_vehicle.sensors), None while SIM_GPS1_ENABLE is 0."""
+        v = self._values if values is None else values
+        if ENABLE_PARAM not in v or not v[ENABLE_PARAM]:
+            return None
+        return params_from_values(v.__getitem__)
+
     def onboard_gains(self, values: dict[str, float] | None = None) -> OnboardGains:
         """Gains of the onboard attitude loop (SIM_ATT_* values)."""
         v = self._values if values is None else values
@@ -298,6 +354,9 @@ class ParamTable:
                 self.onboard_gains(trial)
             elif name == "SIM_MASS_ERR":
                 self.vehicle_params(trial).with_mass_error(stored)
+            elif name == ENABLE_PARAM or name in PARAM_FIELDS or name in BIAS_PARAMS:
+                trial_on = dict(trial, **{ENABLE_PARAM: 1.0})
+                self.measurement_params(trial_on)
         except ValueError as exc:
             raise ParamError(f"{name}: {exc}") from None
         if name == self.hover_param:
@@ -310,3 +369,25 @@ class ParamTable:
         """Set several parameters in order (stops at the first error)."""
         for name, value in items:
             self.set(name, value)
+
+
+def measurement_params(overrides: Iterable[tuple[str, float | str]] = ()) -> MeasurementParams:
+    """The measurement model's settings: its defaults with ``overrides`` (SITL parameter name, value).
+
+    Each value is checked as PARAM_SET would check it (name, number, range).
+
+    Raises
+    ------
+    ParamError
+        Unknown name (or SIM_GPS1_ENABLE, which is implied), not a number, out of range.
+    """
+    table = ParamTable(MEASUREMENT_SPECS, hover_param=ENABLE_PARAM)
+    table.set(ENABLE_PARAM, 1)
+    for name, value in overrides:
+        if name == ENABLE_PARAM or name not in table:
+            known = ", ".join(sorted(n for n in table.names() if n != ENABLE_PARAM))
+            raise ParamError(f"unknown measurement parameter {name!r} (known: {known})")
+        table.set(name, value)
+    params = table.measurement_params()
+    assert params is not None
+    return params

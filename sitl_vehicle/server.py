@@ -55,6 +55,7 @@ from sitl_vehicle.dynamics import euler_rates_to_body_rates  # noqa: E402
 from sitl_vehicle.onboard import wrap_angle  # noqa: E402
 from sitl_vehicle.paramtable import ParamError  # noqa: E402
 from sitl_vehicle.realtime import CpuMeter, LatenessStats, StepClock, freeze_heap  # noqa: E402
+from sitl_vehicle.sensors import MeasurementModel  # noqa: E402
 from sitl_vehicle.signing import SigningGuard, install  # noqa: E402
 from sitl_vehicle.telemetry import (  # noqa: E402
     DATA_STREAM_GROUPS,
@@ -293,6 +294,8 @@ class SitlServer:
                                     resync_after_s=config.resync_after_s)
         self.streams = StreamScheduler(default_intervals(config.stream_rate_hz))
         self.rng = random.Random(config.seed)
+        self.sensors: MeasurementModel | None = None  # SIM_GPS1_ENABLE: GPS + IMU + EKF (sitl_vehicle.sensors)
+        self._sensors_version = -1
         self.lateness = LatenessStats()
         self.period_lateness = LatenessStats()
         self.cpu = CpuMeter(self.boot_wall, time.process_time())
@@ -684,6 +687,20 @@ class SitlServer:
             self.mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
             self.tx_messages += 1
 
+    def _sense(self, t_end: float, prev: Any) -> None:
+        """Step the measurement model (if SIM_GPS1_ENABLE) over the physics step that ended at ``t_end``."""
+        ap = self.ap
+        if ap.params.version != self._sensors_version:  # PARAM_SET: rebuild on the current state
+            self._sensors_version = ap.params.version
+            mp = ap.params.measurement_params()
+            if mp is None:
+                self.sensors = None
+            elif self.sensors is None or self.sensors.params != mp:
+                self.sensors = MeasurementModel(mp, ap.dt, ap.state, seed=self.config.seed + 1, t=t_end)
+                return
+        if self.sensors is not None:
+            self.sensors.step(t_end, prev, ap.state)
+
     def send_telemetry(self, t_state: float) -> None:
         """Send the streams due at vehicle time ``t_state`` (the state's time)."""
         due = self.streams.due(t_state)
@@ -701,13 +718,16 @@ class SitlServer:
         s = ap.state
         ms = self._time_boot_ms(t)
         if name == "ATTITUDE" or name == "ATTITUDE_QUATERNION":
-            p, q, r = euler_rates_to_body_rates(s[6], s[7], (s[9], s[10], s[11]))
-            yaw = wrap_angle(s[8])
+            a = s[6:12] if self.sensors is None else self.sensors.attitude(s)
+            p, q, r = euler_rates_to_body_rates(a[0], a[1], (a[3], a[4], a[5]))
+            yaw = wrap_angle(a[2])
             if name == "ATTITUDE":
-                mav.attitude_send(ms, s[6], s[7], yaw, p, q, r)
+                mav.attitude_send(ms, a[0], a[1], yaw, p, q, r)
             else:
-                w, x, y, z = euler_to_quaternion(s[6], s[7], yaw)
+                w, x, y, z = euler_to_quaternion(a[0], a[1], yaw)
                 mav.attitude_quaternion_send(ms, w, x, y, z, p, q, r)
+        elif name == "LOCAL_POSITION_NED" and self.sensors is not None:
+            mav.local_position_ned_send(ms, *self.sensors.position())
         elif name == "LOCAL_POSITION_NED":
             sp, sv = ap.params.get("SIM_NOISE_POS"), ap.params.get("SIM_NOISE_VEL")
             g = self.rng.gauss
@@ -802,7 +822,9 @@ class SitlServer:
             late = self.clock_fn() - clock.due_time()
             self.lateness.record(late)
             self.period_lateness.record(late)
+            prev = ap.state
             ap.step(t)
+            self._sense(t + ap.dt, prev)
             clock.advance()
             if ap.outbox:
                 self.flush_outbox()

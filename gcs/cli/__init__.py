@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from gcs.cli.options import add_controller_options, add_vehicle_options
+from gcs.cli.options import add_controller_options, add_measurement_options, add_vehicle_options
 from gcs.config import ConfigError, finite_float, nonnegative_float, positive_float
 from gcs.control.controller import YAW_MODES
 from gcs.control.stability import UnstablePredictorGains
@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
         "fast: the compiled engine or an error (default auto)",
     )
     add_vehicle_options(sim)
+    add_measurement_options(sim)
 
     sweep = sub.add_parser("sweep", help="tau sweep of all schemes: table (Markdown, CSV) and RMS-vs-tau plot")
     sweep.add_argument("--taus", default="0.02,0.05,0.1,0.2,0.3,0.5,0.75,1.0", help="comma-separated delays [s]")

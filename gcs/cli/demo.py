@@ -246,6 +246,12 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     if args.attitude_response != "paper":
         vehicle_argv += ["--attitude-response", args.attitude_response]
+    if args.measurement_model is not None:
+        vehicle_argv += ["--measurement-model", args.measurement_model]
+    elif args.measurement_param:
+        vehicle_argv += ["--measurement-model", "gps"]
+    for param in args.measurement_param or ():
+        vehicle_argv += ["--param", param]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
     if args.realtime:
@@ -427,6 +433,8 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
             "mass_error": args.mass_error,
             "noise_pos": args.noise_pos,
             "attitude_response": args.attitude_response,
+            "measurement_model": args.measurement_model,
+            "measurement_param": args.measurement_param,
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
@@ -447,6 +455,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     """Simulate the flight's settings offline; comparison.png and offline_* keys."""
     import numpy as np
 
+    from gcs.cli.options import measurement_config
     from gcs.flight.mission import FLIGHT_COLUMNS
     from gcs.report.metrics import COLUMNS
     from gcs.report.results import write_json, write_series
@@ -467,6 +476,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
         failure_criterion=config.failure_criterion,
+        measurement=measurement_config(plant.get("measurement_model"), plant.get("measurement_param")),
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)

@@ -84,6 +84,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     demo.add_argument("--duplicate", type=probability, default=0.0, help="link duplication probability")
     demo.add_argument("--mass-error", type=float, default=0.0, help="the SITL's true mass = nominal x (1 + F)")
     demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
+    from gcs.cli.options import add_measurement_options
+
+    add_measurement_options(demo)
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
     demo.add_argument(
         "--attitude-response",

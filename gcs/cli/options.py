@@ -143,6 +143,63 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--kd-yaw", type=positive_float, default=None, help="heading loop k_d (default 40)")
 
 
+MEASUREMENT_MODELS = ("truth", "gps")
+
+
+def add_measurement_options(p: argparse.ArgumentParser) -> None:
+    """``--measurement-model`` and ``--measurement-param`` (simulate, demo; docs/measurement-model.md)."""
+    p.add_argument("--measurement-model", choices=MEASUREMENT_MODELS, default=None,
+                   help="what the vehicle reports: truth (its true state, plus --noise-pos/--noise-vel) or gps "
+                   "(a 5 Hz GPS with 100 ms lag fused with a 1 kHz IMU by an EKF-like estimator, the SITL's "
+                   "SIM_GPS1_ENABLE 1; reference engine only) (default truth)")
+    p.add_argument("--measurement-param", action="append", default=None, metavar="NAME=VALUE",
+                   help="override one measurement-model parameter by its SITL name (SIM_GPS1_HZ, SIM_GPS1_LAG_MS, "
+                   "SIM_GPS1_RND, SIM_GPS1_DRIFT, SIM_GPS1_VERR, SIM_GPS1_QUANT, SIM_ACC1_RND, SIM_ACC1_BIAS_X/Y/Z, "
+                   "SIM_GYR1_RND, SIM_ATT_RND, GPS1_DELAY_MS, EK3_*); repeatable; implies --measurement-model gps")
+
+
+def measurement_config(model: str | None, assignments: Sequence[str] | dict | None):  # noqa: ANN201
+    """The :class:`sitl_vehicle.sensors.MeasurementParams` of ``--measurement-model`` and its overrides.
+
+    Parameters
+    ----------
+    model : str or None
+        ``truth`` / None (no model unless there are overrides) or ``gps``.
+    assignments : list of "NAME=VALUE", or dict NAME -> value, or None
+        Overrides by SITL parameter name, checked against the SITL's parameter table (range, name).
+
+    Returns
+    -------
+    MeasurementParams or None
+
+    Raises
+    ------
+    ConfigError
+        Unknown model, malformed assignment, unknown name or a value out of range.
+    """
+    from sitl_vehicle.paramtable import ParamError, measurement_params
+
+    if model not in (None, *MEASUREMENT_MODELS):
+        raise ConfigError(f"unknown measurement model {model!r} (known: {', '.join(MEASUREMENT_MODELS)})")
+    items: list[tuple[str, str]] = []
+    if isinstance(assignments, dict):
+        items = [(str(k), str(v)) for k, v in assignments.items()]
+    else:
+        for text in assignments or ():
+            name, sep, value = str(text).partition("=")
+            if not sep or not name.strip():
+                raise ConfigError(f"--measurement-param wants NAME=VALUE, got {text!r}")
+            items.append((name.strip(), value.strip()))
+    if model == "truth" and items:
+        raise ConfigError("--measurement-param needs --measurement-model gps")
+    if model != "gps" and not items:
+        return None
+    try:
+        return measurement_params(items)
+    except ParamError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     """Build the ControllerConfig from CLI options and the config file."""
     table = dict(toml.get("controller", {}))
@@ -213,6 +270,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         "jitter",
         "measure_delay",
         "attitude_response",
+        "measurement_model",
     }
     unknown = set(sim) - known
     if unknown:
@@ -244,4 +302,7 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
         vehicle=dataclass_from_mapping(VehicleParams, vehicle),
         onboard=dataclass_from_mapping(OnboardGains, onboard),
         failure_criterion=failure_criterion(args, ctrl),
+        measurement=measurement_config(
+            pick(getattr(args, "measurement_model", None), sim, "measurement_model", None),
+            getattr(args, "measurement_param", None) or toml.get("measurement", {})),
     )

@@ -78,6 +78,11 @@ class Condition:
         Telemetry delay [s].
     jitter, mass_error, noise_pos : float
         As ``gcs simulate --jitter``, ``--mass-error``, ``--noise-pos``.
+    noise_vel : float
+        As ``gcs simulate --noise-vel`` [m/s].
+    measurement : tuple of (str, float) pairs, or None
+        The vehicle's measurement model (``gcs simulate --measurement-model gps``, docs/measurement-model.md)
+        with these parameter overrides by SITL name; None: the true state (plus the white noise).
     attitude_response : str
         ``paper``, ``ardupilot`` or ``px4`` (the vehicle's attitude response).
     control_rate_hz : float
@@ -94,9 +99,20 @@ class Condition:
     jitter: float = 0.0
     mass_error: float = 0.0
     noise_pos: float = 0.0
+    noise_vel: float = 0.0
+    measurement: tuple[tuple[str, float], ...] | None = None
     attitude_response: str = "paper"
     control_rate_hz: float = 1000.0
     realtime: bool = False
+
+    @property
+    def measurement_params(self):  # noqa: ANN201 - sitl_vehicle.sensors.MeasurementParams or None
+        """The measurement model's settings (None: the true state)."""
+        if self.measurement is None:
+            return None
+        from sitl_vehicle.paramtable import measurement_params
+
+        return measurement_params(self.measurement)
 
     @property
     def true_uplink(self) -> float:
@@ -125,8 +141,30 @@ _CONDITION_LIST = (
     Condition("ardupilot-mass8", "ArduPilot response + 8 % hover-thrust error, 100 Hz",
               attitude_response="ardupilot", mass_error=0.08, control_rate_hz=100.0),
 )
+#: The noise study (``gcs compare --study noise``, docs/measurement-model.md): white position noise, a
+#: random walk, velocity noise and the GPS + IMU + estimator model; ``realtime`` marks its real-time subset.
+NOISE_STUDY = (
+    Condition("pos-0", "no noise", realtime=True),
+    Condition("pos-0.5mm", "white position noise 0.5 mm", noise_pos=0.0005, realtime=True),
+    Condition("pos-1mm", "white position noise 1 mm", noise_pos=0.001),
+    Condition("pos-3mm", "white position noise 3 mm", noise_pos=0.003),
+    Condition("pos-10mm", "white position noise 10 mm", noise_pos=0.01),
+    Condition("vel-10mm-s", "white velocity noise 10 mm/s", noise_vel=0.01),
+    Condition("walk", "GPS random walk 5 mm/sqrt(s) through the estimator (delay matched), nothing else",
+              measurement=(("SIM_GPS1_DRIFT", 0.005), ("SIM_GPS1_QUANT", 0.0), ("SIM_ACC1_RND", 0.0),
+                           ("SIM_GYR1_RND", 0.0), ("SIM_ATT_RND", 0.0), ("GPS1_DELAY_MS", 100.0))),
+    Condition("estimator", "GPS 5 Hz + IMU + estimator, defaults (as ArduCopter's SITL)",
+              measurement=(), realtime=True),
+    Condition("estimator-matched", "the same, the estimator's GPS delay matched (GPS1_DELAY_MS = SIM_GPS1_LAG_MS)",
+              measurement=(("GPS1_DELAY_MS", 100.0),)),
+)
 #: Every condition by name, in table order.
-CONDITIONS: dict[str, Condition] = {c.name: c for c in _CONDITION_LIST}
+CONDITIONS: dict[str, Condition] = {c.name: c for c in (*_CONDITION_LIST, *NOISE_STUDY)}
+#: Studies ``--study`` selects: name -> (conditions, default schemes).
+STUDIES: dict[str, tuple[tuple[Condition, ...], tuple[str, ...]]] = {
+    "robustness": (_CONDITION_LIST, ("paper", "extended", "fsa", "none")),
+    "noise": (NOISE_STUDY, ("paper", "fsa")),
+}
 #: Schemes in column order.
 COMPARE_SCHEMES = ("paper", "extended", "fsa", "none")
 SCHEME_LABELS = {
@@ -147,6 +185,8 @@ FIELDS = (
     "jitter_s",
     "mass_error",
     "noise_pos_m",
+    "noise_vel_m_s",
+    "measurement",
     "attitude_response",
     "control_rate_hz",
     "duration_s",
@@ -204,6 +244,8 @@ def simulation_for(condition: Condition, scheme: str, duration_s: float):  # noq
         jitter_s=condition.jitter,
         mass_error=condition.mass_error,
         noise_pos_m=condition.noise_pos,
+        noise_vel_m_s=condition.noise_vel,
+        measurement=condition.measurement_params,
         measure_delay=scheme == "extended",
         attitude_tc_s=condition.attitude_tc_s,
         # as gcs fly does (only matters with a downlink delay; left at the default otherwise so that
@@ -283,6 +325,9 @@ def _base_row(condition: Condition, scheme: str, duration_s: float, mode: str, c
         "jitter_s": condition.jitter,
         "mass_error": condition.mass_error,
         "noise_pos_m": condition.noise_pos,
+        "noise_vel_m_s": condition.noise_vel,
+        "measurement": "" if condition.measurement is None else
+        "gps" + "".join(f" {k}={v:g}" for k, v in condition.measurement),
         "attitude_response": condition.attitude_response,
         "control_rate_hz": control_rate_hz,
         "duration_s": duration_s,
@@ -378,6 +423,12 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
         argv += ["--mass-error", f"{condition.mass_error:g}"]
     if condition.noise_pos:
         argv += ["--noise-pos", f"{condition.noise_pos:g}"]
+    if condition.noise_vel:
+        argv += ["--sitl-param", f"SIM_NOISE_VEL={condition.noise_vel:g}"]
+    if condition.measurement is not None:
+        argv += ["--measurement-model", "gps"]
+        for k, v in condition.measurement:
+            argv += ["--measurement-param", f"{k}={v:g}"]
     if condition.attitude_response != "paper":
         # the condition's first-order lag (attitude_tc_s), as the offline half models it
         response = condition.attitude_response
@@ -537,12 +588,17 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
         floor = ", ".join(f"{math.sqrt(3) * n * 1000:.1g} mm" for n in noisy)
         lines += ["", "Real-time errors are computed from the telemetry, noise included: position noise of "
                   f"{', '.join(f'{n * 100:g} cm' for n in noisy)} per axis alone gives {floor} RMS."]
-    lines += [
-        "",
-        f"`paper + additions` = `--estimate-bias --measure-delay --measurement-filter {EXTENDED_FILTER_HZ:g}` "
-        "(+ `--attitude-lag 0.15` with the ArduPilot response).  The ground time-stamps telemetry by its "
-        "arrival, as `gcs fly` does.",
-    ]
+    if "extended" in schemes:
+        lines += [
+            "",
+            f"`paper + additions` = `--estimate-bias --measure-delay --measurement-filter {EXTENDED_FILTER_HZ:g}` "
+            "(+ `--attitude-lag 0.15` with the ArduPilot response).  The ground time-stamps telemetry by its "
+            "arrival, as `gcs fly` does.",
+        ]
+    if any(r.get("measurement") for r in rows):
+        lines += ["", "With the measurement model the errors are against the vehicle's true position (offline)"
+                  if mode == "offline" else "With the measurement model the errors are against what the "
+                  "vehicle reported (its estimator's LOCAL_POSITION_NED: the ground station has nothing else)"]
     return "\n".join(lines) + "\n"
 
 
@@ -664,6 +720,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "compare.json and compare.png.  Conditions: "
         + "; ".join(f"{c.name}: {c.label}" for c in _CONDITION_LIST) + ".",
     )
+    p.add_argument("--study", choices=tuple(STUDIES), default="robustness",
+                   help="robustness (the conditions above) or noise (white position noise 0 to 10 mm, velocity "
+                   "noise, a GPS random walk and the GPS + IMU + estimator model: "
+                   + "; ".join(f"{c.name}: {c.label}" for c in NOISE_STUDY)
+                   + "; schemes paper,fsa; docs/measurement-model.md) (default robustness)")
     p.add_argument("--duration", type=positive_float, default=50.0, help="mission length [s] (default 50)")
     p.add_argument("--out", metavar="DIR", default="runs/compare", help="output directory (default runs/compare)")
     p.add_argument("--conditions", default=None,
@@ -682,9 +743,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """``gcs compare``."""
-    default_conditions = [c.name for c in _CONDITION_LIST if c.realtime] if args.realtime else list(CONDITIONS)
-    conditions = _names(args.conditions, list(CONDITIONS), "conditions") if args.conditions else default_conditions
-    schemes = _names(args.schemes, COMPARE_SCHEMES, "schemes")
+    study, study_schemes = STUDIES[getattr(args, "study", "robustness")]
+    names = [c.name for c in study]
+    default_conditions = [c.name for c in study if c.realtime] if args.realtime else names
+    conditions = _names(args.conditions, names, "conditions") if args.conditions else default_conditions
+    schemes = _names(args.schemes or ",".join(study_schemes), COMPARE_SCHEMES, "schemes")
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     for c in conditions:  # refuse unstable configurations before anything runs

@@ -47,6 +47,7 @@ from sitl_vehicle.onboard import (
 )
 from sitl_vehicle.params import OnboardGains, VehicleParams
 from sitl_vehicle.response import ResponseParams, make_shaping
+from sitl_vehicle.sensors import MeasurementModel, MeasurementParams
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,12 @@ class SimulationConfig:
         Instead of the first-order shaping: ArduCopter's square-root input shaping and attitude
         loop (:mod:`sitl_vehicle.response`, fitted on a recorded flight; ``--attitude-response
         ardupilot``).  None: ``attitude_tc_s`` decides.
+    measurement : MeasurementParams or None
+        The vehicle's measurement model (:mod:`sitl_vehicle.sensors`: GPS, IMU and an EKF-like
+        estimator; ``gcs simulate --measurement-model gps``), the one the emulated vehicle runs
+        with SIM_GPS1_ENABLE = 1: the ground gets the estimator's position and velocity and a
+        noisy yaw and yaw rate instead of the true state.  None: the true state (plus
+        ``noise_pos_m`` / ``noise_vel_m_s``).
     measurement_stamps : str
         How the ground time-stamps measurements when ``measure_delay`` is off:
         ``taken`` (default: the exact time the sample was taken, an offline
@@ -115,6 +122,7 @@ class SimulationConfig:
     measure_delay: bool = False
     attitude_tc_s: float = 0.0
     attitude_model: ResponseParams | None = None
+    measurement: MeasurementParams | None = None
     measurement_stamps: str = "taken"
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -251,6 +259,9 @@ class _ReferenceLoop:
         self.reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
         self.shaping = FirstOrderShaping(config.attitude_tc_s) if config.attitude_model is None \
             else make_shaping(config.attitude_model)
+        # the vehicle's own sensors and estimator (its seed apart from the white noise's)
+        self.sensors = None if config.measurement is None else \
+            MeasurementModel(config.measurement, self.dt, self.state, seed=config.seed + 2)
         self.uplink: deque[tuple[float, AttitudeTarget]] = deque()
         self.downlink: deque[tuple[float, list[float]]] = deque()
         self.ctrl_input: tuple[float, list[float]] | None = None
@@ -259,6 +270,10 @@ class _ReferenceLoop:
     def measure(self) -> list[float]:
         """The reduced state as the vehicle reports it (with the configured Gaussian noise)."""
         measured = list(measured_reduced_state(self.state))
+        if self.sensors is not None:  # LOCAL_POSITION_NED and ATTITUDE as the vehicle reports them
+            x, y, z, vx, vy, vz = self.sensors.position()
+            att = self.sensors.attitude(self.state)
+            measured = [z, att[2], vz, att[5], x, y, vx, vy]
         if self.noisy:
             cfg, rng = self.config, self.rng
             for j in (0, 4, 5):
@@ -300,7 +315,7 @@ class _ReferenceLoop:
             _, target = self.uplink.popleft()
             self.reference.receive(t, target)
 
-    def vehicle_step(self) -> tuple[int, float]:
+    def vehicle_step(self, t: float = 0.0) -> tuple[int, float]:
         """Eqs. (2)-(3) on board, then :func:`sitl_vehicle.dynamics.plant_step`; returns (crash code, impact)."""
         reference = self.reference
         if reference.target is None:
@@ -311,7 +326,10 @@ class _ReferenceLoop:
             thrust, tq0, tq1, tq2 = attitude_law(
                 self.state, ref.angles, ref.rates, ref.accels, ref.target.thrust_accel,
                 0.0 if yaw_accel is None else yaw_accel, yaw_accel is not None, self.believed, self.gains)
+        prev = self.state
         self.state, _, impact, crash = plant_step(self.state, thrust, tq0, tq1, tq2, self.plant, self.dt)
+        if self.sensors is not None:
+            self.sensors.step(t + self.dt, prev, self.state)
         return crash, impact
 
     def result(self, sim_wall: float, diverged_at: float | None, reason: str | None) -> SimulationResult:
@@ -368,7 +386,7 @@ def simulate(config: SimulationConfig, progress: Callable[[float], None] | None 
         if i % every == 0:
             loop.ground_tick(t)
         loop.deliver(t)
-        crash, impact = loop.vehicle_step()
+        crash, impact = loop.vehicle_step(t)
         if crash != CRASH_NONE:
             reason = crash_reason(crash, impact)
         elif loop.ctrl.assumption5_count > 0:
@@ -407,6 +425,7 @@ def config_summary(config: SimulationConfig) -> dict:
         "measure_delay": config.measure_delay,
         "attitude_tc_s": config.attitude_tc_s,
         "attitude_model": None if config.attitude_model is None else config.attitude_model._asdict(),
+        "measurement": None if config.measurement is None else asdict(config.measurement),
         "measurement_stamps": "arrival" if config.measure_delay else config.measurement_stamps,
         "estimate_bias": ctrl.estimate_bias,
         "attitude_lag_s": ctrl.attitude_lag_s,
