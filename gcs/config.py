@@ -7,6 +7,7 @@ options override it::
     [simulation]            # duration, dt, control_rate_hz, mass_error, noise_pos, ...
     [vehicle]               # mass_kg, ixx, iyy, izz, gravity_m_s2, max_thrust_n, max_torque_nm
     [onboard]               # kp_roll, kd_roll, kp_pitch, kd_pitch, kp_yaw, kd_yaw
+    [measurement]           # measurement-model overrides by SITL name: SIM_GPS1_HZ = 10, ... (simulate)
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def load_toml(path: str | None) -> dict[str, Any]:
         raise ConfigError(f"config file {path} is not valid TOML: not UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    known = {"controller", "simulation", "vehicle", "onboard", "flight"}
+    known = {"controller", "simulation", "vehicle", "onboard", "flight", "measurement"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"config file {path}: unknown tables {sorted(unknown)} (known: {sorted(known)})")

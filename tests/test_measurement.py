@@ -66,7 +66,7 @@ def _still(t: float):  # noqa: ANN202
 
 
 # ---------------------------------------------------------------------------- the estimator's specification
-@pytest.mark.unit
+@pytest.mark.sim
 def test_matched_delay_no_lag_and_mismatch_leads() -> None:
     for assumed, lo, hi in ((0.1, -0.003, 0.003), (0.14, -0.045, -0.015)):
         t, out, true = _fly(replace(QUIET, est_delay_s=assumed), _sine(), 30.0)
@@ -77,10 +77,10 @@ def test_matched_delay_no_lag_and_mismatch_leads() -> None:
             assert np.max(np.abs(out[m, 0] - true[m, 0])) < 5e-4
 
 
-@pytest.mark.unit
+@pytest.mark.sim
 def test_white_gps_noise_comes_out_smoothed() -> None:
     sigma = 0.01
-    t, out, _ = _fly(replace(QUIET, gps_noise_m=sigma), _still, 60.0, seed=3)
+    t, out, _ = _fly(replace(QUIET, gps_noise_m=sigma), _still, 40.0, seed=3)
     e = out[t > 10.0, :3] - np.array([0.0, 0.0, -1.5])
     std = e[:, :2].std(axis=0)
     # the filter trusts its IMU: the horizontal error is a fraction of the GPS noise, but not nothing
@@ -92,7 +92,7 @@ def test_white_gps_noise_comes_out_smoothed() -> None:
     assert np.count_nonzero(np.diff(e[:, 0])) > 0.95 * (len(e) - 1)
 
 
-@pytest.mark.unit
+@pytest.mark.sim
 def test_accelerometer_bias_is_estimated() -> None:
     bias = (0.2, -0.1, 0.15)
     t, out, _ = _fly(replace(QUIET, acc_bias_m_s2=bias), _still, 40.0)
@@ -104,14 +104,14 @@ def test_accelerometer_bias_is_estimated() -> None:
     assert np.abs(free).max() > np.abs(out[late, 0]).max()  # without the bias state it is worse
 
 
-@pytest.mark.unit
+@pytest.mark.sim
 def test_gps_random_walk_shows_in_the_output() -> None:
     drift = 0.01  # m/sqrt(s)
     finals = []
     for seed in range(6):
-        t, out, _ = _fly(replace(QUIET, gps_drift_m_rt_s=drift), _still, 30.0, seed=seed)
+        t, out, _ = _fly(replace(QUIET, gps_drift_m_rt_s=drift), _still, 20.0, seed=seed)
         finals.append(out[-1, 0])
-    # a random walk after ~30 s: std drift sqrt(30) = 5.5 cm; six seeds, generous bounds
+    # a random walk after ~20 s: std drift sqrt(20) = 4.5 cm; six seeds, generous bounds
     spread = float(np.sqrt(np.mean(np.square(finals))))
     assert 0.015 < spread < 0.15, finals
 
@@ -197,6 +197,27 @@ def test_gcs_options_and_engine_fallback(capsys: pytest.CaptureFixture[str]) -> 
     assert "SIM_GPS1_HZ" in capsys.readouterr().err
     assert main(["simulate", "--measurement-model", "gps", "--engine", "fast", "--duration", "1",
                  "--no-figures", "--quiet"]) == 2
+    # gcs demo refuses before it starts a process
+    assert main(["demo", "--measurement-param", "SIM_GPS1_LAG_MS=-5", "--duration", "1",
+                 "--out", "/nonexistent/x"]) == 2
+    assert "SIM_GPS1_LAG_MS" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+def test_config_file_sets_the_model(tmp_path: Path) -> None:
+    import json
+
+    from gcs.cli import main
+
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[simulation]\nmeasurement_model = "gps"\n[measurement]\nSIM_GPS1_HZ = 10\n')
+    out = tmp_path / "run"
+    assert main(["simulate", "--config", str(cfg), "--scheme", "fsa", "--duration", "0.5", "--no-figures",
+                 "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["measurement"]["gps_hz"] == 10 and summary["measurement"]["gps_lag_s"] == pytest.approx(0.1)
+    cfg.write_text('[measurement]\nSIM_GPS1_HZ = 1000\n')
+    assert main(["simulate", "--config", str(cfg), "--duration", "0.5", "--out", str(out)]) == 2
 
 
 @pytest.mark.sim
@@ -268,14 +289,14 @@ def test_noise_study_runs_and_writes_its_table(tmp_path: Path) -> None:
 @pytest.mark.unit
 def test_noise_study_realtime_command_lines(tmp_path: Path) -> None:
     from gcs.cli import build_parser
-    from gcs.sim.compare import CONDITIONS, NOISE_STUDY, demo_argv
+    from gcs.sim.compare import ALL_CONDITIONS, NOISE_STUDY, demo_argv
 
     for condition in NOISE_STUDY:
         argv = demo_argv(condition, "paper", 10.0, tmp_path)
         args = build_parser().parse_args(argv[3:])  # gcs demo accepts every one of them
         if condition.measurement is not None:
             assert args.measurement_model == "gps"
-    argv = demo_argv(CONDITIONS["estimator-matched"], "fsa", 10.0, tmp_path)
+    argv = demo_argv(ALL_CONDITIONS["estimator-matched"], "fsa", 10.0, tmp_path)
     assert argv[argv.index("--measurement-param") + 1] == "GPS1_DELAY_MS=100"
-    argv = demo_argv(CONDITIONS["vel-10mm-s"], "fsa", 10.0, tmp_path)
+    argv = demo_argv(ALL_CONDITIONS["vel-10mm-s"], "fsa", 10.0, tmp_path)
     assert argv[argv.index("--sitl-param") + 1] == "SIM_NOISE_VEL=0.01"

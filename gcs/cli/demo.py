@@ -184,6 +184,10 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         130 interrupted; 4 a process died, no summary, or a child other than the ground station exited
         unclean; else the ground station's exit code.
     """
+    from gcs.cli.options import measurement_config
+
+    # refuse a bad --measurement-param before anything starts (ConfigError: one line, exit 2)
+    measurement_config(getattr(args, "measurement_model", None), getattr(args, "measurement_param", None))
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None

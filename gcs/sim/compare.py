@@ -158,8 +158,10 @@ NOISE_STUDY = (
     Condition("estimator-matched", "the same, the estimator's GPS delay matched (GPS1_DELAY_MS = SIM_GPS1_LAG_MS)",
               measurement=(("GPS1_DELAY_MS", 100.0),)),
 )
-#: Every condition by name, in table order.
-CONDITIONS: dict[str, Condition] = {c.name: c for c in (*_CONDITION_LIST, *NOISE_STUDY)}
+#: Every condition of the robustness comparison by name, in table order.
+CONDITIONS: dict[str, Condition] = {c.name: c for c in _CONDITION_LIST}
+#: Every condition of every study by name.
+ALL_CONDITIONS: dict[str, Condition] = {c.name: c for c in (*_CONDITION_LIST, *NOISE_STUDY)}
 #: Studies ``--study`` selects: name -> (conditions, default schemes).
 STUDIES: dict[str, tuple[tuple[Condition, ...], tuple[str, ...]]] = {
     "robustness": (_CONDITION_LIST, ("paper", "extended", "fsa", "none")),
@@ -342,7 +344,7 @@ def run_offline(condition_name: str, scheme: str, duration_s: float, engine: str
     """One offline run; returns its table row (worker function: arguments are plain values)."""
     from gcs.report.metrics import COLUMNS
 
-    condition = CONDITIONS[condition_name]
+    condition = ALL_CONDITIONS[condition_name]
     config = simulation_for(condition, scheme, duration_s)
     simulate, used = _engine(config, engine)
     wall0 = time.perf_counter()
@@ -444,7 +446,7 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
 def run_realtime(condition_name: str, scheme: str, duration_s: float, out: Path,
                  timeout_s: float | None = None) -> dict[str, Any]:
     """Fly one (condition, scheme) pair through the three processes; returns its table row."""
-    condition = CONDITIONS[condition_name]
+    condition = ALL_CONDITIONS[condition_name]
     run_dir = out / "realtime" / condition.name / scheme
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = demo_argv(condition, scheme, duration_s, run_dir)
@@ -552,10 +554,10 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
         "|---|" + "---|" * len(schemes),
     ]
     for c in conditions:
-        label = CONDITIONS[c].label if c in CONDITIONS else c
+        label = ALL_CONDITIONS[c].label if c in ALL_CONDITIONS else c
         lines.append(f"| {label} | " + " | ".join(_cell(cell.get((c, s))) for s in schemes) + " |")
     if mode == "offline":
-        split = [c for c in conditions if CONDITIONS[c].downlink > 0]
+        split = [c for c in conditions if ALL_CONDITIONS[c].downlink > 0]
         if split:
             lines += [
                 "",
@@ -574,13 +576,13 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
                     if r is not None and r.get("bounded") and r.get("ground_clock_shift_s") is not None:
                         text += f" (early {r['ground_clock_shift_s']:.3f} s)"
                     cells.append(text)
-                lines.append(f"| {CONDITIONS[c].label} | " + " | ".join(cells) + " |")
+                lines.append(f"| {ALL_CONDITIONS[c].label} | " + " | ".join(cells) + " |")
         offsets = [r for r in rows if r["scheme"] == "paper" and r.get("mass_error") and r.get("bounded")]
         if offsets:
             lines += ["", "Steady offset of the paper's scheme (mean error over the window, x / y / z) [mm]:", ""]
             for r in offsets:
                 lines.append(
-                    f"- {CONDITIONS[r['condition']].label}: {r['mean_error_x_m'] * 1000:.2f} / "
+                    f"- {ALL_CONDITIONS[r['condition']].label}: {r['mean_error_x_m'] * 1000:.2f} / "
                     f"{r['mean_error_y_m'] * 1000:.2f} / {r['mean_error_z_m'] * 1000:.2f}"
                 )
     noisy = sorted({r["noise_pos_m"] for r in rows if r.get("noise_pos_m")})
@@ -680,7 +682,7 @@ def write_outputs(rows: Sequence[dict[str, Any]], out: Path, mode: str, command:
     write_json(out / f"{stem}.json", {
         "mode": mode,
         "command": command,
-        "conditions": {c: asdict(CONDITIONS[c]) for c in dict.fromkeys(r["condition"] for r in rows)},
+        "conditions": {c: asdict(ALL_CONDITIONS[c]) for c in dict.fromkeys(r["condition"] for r in rows)},
         "extended": {"estimate_bias": True, "measure_delay": True, "measurement_filter_hz": EXTENDED_FILTER_HZ,
                      "attitude_lag_s": "the attitude response's time constant"},
         "rows": list(rows),
@@ -752,7 +754,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     for c in conditions:  # refuse unstable configurations before anything runs
         for s in schemes:
-            controller_for(CONDITIONS[c], s)
+            controller_for(ALL_CONDITIONS[c], s)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = [(c, s) for c in conditions for s in schemes]
