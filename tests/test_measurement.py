@@ -292,7 +292,7 @@ def test_noise_study_realtime_command_lines(tmp_path: Path) -> None:
     from gcs.sim.compare import ALL_CONDITIONS, NOISE_STUDY, demo_argv
 
     for condition in NOISE_STUDY:
-        argv = demo_argv(condition, "paper", 10.0, tmp_path)
+        argv = demo_argv(condition, "robust", 10.0, tmp_path)
         args = build_parser().parse_args(argv[3:])  # gcs demo accepts every one of them
         if condition.measurement is not None:
             assert args.measurement_model == "gps"
@@ -300,3 +300,6 @@ def test_noise_study_realtime_command_lines(tmp_path: Path) -> None:
     assert argv[argv.index("--measurement-param") + 1] == "GPS1_DELAY_MS=100"
     argv = demo_argv(ALL_CONDITIONS["vel-10mm-s"], "fsa", 10.0, tmp_path)
     assert argv[argv.index("--sitl-param") + 1] == "SIM_NOISE_VEL=0.01"
+    argv = demo_argv(ALL_CONDITIONS["estimator"], "robust", 10.0, tmp_path)
+    args = build_parser().parse_args(argv[3:])
+    assert args.robust and args.scheme == "paper" and args.measurement_model == "gps"

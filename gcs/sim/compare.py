@@ -165,15 +165,19 @@ ALL_CONDITIONS: dict[str, Condition] = {c.name: c for c in (*_CONDITION_LIST, *N
 #: Studies ``--study`` selects: name -> (conditions, default schemes).
 STUDIES: dict[str, tuple[tuple[Condition, ...], tuple[str, ...]]] = {
     "robustness": (_CONDITION_LIST, ("paper", "extended", "fsa", "none")),
-    "noise": (NOISE_STUDY, ("paper", "fsa")),
+    "noise": (NOISE_STUDY, ("paper", "fsa", "robust")),
 }
-#: Schemes in column order.
+#: Schemes of the robustness comparison, in column order.
 COMPARE_SCHEMES = ("paper", "extended", "fsa", "none")
+#: Every scheme ``--schemes`` accepts: those, and ``robust`` (the paper's scheme with ``--robust``,
+#: docs/robust.md: for the emulated vehicle of the condition's attitude response).
+ALL_SCHEMES = (*COMPARE_SCHEMES, "robust")
 SCHEME_LABELS = {
     "paper": "paper (as published)",
     "extended": "paper + additions",
     "fsa": "fsa (open loop)",
     "none": "no prediction",
+    "robust": "paper --robust",
 }
 
 #: Columns of compare.csv.
@@ -219,8 +223,13 @@ FIELDS = (
 # ------------------------------------------------------------------ configurations
 def controller_for(condition: Condition, scheme: str, yaw_mode: str = "paper") -> ControllerConfig:
     """The ground's configuration of one scheme under one condition."""
-    if scheme not in COMPARE_SCHEMES:
-        raise ConfigError(f"unknown scheme {scheme!r}; choose from {', '.join(COMPARE_SCHEMES)}")
+    if scheme not in ALL_SCHEMES:
+        raise ConfigError(f"unknown scheme {scheme!r}; choose from {', '.join(ALL_SCHEMES)}")
+    if scheme == "robust":
+        from gcs.control.robust import robust_controller, vehicle_model_for
+
+        return robust_controller(ControllerConfig(scheme="paper", tau=condition.tau, yaw_mode=yaw_mode),
+                                 vehicle_model_for(condition.attitude_response))
     if scheme == "extended":
         return ControllerConfig(
             scheme="paper",
@@ -248,7 +257,7 @@ def simulation_for(condition: Condition, scheme: str, duration_s: float):  # noq
         noise_pos_m=condition.noise_pos,
         noise_vel_m_s=condition.noise_vel,
         measurement=condition.measurement_params,
-        measure_delay=scheme == "extended",
+        measure_delay=scheme in ("extended", "robust"),
         attitude_tc_s=condition.attitude_tc_s,
         # as gcs fly does (only matters with a downlink delay; left at the default otherwise so that
         # the compiled twin, which models the default, can run it)
@@ -440,6 +449,8 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
         argv += ["--estimate-bias", "--measure-delay", "--measurement-filter", f"{EXTENDED_FILTER_HZ:g}"]
         if ctrl.attitude_lag_s > 0:
             argv += ["--attitude-lag", f"{ctrl.attitude_lag_s:g}"]
+    if scheme == "robust":
+        argv.append("--robust")
     return argv
 
 
@@ -451,7 +462,7 @@ def run_realtime(condition_name: str, scheme: str, duration_s: float, out: Path,
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = demo_argv(condition, scheme, duration_s, run_dir)
     ctrl = controller_for(condition, scheme, yaw_mode="desired")
-    row = _base_row(condition, scheme, duration_s, "realtime", ctrl, scheme == "extended", 100.0)
+    row = _base_row(condition, scheme, duration_s, "realtime", ctrl, scheme in ("extended", "robust"), 100.0)
     wall0 = time.perf_counter()
     timeout = timeout_s if timeout_s is not None else duration_s + 120.0
     try:
@@ -541,7 +552,7 @@ def _cell(row: dict[str, Any] | None, key: str = "rms_position_error_m") -> str:
 def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str:
     """The comparison as Markdown: rows = conditions, columns = schemes."""
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
-    schemes = [s for s in COMPARE_SCHEMES if any(r["scheme"] == s for r in rows)]
+    schemes = [s for s in ALL_SCHEMES if any(r["scheme"] == s for r in rows)]
     cell = {(r["condition"], r["scheme"]): r for r in rows}
     duration = rows[0]["duration_s"] if rows else 0.0
     window_end = min(45.0, duration)
@@ -621,7 +632,7 @@ def plot(rows: Sequence[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
-    schemes = [s for s in COMPARE_SCHEMES if any(r["scheme"] == s for r in rows)]
+    schemes = [s for s in ALL_SCHEMES if any(r["scheme"] == s for r in rows)]
     cell = {(r["condition"], r["scheme"]): r for r in rows}
     finite = [r[k] * 1000 for r in rows for k in ("rms_position_error_m", "rms_observed_error_m")
               if r.get("bounded") and r.get(k) and math.isfinite(r[k])]
@@ -726,13 +737,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="robustness (the conditions above) or noise (white position noise 0 to 10 mm, velocity "
                    "noise, a GPS random walk and the GPS + IMU + estimator model: "
                    + "; ".join(f"{c.name}: {c.label}" for c in NOISE_STUDY)
-                   + "; schemes paper,fsa; docs/measurement-model.md) (default robustness)")
+                   + "; schemes paper,fsa,robust; docs/measurement-model.md) (default robustness)")
     p.add_argument("--duration", type=positive_float, default=50.0, help="mission length [s] (default 50)")
     p.add_argument("--out", metavar="DIR", default="runs/compare", help="output directory (default runs/compare)")
     p.add_argument("--conditions", default=None,
                    help="comma-separated conditions (default: all offline; nominal,mass+20,updown,ardupilot "
                    "with --realtime)")
-    p.add_argument("--schemes", default=None, help=f"comma-separated schemes (default {','.join(COMPARE_SCHEMES)})")
+    p.add_argument("--schemes", default=None, help=f"comma-separated schemes: {', '.join(ALL_SCHEMES)} "
+                   f"(default {','.join(COMPARE_SCHEMES)}; with --study noise paper,fsa,robust)")
     p.add_argument("--jobs", type=int, default=2, help="offline worker processes (default 2)")
     p.add_argument("--engine", choices=("auto", "fast", "reference"), default="auto",
                    help="offline engine: auto (compiled twin where it models the run, else the reference "
@@ -749,7 +761,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     names = [c.name for c in study]
     default_conditions = [c.name for c in study if c.realtime] if args.realtime else names
     conditions = _names(args.conditions, names, "conditions") if args.conditions else default_conditions
-    schemes = _names(args.schemes or ",".join(study_schemes), COMPARE_SCHEMES, "schemes")
+    schemes = _names(args.schemes or ",".join(study_schemes), ALL_SCHEMES, "schemes")
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     for c in conditions:  # refuse unstable configurations before anything runs
