@@ -263,6 +263,9 @@ def test_sitl_streams_the_estimate_and_param_set_turns_it_off() -> None:
         assert 1e-4 < np.abs(xs_a).max() < 0.05, xs_a.max()
         assert np.count_nonzero(np.diff(xs_a)) > 0.9 * (len(xs_a) - 1)
         assert np.abs(np.diff(xs_a, 2)).max() < np.abs(xs_a).max()
+        rolls = [m.roll for m in (v.recv("ATTITUDE", 1.0) for _ in range(100)) if m is not None]
+        # SIM_ATT_RND 0.007 deg of white noise on the reported attitude (the true one is level)
+        assert 0.003 < math.degrees(float(np.std(rolls))) < 0.015, np.std(rolls)
         assert v.set_param("SIM_GPS1_ENABLE", 0).param_value == 0
         v.pump(0.3)
         assert v.recv("LOCAL_POSITION_NED").x == 0.0  # the true state again
