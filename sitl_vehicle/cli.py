@@ -266,7 +266,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
             params[:0] = flavour.response_params(ATTITUDE_RESPONSE_MODELS[response])
             if response in AIRFRAMES:  # the preset's airframe (an explicit --drag / --mass-error comes later and wins)
                 params[:0] = [("SIM_DRAG", AIRFRAMES[response].drag_per_s),
-                              ("SIM_MASS_ERR", AIRFRAMES[response].mass_error)]
+                              ("SIM_MASS_ERR", AIRFRAMES[response].mass_error),
+                              ("SIM_CLK_DRIFT", AIRFRAMES[response].clock_drift)]
         except ValueError as exc:
             raise UsageError(f"--attitude-response {response}: {exc}") from None
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():

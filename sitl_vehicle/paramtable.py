@@ -104,6 +104,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_ATT_KP_PIT", _G.kp_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_RLL", _G.kp_roll, REAL32, 1e-6, _BIG, "onboard roll k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_YAW", _G.kp_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_p [1/s^2]"),
+    ParamSpec("SIM_CLK_DRIFT", 0.0, REAL32, -0.1, 0.1,
+              "rate error of the vehicle's clock: time_boot_ms and TIMESYNC run (1 + F) times true time "
+              "(PX4's SITL with SIH ran at F = -0.017 in the recorded flights)"),
     ParamSpec("SIM_DRAG", _V.drag_per_s, REAL32, 0.0, 99.0,
               "linear air drag of the airframe [1/s] (acceleration -c v; 0 = the paper's eq. 1)"),
     ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),

@@ -345,10 +345,13 @@ class Airframe(NamedTuple):
     mass_error : float
         True mass = nominal x (1 + F) (SIM_MASS_ERR): the vehicle reports the nominal hover thrust
         (MOT_THST_HOVER, MPC_THR_HOVER) but needs nominal x (1 + F).
+    clock_drift : float
+        The vehicle clock's rate error (SIM_CLK_DRIFT): its stamps run (1 + F) times true time.
     """
 
     drag_per_s: float
     mass_error: float
+    clock_drift: float = 0.0
 
 
 #: The airframe of each preset (``--plant-drag`` and ``--mass-error`` defaults), fitted on the recorded
@@ -359,6 +362,9 @@ class Airframe(NamedTuple):
 #: 1.0 1/s; src/modules/simulation/simulator_sih/sih.cpp).  Hover: the identification flights' thrust fit
 #: (docs/identification.md) against the hover thrust the vehicle reported: ArduCopter hovered at 0.369 while
 #: its MOT_THST_HOVER said 0.39 (0.369 / 0.39 - 1 = -0.054), PX4 at 0.496 with MPC_THR_HOVER 0.5 (-0.008).
-AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008)}
+#: Clock: PX4's SITL stamps ran 1.7 % slow against the ground's clock in every recorded PX4 flight (a line
+#: through time_boot_ms against the arrival times: slope 1.0173 of arrival per stamp, tests/data/drag_flights.npz);
+#: ArduCopter's kept the ground's rate (1.0001).
+AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008, 1.0 / 1.0173 - 1.0)}
 #: The presets' drag alone (what the ground's --robust prior must equal; tests/test_robust.py).
 AIRFRAME_DRAG_PER_S = {name: a.drag_per_s for name, a in AIRFRAMES.items()}

@@ -341,7 +341,12 @@ class SitlServer:
         return self.step_clock.sim_time()
 
     def _time_boot_ms(self, t: float) -> int:
-        return int(t * 1000.0 + 0.5) & 0xFFFFFFFF
+        """The vehicle clock's stamp of vehicle time ``t`` [s] (SIM_CLK_DRIFT: a clock at another rate)."""
+        return int(t * (1.0 + self._clock_drift()) * 1000.0 + 0.5) & 0xFFFFFFFF
+
+    def _clock_drift(self) -> float:
+        params = self.ap.params
+        return float(params.get("SIM_CLK_DRIFT")) if "SIM_CLK_DRIFT" in params else 0.0
 
     # ------------------------------------------------------------------ receive
     def _read_socket(self) -> None:
@@ -485,7 +490,7 @@ class SitlServer:
     def _on_timesync(self, msg: Any, recv_ns: int) -> None:
         if msg.tc1 != 0:
             return  # an answer to a request we never send
-        self.mav.timesync_send(recv_ns - self.boot_ns, msg.ts1)
+        self.mav.timesync_send(int((recv_ns - self.boot_ns) * (1.0 + self._clock_drift())), msg.ts1)
         self.tx_messages += 1
 
     def _ack(self, msg: Any, command: int, result: int) -> None:

@@ -55,13 +55,31 @@ class SampleClock:
     when the vehicle took the sample (the predictor's injection compares
     the measurement with the prediction for that moment).  A reboot of the
     vehicle (stamps jumping back) resets it.
+
+    A vehicle clock that runs at another rate than the ground's (PX4's SITL with SIH: 1.7 % slow)
+    makes (arrival - stamp) grow steadily, and the window's minimum is then its oldest sample: the
+    samples would look ``rate x window`` old (90 ms at 100 Hz).  So the rate is estimated too: a
+    least-squares line through the minima of 0.5 s buckets over the last 20 s of stamps; beyond
+    ``rate_threshold`` (below it a line through transit jitter) the window's minimum is taken of
+    the offsets with the line's slope removed, and the ground time is stamp (1 + rate) + that
+    minimum.
     """
 
     window: int = 500
+    rate_threshold: float = 1e-3
+    bucket_s: float = 0.5
+    buckets: int = 40
     #: (sample number, offset) with increasing offsets: the sliding-window minimum is the first
     _offsets: deque = field(default_factory=deque)
     _samples: int = 0
     _last_stamp: float = -math.inf
+    #: The last ``window`` samples' (number, stamp, arrival - stamp), to rebuild the minimum when the rate changes.
+    _raw: deque = field(default_factory=deque)
+    #: Closed buckets' (stamp at the minimum, minimum offset).
+    _minima: deque = field(default_factory=deque)
+    _bucket: list | None = None  # [start stamp, stamp at min, min offset]
+    #: The estimated rate of (arrival - stamp) per second of stamp (0 below ``rate_threshold``).
+    rate: float = 0.0
 
     def ground_time(self, stamp_s: float, arrival: float) -> float:
         """Ground-clock time of a sample stamped ``stamp_s`` on the vehicle that arrived at ``arrival``."""
@@ -69,16 +87,61 @@ class SampleClock:
             return arrival
         if stamp_s < self._last_stamp - 1.0:  # vehicle clock restarted
             self._offsets.clear()
+            self._raw.clear()
+            self._minima.clear()
+            self._bucket = None
+            self.rate = 0.0
         self._last_stamp = stamp_s
-        offset = arrival - stamp_s
+        raw = arrival - stamp_s
         self._samples += 1
+        self._raw.append((self._samples, stamp_s, raw))
+        if len(self._raw) > self.window:
+            self._raw.popleft()
+        if self._track_rate(stamp_s, raw):
+            self._rebuild()
+        else:
+            self._push(self._samples, raw - self.rate * stamp_s)
+        return min(stamp_s * (1.0 + self.rate) + self._offsets[0][1], arrival)
+
+    def _push(self, number: int, offset: float) -> None:
         offsets = self._offsets
         while offsets and offsets[-1][1] >= offset:  # never the minimum again while this one is in the window
             offsets.pop()
-        offsets.append((self._samples, offset))
-        if offsets[0][0] <= self._samples - self.window:
+        offsets.append((number, offset))
+        if offsets[0][0] <= number - self.window:
             offsets.popleft()
-        return min(stamp_s + offsets[0][1], arrival)
+
+    def _rebuild(self) -> None:
+        self._offsets.clear()
+        for number, stamp, raw in self._raw:
+            self._push(number, raw - self.rate * stamp)
+
+    def _track_rate(self, stamp_s: float, raw: float) -> bool:
+        """Update the buckets; True when the rate estimate changed."""
+        b = self._bucket
+        if b is None:
+            self._bucket = [stamp_s, stamp_s, raw]
+            return False
+        if raw < b[2]:
+            b[1], b[2] = stamp_s, raw
+        if stamp_s - b[0] < self.bucket_s:
+            return False
+        self._minima.append((b[1], b[2]))
+        if len(self._minima) > self.buckets:
+            self._minima.popleft()
+        self._bucket = [stamp_s, stamp_s, raw]
+        if len(self._minima) < 6:  # 3 s of stamps before a rate is believed
+            return False
+        n = len(self._minima)
+        ms = sum(m[0] for m in self._minima) / n
+        mo = sum(m[1] for m in self._minima) / n
+        sxx = sum((m[0] - ms) ** 2 for m in self._minima)
+        slope = sum((m[0] - ms) * (m[1] - mo) for m in self._minima) / sxx if sxx > 0.0 else 0.0
+        rate = slope if abs(slope) > self.rate_threshold else 0.0
+        if rate == self.rate or (rate != 0.0 and abs(rate - self.rate) < 0.05 * self.rate_threshold):
+            return False
+        self.rate = rate
+        return True
 
 
 @dataclass
