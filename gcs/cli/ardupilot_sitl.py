@@ -146,6 +146,10 @@ def check_options(args: argparse.Namespace, config: FlightConfig) -> None:
         refused.append("--attitude-response")
     if args.sitl_param:
         refused.append("--sitl-param (put parameters in the --ardupilot-defaults file)")
+    if getattr(args, "measurement_model", None) is not None or getattr(args, "measurement_param", None):
+        refused.append("--measurement-model/--measurement-param (ArduCopter has its own sensors and EKF)")
+    if getattr(args, "plant_drag", None) is not None:
+        refused.append("--plant-drag")
     if config.signing_key is not None:
         refused.append("signing (--signing-key-file / MAVLINK_SIGNING_KEY: the demo does not set up ArduCopter's "
                        "signing)")

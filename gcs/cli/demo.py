@@ -195,6 +195,10 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     """
     if getattr(args, "ardupilot_sitl", None) is not None:  # a user's ArduCopter SITL build instead of sitl_vehicle
         return run_ardupilot_demo(args, config)
+    from gcs.cli.options import measurement_config
+
+    # refuse a bad --measurement-param before anything starts (ConfigError: one line, exit 2)
+    measurement_config(getattr(args, "measurement_model", None), getattr(args, "measurement_param", None))
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     key_file = write_key_file(out, config.signing_key) if config.signing_key is not None else None
@@ -257,6 +261,12 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     if args.attitude_response != "paper":
         vehicle_argv += ["--attitude-response", args.attitude_response]
+    if args.measurement_model is not None:
+        vehicle_argv += ["--measurement-model", args.measurement_model]
+    elif args.measurement_param:
+        vehicle_argv += ["--measurement-model", "gps"]
+    for param in args.measurement_param or ():
+        vehicle_argv += ["--param", param]
     if getattr(args, "plant_drag", None) is not None:
         vehicle_argv += ["--drag", str(args.plant_drag)]
     for param in args.sitl_param:
@@ -451,6 +461,8 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
             "mass_error": args.mass_error,
             "noise_pos": args.noise_pos,
             "attitude_response": args.attitude_response,
+            "measurement_model": args.measurement_model,
+            "measurement_param": args.measurement_param,
             "drag_per_s": args.plant_drag,
             "autopilot": args.autopilot,
         }
@@ -473,6 +485,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     """Simulate the flight's settings offline; comparison.png and offline_* keys."""
     import numpy as np
 
+    from gcs.cli.options import measurement_config
     from gcs.control.robust import robust_controller, vehicle_model_for
     from gcs.flight.mission import FLIGHT_COLUMNS
     from gcs.report.metrics import COLUMNS
@@ -503,6 +516,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
         failure_criterion=config.failure_criterion,
+        measurement=measurement_config(plant.get("measurement_model"), plant.get("measurement_param")),
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)
     result = simulate(sim_config)

@@ -86,6 +86,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
                       help="the SITL's true mass = nominal x (1 + F) (default 0, or the --attitude-response preset's "
                       "airframe: ardupilot -0.054, px4 -0.008)")
     demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
+    from gcs.cli.options import add_measurement_options
+
+    add_measurement_options(demo)
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
     demo.add_argument(
         "--attitude-response",
