@@ -28,9 +28,15 @@ between autopilots is asked of the :class:`~sitl_vehicle.flavour.Flavour`):
 * PX4 flavour: every valid SET_ATTITUDE_TARGET, in any mode, counts as the
   offboard "proof of life"; OFFBOARD (and arming in it) needs the latest
   one younger than COM_OF_LOSS_T (``offboardCheck.cpp``); entering OFFBOARD flies the last
-  streamed setpoint; no setpoint for COM_OF_LOSS_T in OFFBOARD runs the
-  COM_OBL_RC_ACT failsafe (Hold: a position loop holds x, y, z; Land;
-  motors off).  Hold on the ground idles.
+  streamed setpoint.  PX4's failsafe state machine (``failsafe/framework.cpp``): the
+  mode the user asked for (:attr:`Autopilot.intended_mode`) is kept apart from the
+  mode flown; the worst active failsafe action decides the latter.  Offboard loss
+  (COM_OBL_RC_ACT) holds while the setpoints are missing and ends when they return
+  (back to OFFBOARD); the data-link loss action (NAV_DLL_ACT) is latched until a
+  mode change or disarm and, for Return and Land, first holds COM_FAIL_ACT_T.
+  Disarming returns to the last armable mode asked for (``UserModeIntention::onDisarm``).
+  Auto-disarm as ``Commander::handleAutoDisarm`` and the land detector.  Hold on the
+  ground idles.
 * Crash (armed only): ground impact faster than CRASH_IMPACT_SPEED_M_S or
   tilt beyond CRASH_TILT_RAD -> STATUSTEXT CRITICAL "Crash: ...", disarm,
   motors off, ``crashed`` (system_status CRITICAL) until the next arming.
@@ -49,6 +55,7 @@ from sitl_vehicle.dynamics import (
     body_rates_to_euler_rates,
     crash_check,
     crash_reason,
+    euler_rates_to_body_rates,
     initial_state,
     plant_step,
     rigid_body,
@@ -233,6 +240,15 @@ class Autopilot:
         #: vehicle time of the ground's last HEARTBEAT (None: never seen) and whether its failsafe is on
         self.gcs_last_seen: float | None = None
         self.gcs_failsafe = False
+        #: PX4: the mode the user asked for (``nav_state_user_intention``), the one disarming returns to,
+        #: the failsafe action flown now, the latched data-link loss action and when it fired
+        self.intended_mode = self.mode
+        self.mode_after_disarm = self.mode
+        self.failsafe_action: LossAction | None = None
+        self.dll_action: tuple[LossAction, float] | None = None
+        #: vehicle time of arming, and since when PX4's land detector's conditions have held (None: not)
+        self.armed_at = -math.inf
+        self.landed_conditions_since: float | None = None
         self.refresh_params()
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
         self.shaping.reset()
@@ -315,6 +331,11 @@ class Autopilot:
             return LANDED_STATE_LANDING
         return LANDED_STATE_IN_AIR
 
+    @property
+    def in_failsafe(self) -> bool:
+        """PX4 ``vehicle_status.failsafe``: a failsafe action (Hold or worse) runs now."""
+        return self.failsafe_action is not None
+
     def stream_ok(self, now: float) -> bool:
         """Whether offboard control is available (PX4): the latest setpoint is younger than COM_OF_LOSS_T.
 
@@ -340,7 +361,7 @@ class Autopilot:
         self.demand_time = now
         rates: tuple[float | None, float | None, float | None] | None
         if demand.body_rates is not None:
-            rates = body_rates_to_euler_rates(demand.roll, demand.pitch, demand.body_rates)
+            rates = body_rates_to_euler_rates(demand.roll, demand.pitch, self._held_rates(demand.body_rates))
         elif demand.yaw_rate is not None:
             rates = (None, None, demand.yaw_rate)
         else:
@@ -349,6 +370,18 @@ class Autopilot:
             rates = rates or _ZERO3
         target = AttitudeTarget(demand.roll, demand.pitch, demand.yaw, rates, 0.0)
         self.reference.receive(now, target, demand.sent_s)
+
+    def _held_rates(self, body_rates: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Body rates with a NaN (PX4: an ignored rate) replaced by the vehicle's current body rate.
+
+        PX4's rate controller holds the measured rate on an axis whose setpoint is not finite
+        (``MulticopterRateControl::Run``).
+        """
+        if all(v == v for v in body_rates):
+            return body_rates
+        s = self.state
+        now = euler_rates_to_body_rates(s[6], s[7], (s[9], s[10], s[11]))
+        return tuple(now[i] if body_rates[i] != body_rates[i] else body_rates[i] for i in range(3))  # type: ignore
 
     def _hold_demand(self, climb_rate: float = 0.0) -> Demand:
         """Level at the attitude target's yaw, zero rates, the given climb rate."""
@@ -432,7 +465,7 @@ class Autopilot:
         if self.armed:
             return MAV_RESULT_ACCEPTED
         refusal = self.flavour.arm_refusal(self.mode, self.stream_ok(now))
-        if refusal is not None and not force:
+        if refusal is not None and not (force and self.flavour.force_arm_skips_checks):
             self.counters["arm_refused"] += 1
             self.say(SEV_WARNING, refusal)
             return self.flavour.refusal_result
@@ -446,6 +479,8 @@ class Autopilot:
         self.timed_out = False
         self._install(now, self._mode_demand(now))
         self.landed_since = now if self.landed else None
+        self.armed_at = now
+        self.landed_conditions_since = None
         self.counters["arm"] += 1
         self.say(SEV_INFO, "Arming motors")
         return MAV_RESULT_ACCEPTED
@@ -455,7 +490,7 @@ class Autopilot:
         if not self.armed:
             return MAV_RESULT_ACCEPTED
         if not self.landed and not force:
-            self.say(SEV_WARNING, "Disarm refused: in flight (use force)")
+            self.say(SEV_WARNING, self.flavour.disarm_refusal_text)
             return self.flavour.refusal_result
         self._motors_off()
         self.counters["disarm"] += 1
@@ -463,6 +498,14 @@ class Autopilot:
         return MAV_RESULT_ACCEPTED
 
     def _motors_off(self) -> None:
+        if self.armed and self.flavour.failsafe_framework:
+            # PX4: the failsafe actions end with the disarm (OnDisarm), the mode returns to the last armable
+            # one the user asked for (UserModeIntention::onDisarm); TERMINATION stays
+            self.failsafe_action = None
+            self.dll_action = None
+            if self.mode != getattr(self.flavour, "termination_mode", None):
+                self.intended_mode = self.mode_after_disarm
+                self.mode = self.intended_mode
         self.armed = False
         self.demand = None
         self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
@@ -476,18 +519,27 @@ class Autopilot:
 
         The flavour decides what is refused and with which MAV_RESULT.  PX4
         acknowledges an unknown main mode without changing anything (its
-        commander matches no branch), so the HEARTBEAT is what tells.
+        commander matches no branch), so the HEARTBEAT is what tells.  PX4: a
+        mode change is the user's intention; it ends the failsafe actions that
+        clear on a mode change (``framework.cpp`` ``removeActions``).
         """
-        if mode == self.mode:
+        f = self.flavour
+        if mode == self.mode and (not f.failsafe_framework or mode == self.intended_mode):
             return MAV_RESULT_ACCEPTED
-        if not self.flavour.supports_mode(mode) and self.flavour.stream_outside_guided:
+        if f.ignores_mode(mode):
             self.counters["mode_unknown_ignored"] += 1
             return MAV_RESULT_ACCEPTED
-        refusal = self.flavour.mode_change_refusal(mode, self.stream_ok(now), self.armed)
+        refusal = f.mode_change_refusal(mode, self.stream_ok(now), self.armed, self.mode)
         if refusal is not None:
-            kind = "mode_unsupported" if not self.flavour.supports_mode(mode) else "mode_refused"
+            kind = "mode_unsupported" if not f.supports_mode(mode) else "mode_refused"
             self.count(kind, now, refusal)
-            return self.flavour.refusal_result
+            return f.refusal_result
+        if f.failsafe_framework:
+            self.intended_mode = mode
+            if mode not in getattr(f, "no_arm_modes", ()):
+                self.mode_after_disarm = mode
+            self.dll_action = None
+            self.failsafe_action = None
         self._enter_mode(now, mode)
         return MAV_RESULT_ACCEPTED
 
@@ -529,18 +581,52 @@ class Autopilot:
         if self.landed:
             self.disarm(now, force=True, reason="GCS Failsafe: disarming (landed)")
             return
+        if self.flavour.failsafe_framework:  # PX4: latched, flown by _px4_failsafe
+            action = self.flavour.gcs_loss_action(self.cfg, self.intended_mode)
+            if action is not None:
+                self.dll_action = (action, now)
+            return
         action = self.flavour.gcs_loss_action(self.cfg, self.mode)
         if action is not None:
             self._apply_loss_action(now, action)
 
-    def _offboard_loss(self, now: float) -> None:
-        """PX4: no setpoint for COM_OF_LOSS_T in OFFBOARD -> the COM_OBL_RC_ACT failsafe."""
-        action = self.flavour.loss_action(self.cfg)
-        self.counters["setpoint_timeout"] += 1
-        self.timed_out = True
-        if action is None:
+    def _px4_failsafe(self, now: float) -> None:
+        """PX4's failsafe state machine, once per step (``FailsafeBase::update``, ``getSelectedAction``).
+
+        Active actions: the offboard-loss fallback while the user asked for OFFBOARD and the latest
+        setpoint is older than COM_OF_LOSS_T (``checkModeFallback``; clears when setpoints return), and the
+        latched data-link loss action (a Hold of COM_FAIL_ACT_T first when it has one).  The worst one
+        is flown; none: the user's mode again.  Disarmed: none (``getSelectedAction``).
+        """
+        if not self.armed:
             return
-        self._apply_loss_action(now, action)
+        active: list[LossAction] = []
+        if self.intended_mode in self.flavour.guided_modes and not self.stream_ok(now):
+            active.append(self.flavour.loss_action(self.cfg))
+        if self.dll_action is not None:
+            action, since = self.dll_action
+            if now - since < action.hold_first_s:
+                hold = self.flavour.hold_action()
+                active.append(LossAction(hold.behaviour, hold.mode,
+                                         f"Failsafe activated: entering Hold for {round(action.hold_first_s)} seconds",
+                                         0.0, hold.severity))
+            else:
+                active.append(action)
+        selected = max(active, key=lambda a: a.severity) if active else None
+        current = self.failsafe_action
+        if (selected is None and current is None) or (
+                selected is not None and current is not None and (selected.behaviour, selected.mode)
+                == (current.behaviour, current.mode)):
+            return
+        self.failsafe_action = selected
+        if selected is None:  # cleared: back to what the user asked for
+            self.timed_out = False
+            self._enter_mode(now, self.intended_mode)
+            return
+        if self.intended_mode in self.flavour.guided_modes and not self.stream_ok(now) and not self.timed_out:
+            self.counters["setpoint_timeout"] += 1
+            self.timed_out = True
+        self._apply_loss_action(now, selected)
 
     def _apply_loss_action(self, now: float, action: LossAction) -> None:
         """Carry out a failsafe: hold position, land, or motors off (with the flavour's mode)."""
@@ -580,7 +666,7 @@ class Autopilot:
         ref = self.reference
         if demand.rate_only:
             r, p, y = ref.angles
-            er = body_rates_to_euler_rates(r, p, demand.body_rates or _ZERO3)
+            er = body_rates_to_euler_rates(r, p, self._held_rates(demand.body_rates or _ZERO3))
             dt = self.dt
             ref.angles = (r + er[0] * dt, p + er[1] * dt, wrap_angle(y + er[2] * dt))
             ref.rates = er
@@ -634,9 +720,8 @@ class Autopilot:
     def step(self, now: float) -> None:
         """Advance the airframe by one step ``dt`` starting at vehicle time ``now``."""
         self._check_gcs_link(now)
-        if self.flavour.timeout_changes_mode and self.in_guided \
-                and now - self.stream_last > self.cfg.setpoint_timeout_s:
-            self._offboard_loss(now)
+        if self.flavour.failsafe_framework:
+            self._px4_failsafe(now)
         thrust, torque = self._control(now)
         self.thrust_n = thrust
         prev = self.state
@@ -664,6 +749,8 @@ class Autopilot:
             return
         if crash != CRASH_NONE:  # ground impact or tilt
             self._crash(t_end, crash_reason(crash, impact))
+        elif self.flavour.failsafe_framework:
+            self._px4_auto_disarm(t_end)
         elif self.landed and self.landed_since is not None:
             landed_for = t_end - self.landed_since
             delay = self.cfg.disarm_landed_s if self.has_flown else self.cfg.disarm_preflight_s
@@ -671,6 +758,29 @@ class Autopilot:
                 self.disarm(t_end, reason="Land complete, disarming")
             elif delay > 0 and landed_for >= delay:
                 self.disarm(t_end, reason="Auto disarm: landed")
+
+    def _px4_auto_disarm(self, now: float) -> None:
+        """PX4's auto-disarm (``Commander::handleAutoDisarm``) with its land detector (``MulticopterLandDetector``).
+
+        Not yet flown: COM_SPOOLUP_TIME + COM_DISARM_PRFLT after arming, wherever it stands.  After a
+        flight, in any mode: landed, i.e. on the ground with the thrust setpoint at or below the
+        detector's minimum (MPC_MANTHR_MIN + 0.01 without climb-rate control, as OFFBOARD attitude;
+        MPC_THR_MIN + 10 % of the way to hover with it) for LNDMC_TRIG_TIME (its three stages of a
+        third each), then COM_DISARM_LAND.
+        """
+        cfg = self.cfg
+        if not self.has_flown:
+            if cfg.disarm_preflight_s > 0 and now - self.armed_at >= cfg.disarm_preflight_s:
+                self.disarm(now, reason="Disarmed by auto preflight disarming")
+            return
+        limit = cfg.landed_thrust_max_attitude if self.in_guided else cfg.landed_thrust_max_climb
+        if not (self.landed and self.throttle_in <= limit):
+            self.landed_conditions_since = None
+            return
+        if self.landed_conditions_since is None:
+            self.landed_conditions_since = now
+        if cfg.disarm_landed_s > 0 and now - self.landed_conditions_since >= cfg.land_detect_s + cfg.disarm_landed_s:
+            self.disarm(now, reason="Disarmed by landing")
 
     def _crash(self, now: float, reason: str) -> None:
         self._motors_off()

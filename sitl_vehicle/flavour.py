@@ -43,14 +43,18 @@ from gcs.protocol.modes import (  # noqa: F401 - re-exported for the server
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     MAV_AUTOPILOT_PX4,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_AUTO_SUB_MODES,
+    PX4_MAIN_ACRO,
     PX4_MAIN_ALTCTL,
     PX4_MAIN_AUTO,
     PX4_MAIN_MANUAL,
     PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL,
     PX4_MAIN_STABILIZED,
+    PX4_MAIN_TERMINATION,
     PX4_SUB_AUTO_LAND,
     PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_MISSION,
     PX4_SUB_AUTO_RTL,
     px4_custom_mode,
     px4_split_mode,
@@ -80,6 +84,7 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
 MAV_STATE_CRITICAL = 5
+MAV_STATE_FLIGHT_TERMINATION = 7
 MAV_CMD_DO_SET_MODE = 176
 MSG_ID_SET_MODE = 11
 # MAV_RESULT
@@ -139,6 +144,15 @@ class FlavourSettings:
         ArduPilot MAV_GCS_SYSID: only this system's HEARTBEAT counts (PX4: any MAV_TYPE_GCS).
     failsafe_options : int
         ArduPilot FS_OPTIONS bits.
+    failsafe_hold_s : float
+        PX4 COM_FAIL_ACT_T: a failsafe that returns or lands holds this long first [s] (0: at once).
+    land_detect_s : float
+        PX4 LNDMC_TRIG_TIME: the landed conditions must hold this long before the vehicle counts as
+        landed for the auto-disarm [s] (ArduPilot: 0, contact is enough).
+    landed_thrust_max_climb, landed_thrust_max_attitude : float
+        PX4's land detector also needs the thrust setpoint at or below this, in a mode with climb-rate
+        control (MPC_THR_MIN + 10 % of the way to MPC_THR_HOVER) and without (OFFBOARD attitude:
+        MPC_MANTHR_MIN + 0.01); ArduPilot: no limit.
     """
 
     thrust_as_thrust: bool
@@ -167,6 +181,10 @@ class FlavourSettings:
     gcs_loss_timeout_s: float = math.inf
     gcs_sysid: int = 255
     failsafe_options: int = 0
+    failsafe_hold_s: float = 0.0
+    land_detect_s: float = 0.0
+    landed_thrust_max_climb: float = math.inf
+    landed_thrust_max_attitude: float = math.inf
 
 
 def _get(p, name: str, default: float) -> float:
@@ -186,6 +204,10 @@ class LossAction:
     behaviour: str
     mode: int | None
     text: str
+    #: PX4: how long the vehicle first holds (COM_FAIL_ACT_T) before this action [s].
+    hold_first_s: float = 0.0
+    #: PX4 failsafe precedence (``failsafe/framework.h`` Action: Hold 5 < RTL 6 < Land 7 < Disarm 9 < Terminate 10).
+    severity: int = 0
 
 
 class Flavour:
@@ -235,6 +257,14 @@ class Flavour:
     home = (-35.363261, 149.165230, 584.0)
     #: Parameter that holds the attitude-response time constant (``--attitude-response``).
     attitude_tc_param = "ATC_INPUT_TC"
+    #: Whether ARM_DISARM's force magic skips the arming checks for a command from the ground
+    #: (ArduPilot: yes; PX4 runs them for every external command, ``Commander::handle_command``).
+    force_arm_skips_checks = True
+    #: STATUSTEXT of a refused in-flight disarm.
+    disarm_refusal_text = "Disarm refused: in flight (use force)"
+    #: PX4's failsafe state machine (``failsafe/framework.cpp``): the failsafe action, not the mode the
+    #: user asked for, decides the mode shown; see :class:`~sitl_vehicle.autopilot.Autopilot`.
+    failsafe_framework = False
 
     def response_params(self, model) -> list[tuple[str, float]]:
         """The parameters that set an attitude-response model (:class:`sitl_vehicle.response.ResponseParams`).
@@ -297,7 +327,7 @@ class Flavour:
             flags |= MAV_MODE_FLAG_SAFETY_ARMED
         return flags
 
-    def system_status(self, armed: bool, crashed: bool) -> int:
+    def system_status(self, armed: bool, crashed: bool, failsafe: bool = False, mode: int | None = None) -> int:
         """HEARTBEAT system_status: CRITICAL after a crash, ACTIVE armed, else STANDBY."""
         if crashed:
             return MAV_STATE_CRITICAL
@@ -357,11 +387,15 @@ class Flavour:
             return None
         return int(custom_mode)
 
-    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool) -> str | None:
+    def ignores_mode(self, mode: int) -> bool:
+        """Whether a request for ``mode`` is acknowledged ACCEPTED and changes nothing (PX4's unknown main modes)."""
+        return False
+
+    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool, current: int | None = None) -> str | None:
         """Why a switch to ``mode`` is refused now (None: allowed).
 
-        ``stream_ok`` tells whether a setpoint stream is present (PX4 offboard).
-        ArduPilot refuses only modes it does not know.
+        ``stream_ok`` tells whether a setpoint stream is present (PX4 offboard), ``current`` is the
+        mode shown now.  ArduPilot refuses only modes it does not know.
         """
         if not self.supports_mode(mode):
             return f"Mode change to {mode} failed: unsupported"
@@ -422,19 +456,31 @@ class ArduPilotFlavour(Flavour):
 class Px4Flavour(Flavour):
     """PX4 multicopter: OFFBOARD takes SET_ATTITUDE_TARGET.
 
-    * Modes: custom_mode = main << 16 | sub << 24; boots in AUTO_LOITER (Hold,
-      what PX4 shows without a pilot).  MANUAL, STABILIZED, ALTCTL and POSCTL
-      need manual control, which the simulated vehicle never has: switching
-      to them is refused (TEMPORARILY_REJECTED), as PX4 does without RC.
-    * OFFBOARD only with an offboard setpoint (any SET_ATTITUDE_TARGET, in any
-      mode) younger than COM_OF_LOSS_T (``offboardCheck.cpp``), else
-      TEMPORARILY_REJECTED and "Switching to Offboard is currently not possible".
-    * Arming: refused in OFFBOARD without the stream and in the land modes.
-    * ``thrust``: normalised collective thrust along body z, no tilt
-      compensation.  With attitude: roll/pitch body rates are ignored, the
-      body yaw rate (if not ignored) is the yaw-rate feed-forward.
-    * Loss: no setpoint for COM_OF_LOSS_T in OFFBOARD -> COM_OBL_RC_ACT
-      (:meth:`loss_action`).
+    Each rule names the PX4 source it follows (PX4 main; docs/wire.md has the table):
+
+    * Modes (``px4_custom_mode.h``, ``Commander::handle_command`` DO_SET_MODE): custom_mode = main << 16 |
+      sub << 24; boots in AUTO_LOITER (Hold).  A main mode the commander has no branch for is
+      acknowledged and changes nothing; an AUTO sub mode outside its list is refused ("Unsupported auto
+      mode").  MISSION, TAKEOFF, FOLLOW_TARGET, PRECLAND and the external modes are valid but not
+      emulated: acknowledged, nothing changes.
+    * Mode changes (``UserModeIntention::change``): always allowed while disarmed; armed, only into a
+      mode that can run (``ModeUtil/mode_requirements.cpp``): the manual modes (MANUAL, ALTCTL, POSCTL,
+      STABILIZED, ACRO) need manual control, which this vehicle never has; OFFBOARD needs the latest
+      offboard setpoint younger than COM_OF_LOSS_T (``offboardCheck.cpp``); LAND is always allowed.
+      Refused: TEMPORARILY_REJECTED, "Switching to X is currently not available" (``printRejectMode``).
+    * Arming (``Commander::arm``, ``checks/modeCheck.cpp``): refused in a mode that cannot run or
+      prevents arming (LAND, RTL, TERMINATION) with TEMPORARILY_REJECTED and "Arming denied: Resolve
+      system health failures first"; the force magic does not skip the checks of an external command.
+    * ``thrust``: normalised collective thrust along body z, no tilt compensation
+      (``MavlinkReceiver::fill_thrust``).  With attitude: roll/pitch body rates are not flown
+      (the attitude controller's rate setpoint replaces them), the body yaw rate is the yaw-rate
+      feed-forward about the world z axis (``AttitudeControl::update``).
+    * Failsafes (``failsafe/failsafe.cpp``, ``failsafe/framework.cpp``): offboard loss (COM_OF_LOSS_T)
+      -> COM_OBL_RC_ACT at once, cleared when setpoints return (back to OFFBOARD); data-link loss
+      (COM_DL_LOSS_T) -> NAV_DLL_ACT after a Hold of COM_FAIL_ACT_T, kept until a mode change or disarm.
+    * Auto-disarm (``Commander::handleAutoDisarm``, ``land_detector``): COM_SPOOLUP_TIME +
+      COM_DISARM_PRFLT after arming without take-off; after a flight COM_DISARM_LAND once landed, which
+      needs LNDMC_TRIG_TIME with low thrust on the ground.
     """
 
     name = "px4"
@@ -446,17 +492,25 @@ class Px4Flavour(Flavour):
         "LOITER": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
         "RTL": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
         "LAND": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
+        "ACRO": px4_custom_mode(PX4_MAIN_ACRO),
         "OFFBOARD": px4_custom_mode(PX4_MAIN_OFFBOARD),
         "STABILIZED": px4_custom_mode(PX4_MAIN_STABILIZED),
+        "TERMINATION": px4_custom_mode(PX4_MAIN_TERMINATION),
     }
     start_mode = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
     guided_modes = frozenset({px4_custom_mode(PX4_MAIN_OFFBOARD)})
     land_mode = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
     land_modes = frozenset({px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
                             px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL)})
+    #: Modes whose mode requirements include ``mode_req_prevent_arming`` (``mode_requirements.cpp``).
+    no_arm_modes = land_modes | {px4_custom_mode(PX4_MAIN_TERMINATION)}
+    termination_mode = px4_custom_mode(PX4_MAIN_TERMINATION)
     angle_boost = False
     timeout_changes_mode = True
     stream_outside_guided = True
+    failsafe_framework = True
+    force_arm_skips_checks = False
+    disarm_refusal_text = "Disarming denied: not landed"
     set_mode_ack_command = MAV_CMD_DO_SET_MODE  # PX4 turns SET_MODE into a DO_SET_MODE command
     refusal_result = MAV_RESULT_TEMPORARILY_REJECTED
     param_specs = PX4_SPECS
@@ -465,25 +519,45 @@ class Px4Flavour(Flavour):
     attitude_tc_param = "SIM_ATT_TC"
     home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
     #: Modes that need a pilot (manual control), which this vehicle never has.
-    manual_modes = frozenset({px4_custom_mode(m) for m in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL,
-                                                           PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED)})
+    manual_modes = frozenset({px4_custom_mode(m) for m in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL,
+                                                           PX4_MAIN_STABILIZED, PX4_MAIN_ACRO)})
+    #: ``nav_state_names`` of PX4's ``lib/modes/ui.hpp``.
     _LONG_NAMES = {"LOITER": "Hold", "RTL": "Return", "LAND": "Land", "OFFBOARD": "Offboard",
                    "POSCTL": "Position", "ALTCTL": "Altitude", "MANUAL": "Manual",
-                   "STABILIZED": "Stabilized"}
+                   "STABILIZED": "Stabilized", "ACRO": "Acro", "TERMINATION": "Termination"}
 
     def base_mode(self, mode: int, armed: bool) -> int:
-        """HEARTBEAT base_mode as PX4's ``get_mavlink_navigation_mode`` builds it."""
+        """HEARTBEAT base_mode as PX4's HEARTBEAT stream builds it (``streams/HEARTBEAT.hpp``).
+
+        From the mode's control flags (``ModeUtil/control_mode.cpp``): MANUAL_INPUT with manual control,
+        STABILIZE with attitude control, AUTO | STABILIZE | GUIDED in the AUTO modes.  OFFBOARD (attitude
+        setpoints) has attitude control but neither manual nor auto: STABILIZE only; ACRO: MANUAL_INPUT only.
+        """
         flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if armed:
             flags |= MAV_MODE_FLAG_SAFETY_ARMED
         main, _ = px4_split_mode(mode)
-        if main in (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD):
+        if main == PX4_MAIN_AUTO:
             flags |= MAV_MODE_FLAG_AUTO_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
-        elif main == PX4_MAIN_POSCTL:
-            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
-        else:
+        elif main == PX4_MAIN_OFFBOARD:
+            flags |= MAV_MODE_FLAG_STABILIZE_ENABLED
+        elif main == PX4_MAIN_ACRO:
+            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        elif main in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED):
             flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
         return flags
+
+    def system_status(self, armed: bool, crashed: bool, failsafe: bool = False, mode: int | None = None) -> int:
+        """PX4's HEARTBEAT system_status: FLIGHT_TERMINATION in TERMINATION; armed, CRITICAL while a failsafe
+        action runs (``vehicle_status.failsafe``) else ACTIVE; STANDBY disarmed.  CRITICAL after a crash
+        is the emulator's own (PX4 has no crash state)."""
+        if mode == self.termination_mode:
+            return MAV_STATE_FLIGHT_TERMINATION
+        if crashed:
+            return MAV_STATE_CRITICAL
+        if armed:
+            return MAV_STATE_CRITICAL if failsafe else MAV_STATE_ACTIVE
+        return MAV_STATE_STANDBY
 
     def thrust_is_thrust(self, guid_options: int) -> bool:
         """PX4's thrust field is always normalised thrust."""
@@ -491,6 +565,10 @@ class Px4Flavour(Flavour):
 
     def settings(self, p: ParamTable) -> FlavourSettings:
         """The loop's settings from PX4's parameter names."""
+        prflt = p.get("COM_DISARM_PRFLT")
+        hover = p.get("MPC_THR_HOVER")
+        thr_min = p.get("MPC_THR_MIN")
+        fail_hold = p.get("COM_FAIL_ACT_T")
         return FlavourSettings(
             thrust_as_thrust=True,
             setpoint_timeout_s=max(p.get("COM_OF_LOSS_T"), 1e-3),
@@ -498,7 +576,8 @@ class Px4Flavour(Flavour):
             speed_up_m_s=3.0,
             speed_dn_m_s=1.5,
             land_speed_m_s=p.get("MPC_LAND_SPEED"),
-            disarm_preflight_s=p.get("COM_DISARM_PRFLT"),
+            # Commander::handleAutoDisarm: the pre-flight timer is COM_SPOOLUP_TIME + COM_DISARM_PRFLT
+            disarm_preflight_s=p.get("COM_SPOOLUP_TIME") + prflt if prflt > 0 else -1.0,
             disarm_landed_s=p.get("COM_DISARM_LAND"),
             land_disarm_s=p.get("COM_DISARM_LAND") if p.get("COM_DISARM_LAND") > 0 else math.inf,
             pos_z_kp=p.get("MPC_Z_P"),
@@ -515,6 +594,12 @@ class Px4Flavour(Flavour):
             attitude_rate_ff=bool(_get(p, "SIM_ATT_RATE_FF", 1)),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
             gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
+            # framework.cpp checkFailsafe: the Hold first only when COM_FAIL_ACT_T > 0.1 s
+            failsafe_hold_s=fail_hold if fail_hold > 0.1 else 0.0,
+            land_detect_s=p.get("LNDMC_TRIG_TIME"),
+            # MulticopterLandDetector::_get_maybe_landed_state
+            landed_thrust_max_climb=thr_min + (hover - thr_min) * 0.1,
+            landed_thrust_max_attitude=p.get("MPC_MANTHR_MIN") + 0.01,
         )
 
     def long_name(self, mode: int) -> str:
@@ -523,7 +608,11 @@ class Px4Flavour(Flavour):
         return self._LONG_NAMES.get(short, short)
 
     def mode_from_command(self, params: Sequence[float]) -> int | None:
-        """PX4 commander: param1 base mode (CUSTOM_MODE_ENABLED), param2 main mode, param3 sub mode."""
+        """PX4 commander: param1 base mode (CUSTOM_MODE_ENABLED), param2 main mode, param3 sub mode.
+
+        The sub mode counts for AUTO only (POSCTL's sub modes are POSCTL here); AUTO with sub mode 0
+        is AUTO_MISSION.  The uint8 casts keep the low byte, as PX4's ``(uint8_t)cmd.param2`` does.
+        """
         if not all(math.isfinite(v) for v in params[:3]):
             return None
         if not int(params[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -531,33 +620,54 @@ class Px4Flavour(Flavour):
         main, sub = int(params[1]) & 0xFF, int(params[2]) & 0xFF
         if main != PX4_MAIN_AUTO:
             sub = 0
+        elif sub == 0:
+            sub = PX4_SUB_AUTO_MISSION
         return px4_custom_mode(main, sub)
 
     def mode_from_set_mode(self, base_mode: int, custom_mode: int) -> int | None:
-        """PX4's SET_MODE: the packed custom_mode (sub mode kept for AUTO only)."""
+        """PX4's SET_MODE: the packed custom_mode, handled as DO_SET_MODE (sub mode kept for AUTO only)."""
         if not int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
         main, sub = px4_split_mode(int(custom_mode))
-        return px4_custom_mode(main, sub if main == PX4_MAIN_AUTO else 0)
+        return self.mode_from_command((float(base_mode), float(main), float(sub)))
 
-    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool) -> str | None:
-        """PX4 refuses modes whose requirements are not met (``printRejectMode``)."""
+    def ignores_mode(self, mode: int) -> bool:
+        """Acknowledged, nothing changes: a main mode ``Commander::handle_command`` has no branch for
+        (0, 8, 9, 10, ...), or a valid AUTO sub mode this vehicle does not fly (MISSION, TAKEOFF, ...)."""
+        main, sub = px4_split_mode(mode)
+        if main not in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO, PX4_MAIN_ACRO,
+                        PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED):
+            return True
+        return main == PX4_MAIN_AUTO and sub in PX4_AUTO_SUB_MODES and not self.supports_mode(mode)
+
+    def mode_change_refusal(self, mode: int, stream_ok: bool, armed: bool, current: int | None = None) -> str | None:
+        """PX4's ``UserModeIntention::change``: disarmed anything goes; armed only a mode that can run.
+
+        Never out of TERMINATION; an AUTO sub mode outside the commander's list is refused first.
+        LAND is always allowed (the commander forces it).
+        """
+        main, sub = px4_split_mode(mode)
+        if main == PX4_MAIN_AUTO and sub not in PX4_AUTO_SUB_MODES:
+            return "Unsupported auto mode"
         if not self.supports_mode(mode):
             return f"Mode change to {mode:#x} failed: unsupported"
-        if mode in self.manual_modes:
-            return f"Switching to {self.long_name(mode)} is currently not possible: no manual control"
-        if mode in self.guided_modes and not stream_ok:
-            return "Switching to Offboard is currently not possible"
+        reject = f"Switching to {self.long_name(mode)} is currently not available"
+        if current == self.termination_mode:
+            return reject
+        if not armed or mode == self.land_mode:
+            return None
+        if mode in self.manual_modes or (mode in self.guided_modes and not stream_ok):
+            return reject
         return None
 
     def arm_refusal(self, mode: int, stream_ok: bool) -> str | None:
-        """PX4: not in a land mode, not in a manual mode (no pilot), not in OFFBOARD without the stream."""
-        if mode in self.land_modes:
-            return f"Arming denied: not in {self.long_name(mode)} mode"
-        if mode in self.manual_modes:
-            return "Arming denied: manual control lost"
-        if mode in self.guided_modes and not stream_ok:
-            return "Arming denied: offboard control signal lost"
+        """PX4 (``Commander::arm`` -> ``canArm``): not in a mode that prevents arming or cannot run.
+
+        LAND, RTL and TERMINATION prevent arming (``checkArmingRequirement``); the manual modes cannot run
+        without manual control, OFFBOARD not without the offboard signal (``checks/modeCheck.cpp``).
+        """
+        if mode in self.no_arm_modes or mode in self.manual_modes or (mode in self.guided_modes and not stream_ok):
+            return "Arming denied: Resolve system health failures first"
         return None
 
     def decode_setpoint(
@@ -571,42 +681,46 @@ class Px4Flavour(Flavour):
         """PX4 (``Commander``, ``heartbeat_type_gcs``): any HEARTBEAT of MAV_TYPE_GCS."""
         return mav_type == MAV_TYPE_GCS
 
-    def gcs_loss_action(self, settings: FlavourSettings, mode: int) -> LossAction | None:
-        """NAV_DLL_ACT after COM_DL_LOSS_T without a GCS HEARTBEAT (``failsafe.cpp``, ``fromNavDllOrRclActParam``).
+    def _action(self, kind: str, hold_first_s: float = 0.0) -> LossAction:
+        """One of PX4's failsafe actions (``failsafe/framework.h`` Action, with its precedence)."""
+        if kind == "hold":
+            return LossAction("hold_position", self.modes["LOITER"], "Failsafe activated", 0.0, 5)
+        if kind == "rtl":  # Return: shown as RTL, descends where it is (no return flight here)
+            return LossAction("land", self.modes["RTL"], "Failsafe activated", hold_first_s, 6)
+        if kind == "land":
+            return LossAction("land", self.modes["LAND"], "Failsafe activated", hold_first_s, 7)
+        if kind == "disarm":
+            return LossAction("motors_off", None, "Failsafe activated", 0.0, 9)
+        return LossAction("motors_off", self.termination_mode, "Failsafe activated", 0.0, 10)  # terminate
 
-        0 Disabled; 1 Hold (hold position); 2 Return (descends where it is
-        here: no return flight); 3 Land; 5 Terminate, 6 Disarm: motors off.
-        Already landing: nothing changes.
+    def hold_action(self) -> LossAction:
+        """The Hold a delayed failsafe flies first (``getSelectedAction``: "entering Hold for N seconds")."""
+        return self._action("hold")
+
+    def gcs_loss_action(self, settings: FlavourSettings, mode: int) -> LossAction | None:
+        """NAV_DLL_ACT (``failsafe.cpp`` ``fromNavDllOrRclActParam``) once COM_DL_LOSS_T passed without a GCS HEARTBEAT.
+
+        ``mode`` is the mode the user asked for: none in LAND (``dll_loss_ignored_land``).  0 Disabled;
+        1 Hold; 2 Return, 3 Land, each after a Hold of COM_FAIL_ACT_T (their user takeover is Auto);
+        5 Terminate, 6 Disarm at once.
         """
         action = settings.gcs_loss_action
-        if action == 0 or mode in self.land_modes:
+        if action == 0 or mode == self.land_mode:
             return None
-        if action == 1:
-            return LossAction("hold_position", self.modes["LOITER"], "Failsafe: GCS connection lost, hold")
-        if action == 2:
-            return LossAction("land", self.modes["RTL"], "Failsafe: GCS connection lost, return")
-        if action == 3:
-            return LossAction("land", self.modes["LAND"], "Failsafe: GCS connection lost, landing")
-        if action in (5, 6):
-            return LossAction("motors_off", None, "Failsafe: GCS connection lost, disarming")
-        return None
+        delay = settings.failsafe_hold_s
+        return {1: self._action("hold"), 2: self._action("rtl", delay), 3: self._action("land", delay),
+                5: self._action("terminate"), 6: self._action("disarm")}.get(action)
 
     def loss_action(self, settings: FlavourSettings) -> LossAction:
-        """COM_OBL_RC_ACT (``fromOffboardLossActParam``), without manual control.
+        """COM_OBL_RC_ACT (``fromOffboardLossActParam`` and ``checkModeFallback``), without manual control.
 
-        0 Position, 1 Altitude, 2 Manual and 5 Hold: PX4 cannot fly the manual
-        modes without a pilot and ends in Hold (AUTO_LOITER): hold position and
-        altitude.  3 Return: shown as RTL, descends where it is (no return
-        flight here).  4 Land: AUTO_LAND.  6 Terminate, 7 Disarm: motors off.
+        0 Position, 1 Altitude, 2 Stabilized: those modes cannot run without manual control, so the
+        fallback chain ends in Return (``checkModeFallback``: "Last, check can_run for intended mode").
+        3 Return; 4 Land; 5 Hold; 6 Terminate; 7 Disarm.  At once (user takeover Always: no Hold first).
         """
         action = settings.loss_action
-        if action == 4:
-            return LossAction("land", self.modes["LAND"], "Failsafe: offboard lost, landing")
-        if action == 3:
-            return LossAction("land", self.modes["RTL"], "Failsafe: offboard lost, return")
-        if action in (6, 7):
-            return LossAction("motors_off", None, "Failsafe: offboard lost, disarming")
-        return LossAction("hold_position", self.modes["LOITER"], "Failsafe: offboard lost, hold")
+        kind = {3: "rtl", 4: "land", 5: "hold", 6: "terminate", 7: "disarm"}.get(action, "rtl")
+        return self._action(kind)
 
 
 ARDUPILOT = ArduPilotFlavour()

@@ -4,7 +4,8 @@ Each autopilot flavour has its own names for what it shares with the real
 autopilot.  ArduPilot (:data:`SPECS`): GUID_OPTIONS, GUID_TIMEOUT,
 MOT_THST_HOVER, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED, DISARM_DELAY,
 PSC_POSZ_P, PSC_VELZ_P, WPNAV_ACCEL_Z.  PX4 (:data:`PX4_SPECS`): COM_OF_LOSS_T,
-COM_OBL_RC_ACT, MPC_THR_HOVER, COM_DISARM_LAND, COM_DISARM_PRFLT,
+COM_OBL_RC_ACT, COM_FAIL_ACT_T, COM_SPOOLUP_TIME, LNDMC_TRIG_TIME, MPC_THR_MIN, MPC_MANTHR_MIN,
+MPC_THR_HOVER, COM_DISARM_LAND, COM_DISARM_PRFLT,
 MPC_LAND_SPEED, MPC_Z_P, MPC_Z_VEL_P_ACC, MPC_XY_P, MPC_XY_VEL_P_ACC,
 MPC_ACC_HOR, MPC_ACC_UP_MAX.  Both carry the ``SIM_*`` names for the simulated
 airframe (:class:`~sitl_vehicle.params.VehicleParams`), its onboard attitude
@@ -164,9 +165,13 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
               "auto-disarm this long after landing [s], <= 0 = never"),
     ParamSpec("COM_DISARM_PRFLT", 10.0, REAL32, -1.0, 20.0,
               "auto-disarm this long after arming without take-off [s], <= 0 = never"),
+    ParamSpec("COM_FAIL_ACT_T", 5.0, REAL32, 0.0, 25.0,
+              "data-link loss: hold this long before NAV_DLL_ACT's return or land [s] (0 = at once)"),
     ParamSpec("COM_OBL_RC_ACT", 0, INT32, 0, 7,
-              "offboard loss action: 0 position, 1 altitude, 2 manual, 3 return, 4 land, "
-              "5 hold, 6 terminate, 7 disarm (0-2 and 5 hold here: no manual control)"),
+              "offboard loss action: 0 position, 1 altitude, 2 stabilized, 3 return, 4 land, "
+              "5 hold, 6 terminate, 7 disarm (0-2 end in return: no manual control)"),
+    ParamSpec("COM_SPOOLUP_TIME", 1.0, REAL32, 0.0, 5.0,
+              "motor spool-up time [s]; the pre-flight auto-disarm waits it plus COM_DISARM_PRFLT"),
     ParamSpec("COM_DL_LOSS_T", 10, INT32, 5, 300,
               "data-link loss after this long without a GCS HEARTBEAT [s]; then NAV_DLL_ACT"),
     ParamSpec("NAV_DLL_ACT", 0, INT32, 0, 6,
@@ -174,9 +179,15 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
               "5 terminate, 6 disarm"),
     ParamSpec("COM_OF_LOSS_T", 1.0, REAL32, 0.0, 60.0,
               "offboard setpoint loss timeout [s]; then the COM_OBL_RC_ACT failsafe"),
+    ParamSpec("LNDMC_TRIG_TIME", 1.0, REAL32, 0.1, 10.0,
+              "land detector: ground contact, maybe-landed and landed each hold a third of this [s]"),
     ParamSpec("MPC_ACC_HOR", 3.0, REAL32, 0.5, 15.0, "horizontal acceleration limit of hold [m/s^2]"),
     ParamSpec("MPC_ACC_UP_MAX", 4.0, REAL32, 1.0, 15.0, "vertical acceleration limit of hold [m/s^2]"),
     ParamSpec("MPC_LAND_SPEED", 0.7, REAL32, 0.2, 10.0, "descent speed in LAND [m/s]"),
+    ParamSpec("MPC_MANTHR_MIN", 0.08, REAL32, 0.0, 1.0,
+              "minimum thrust without climb-rate control; landed needs thrust <= it + 0.01 (OFFBOARD)"),
+    ParamSpec("MPC_THR_MIN", 0.12, REAL32, 0.05, 0.5,
+              "minimum thrust with climb-rate control; landed needs thrust <= it + 10 % up to hover"),
     ParamSpec("MPC_THR_HOVER", _V.hover_thrust, REAL32, 0.1, 0.8,
               "hover thrust the vehicle believes (m g / f_max of the nominal airframe); "
               "informational, follows SIM_MASS/SIM_THRUST_MAX unless set"),

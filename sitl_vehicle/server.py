@@ -735,7 +735,7 @@ class SitlServer:
         elif name == "HEARTBEAT":
             f = ap.flavour
             mav.heartbeat_send(f.mav_type, f.mav_autopilot, f.base_mode(ap.mode, ap.armed), ap.mode,
-                               f.system_status(ap.armed, ap.crashed), 3)
+                               f.system_status(ap.armed, ap.crashed, ap.in_failsafe, ap.mode), 3)
         elif name == "SYS_STATUS":
             c = ap.counters
             rejected = sum(v for k, v in c.items() if k.startswith("setpoint_") and k not in

@@ -184,18 +184,22 @@ def decode_set_attitude_target_px4(
 ) -> GuidedSetpoint:
     """PX4's reading of one SET_ATTITUDE_TARGET (``MavlinkReceiver::handle_message_set_attitude_target``).
 
-    * Attitude used (ATTITUDE_IGNORE clear): the quaternion is the target (PX4
-      normalises it; a zero one is refused here); the roll and pitch body
-      rates are ignored whatever the mask; the body yaw rate, unless
-      ignored, is the yaw-rate feed-forward (``yaw_sp_move_rate``).
-    * Attitude ignored, roll and pitch rates used: body-rate control (an
-      ignored yaw rate is 0).
-    * Neither: nothing is commanded (``kind`` ``no_setpoint``).
-    * ``thrust`` is normalised collective thrust along body z, clamped to
-      [0, 1], with no tilt compensation.  THRUST_BODY_SET takes
-      ``-thrust_body[2]`` instead; THROTTLE_IGNORE leaves PX4's thrust
-      setpoint at zero (the motors idle): thrust 0 here too.
-    * Non-finite values in any used field are refused (PX4's ``values_finite``).
+    * Attitude used (ATTITUDE_IGNORE clear): the quaternion is the target (PX4 normalises it,
+      ``AttitudeControl::setAttitudeSetpoint``); the body yaw rate, unless ignored, is the yaw-rate
+      feed-forward ``yaw_sp_move_rate``, a rate about the world z axis (``AttitudeControl::update``).
+      Roll and pitch body rates are not flown: with both roll and pitch rates used PX4 also publishes
+      them as a rate setpoint, but the attitude control mode wins (``ModeUtil/control_mode.cpp``) and the
+      attitude controller's next rate setpoint replaces them within one attitude-loop step.
+    * Attitude ignored, roll and pitch rates used: body-rate control; an ignored yaw rate is NaN in
+      PX4, and the rate controller then holds the current yaw rate (``MulticopterRateControl``:
+      ``PX4_ISFINITE(yaw) ? yaw : rates(2)``): NaN here too, read by the autopilot as "hold".
+    * Neither: PX4 publishes nothing, not even the offboard "proof of life" (``kind`` ``no_setpoint``).
+    * ``thrust`` is normalised collective thrust along body z (``fill_thrust``: thrust_body[2] =
+      -thrust), clamped to [0, 1] here as the motors do, with no tilt compensation.  THRUST_BODY_SET
+      takes ``-thrust_body[2]`` instead, with an attitude only (the rate branch ignores the bit);
+      THROTTLE_IGNORE leaves PX4's zero-initialised thrust setpoint: thrust 0.
+    * Refused here, beyond PX4 (which checks nothing and would fly a NaN or a zero quaternion's NaN):
+      non-finite values in any used field, and a zero quaternion.
 
     Raises
     ------
@@ -219,13 +223,14 @@ def decode_set_attitude_target_px4(
                 raise SetpointRejected("non_finite", "body yaw rate not finite")
             yaw_rate = float(body_rates[2])
     elif not type_mask & (BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE):
-        r = float(body_rates[2]) if not type_mask & BODY_YAW_RATE_IGNORE else 0.0
-        rates = (float(body_rates[0]), float(body_rates[1]), r)
-        if not _finite(rates):
+        yaw_ignored = bool(type_mask & BODY_YAW_RATE_IGNORE)
+        used = (float(body_rates[0]), float(body_rates[1])) + (() if yaw_ignored else (float(body_rates[2]),))
+        if not _finite(used):
             raise SetpointRejected("non_finite", "body rates not finite")
+        rates = (used[0], used[1], math.nan if yaw_ignored else used[2])
     else:
         raise SetpointRejected("no_setpoint", "neither attitude nor roll/pitch rates used")
-    if type_mask & THRUST_BODY_SET:
+    if type_mask & THRUST_BODY_SET and use_attitude:
         value = -float(thrust_body[2]) if thrust_body is not None and len(thrust_body) == 3 else 0.0
     elif type_mask & THROTTLE_IGNORE:
         value = 0.0

@@ -1,15 +1,15 @@
 """The SITL in PX4 flavour on the wire (pymavlink), and the GCS flying the mission against it through the link.
 
-PX4 semantics checked (``mavlink_receiver.cpp``, ``commander``, ``failsafe.cpp``):
-HEARTBEAT autopilot 12 with custom_mode = main << 16 | sub << 24; DO_SET_MODE
-as param2 main / param3 sub (a packed word in param2 is acknowledged and does
-nothing, as PX4's uint8 cast makes it); OFFBOARD refused
-(TEMPORARILY_REJECTED) unless the latest setpoint is younger than COM_OF_LOSS_T
-(``offboardCheck.cpp``), accepted right after a single one;
-normalised thrust with no tilt compensation; COMMAND_LONG copies (MAVSDK's
-retries) each acknowledged; SET_MODE acknowledged as DO_SET_MODE; setpoint
-loss for COM_OF_LOSS_T -> Hold (AUTO_LOITER) holding position; AUTO_LAND and
-the auto-disarm after COM_DISARM_LAND; PX4 parameter names; Zurich home.
+PX4 semantics checked (``mavlink_receiver.cpp``, ``commander``, ``failsafe.cpp``; the rule-by-rule unit
+tests are tests/test_px4_flavour.py): HEARTBEAT autopilot 12 with custom_mode = main << 16 | sub << 24;
+DO_SET_MODE as param2 main / param3 sub (a packed word in param2 is acknowledged and does nothing, as
+PX4's uint8 cast makes it); disarmed, any mode change is taken (``UserModeIntention::change``) but arming
+in OFFBOARD needs the setpoints; armed, OFFBOARD refused (TEMPORARILY_REJECTED) unless the latest setpoint
+is younger than COM_OF_LOSS_T (``offboardCheck.cpp``), accepted right after a single one; normalised
+thrust with no tilt compensation; COMMAND_LONG copies (MAVSDK's retries) each acknowledged; SET_MODE
+acknowledged as DO_SET_MODE; setpoint loss for COM_OF_LOSS_T -> COM_OBL_RC_ACT (5: Hold, holding
+position; system_status CRITICAL), and back to OFFBOARD when setpoints return; AUTO_LAND and the
+auto-disarm, after which PX4 shows the mode asked for before LAND; PX4 parameter names; Zurich home.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
+from gcs.protocol.params import MAV_PARAM_TYPE_INT32, decode_param_value
 from tests.support import (
     PX4_LAND,
     PX4_LOITER,
@@ -54,7 +55,7 @@ def settle(client: MavClient, seconds: float, z_ref: float) -> None:
 
 
 def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
-    sitl = start_sitl(None, "--param", "COM_DISARM_LAND=0.5", autopilot="px4")
+    sitl = start_sitl(None, "--param", "COM_DISARM_LAND=0.5", "--param", "COM_OBL_RC_ACT=5", autopilot="px4")
     url = sitl.url
     client = MavClient(url)
     with running(sitl):
@@ -66,22 +67,29 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
         # PX4 parameter names, and the vehicle's own SIM_* ones
         assert client.param("COM_OF_LOSS_T") == pytest.approx(1.0)
-        assert client.param("COM_OBL_RC_ACT") == 0
+        assert decode_param_value(client.param("COM_OBL_RC_ACT"), MAV_PARAM_TYPE_INT32, True) == 5  # bytewise
         assert client.param("MPC_THR_HOVER") == pytest.approx(0.5)
         assert client.param("SIM_MASS") == pytest.approx(1.0)
         assert client.param("GUID_OPTIONS", timeout=1.0) is None
-        # OFFBOARD without a setpoint stream: refused, with PX4's message
-        ack = client.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
-        assert ack.result == TEMPORARILY_REJECTED
-        assert client.recv("STATUSTEXT", cond=lambda m: "Offboard is currently not possible" in m.text)
+        # disarmed, PX4 takes any mode change (UserModeIntention::change), even OFFBOARD without setpoints,
+        # but refuses to arm there ("No offboard signal")
+        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == M.MAV_RESULT_ACCEPTED
+        assert client.heartbeat(lambda m: m.custom_mode == PX4_OFFBOARD) is not None
+        assert client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == TEMPORARILY_REJECTED
+        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3).result == M.MAV_RESULT_ACCEPTED  # back to Hold
         # the packed custom_mode in param2 is not PX4's encoding: acknowledged, nothing changes
         assert client.command(M.MAV_CMD_DO_SET_MODE, 1, PX4_OFFBOARD).result == M.MAV_RESULT_ACCEPTED
         assert client.heartbeat().custom_mode == PX4_LOITER
-        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 3, 0).result == TEMPORARILY_REJECTED  # POSCTL: no pilot
         # arm in Hold; three copies of the command (MAVSDK's retries): an ACK for each, one arming
         for attempt in range(3):
             assert client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=attempt).result == 0
-        assert client.heartbeat(lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED) is not None
+        hb = client.heartbeat(lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert hb is not None and hb.system_status == M.MAV_STATE_ACTIVE
+        # armed: OFFBOARD without a setpoint stream refused, with PX4's message; POSCTL needs a pilot
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        assert ack.result == TEMPORARILY_REJECTED
+        assert client.recv("STATUSTEXT", cond=lambda m: "Offboard is currently not available" in m.text)
+        assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 3, 0).result == TEMPORARILY_REJECTED
         # one setpoint, then older than COM_OF_LOSS_T (1 s): refused again
         client.setpoint(thrust=0.0)
         time.sleep(1.2)
@@ -117,7 +125,8 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         before = client.position()
         hb = client.heartbeat(lambda m: m.custom_mode == PX4_LOITER, timeout=4.0)
         assert hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert "Failsafe: offboard lost, hold" in [text for _, text in client.texts]
+        assert hb.system_status == M.MAV_STATE_CRITICAL  # vehicle_status.failsafe
+        assert "Failsafe activated" in [text for _, text in client.texts]
         client.pump(3.0)
         held = client.position()
         client.pump(1.0)
@@ -137,12 +146,19 @@ def test_px4_modes_offboard_precondition_thrust_and_failsafe(tmp_path) -> None: 
         assert refused.returncode == 1
         assert "wrong mode: the vehicle is flying in LOITER" in refused.stderr
         client.pump(1.0)  # what arrived meanwhile
+        # setpoints again: the offboard-loss fallback clears with its condition, PX4 flies OFFBOARD again
+        client.stream(0.3, thrust=0.5)
+        hb = client.heartbeat(lambda m: m.custom_mode == PX4_OFFBOARD, timeout=2.0)
+        assert hb is not None and hb.system_status == M.MAV_STATE_ACTIVE
+        assert client.heartbeat(lambda m: m.custom_mode == PX4_LOITER, timeout=4.0) is not None  # and stop again
         # SET_MODE message: PX4 acknowledges it as DO_SET_MODE; AUTO_LAND descends and disarms
         client.master.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_LAND)
         ack = client.recv("COMMAND_ACK", cond=lambda m: m.command == M.MAV_CMD_DO_SET_MODE)
         assert ack.result == M.MAV_RESULT_ACCEPTED
+        assert client.heartbeat(lambda m: m.custom_mode == PX4_LAND) is not None
         hb = client.heartbeat(lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout=15.0)
-        assert hb is not None and hb.custom_mode == PX4_LAND
+        # disarmed, PX4 shows the last armable mode asked for again (UserModeIntention::onDisarm): OFFBOARD
+        assert hb is not None and hb.custom_mode == PX4_OFFBOARD
         assert client.position().z == 0.0
         client.close()
     assert sitl.returncode == 0, sitl.text()

@@ -4,7 +4,7 @@ ArduCopter (``events.cpp`` ``failsafe_gcs_check``): only HEARTBEATs from
 MAV_GCS_SYSID count; after FS_GCS_TIMEOUT without one, FS_GCS_ENABLE acts
 (5 = LAND); landed it disarms instead.  PX4 (``Commander`` / ``failsafe.cpp``):
 any HEARTBEAT of MAV_TYPE_GCS counts; after COM_DL_LOSS_T, NAV_DLL_ACT acts
-(3 = Land).  Defaults as in the autopilots' parameter tables.
+(3 = Land, after a Hold of COM_FAIL_ACT_T).  Defaults as in the autopilots' parameter tables.
 """
 
 from __future__ import annotations
@@ -136,17 +136,29 @@ def test_px4_defaults_are_px4s():
 
 
 def test_px4_data_link_loss_lands_while_setpoints_still_stream():
+    """NAV_DLL_ACT 3 after COM_DL_LOSS_T, first a Hold of COM_FAIL_ACT_T (5 s: ``framework.cpp`` checkFailsafe)."""
     ap, t = _airborne_px4(NAV_DLL_ACT=3, COM_DL_LOSS_T=5)
+    assert ap.cfg.failsafe_hold_s == 5.0
     # offboard setpoints go on (so no offboard loss), a quadrotor's HEARTBEAT is not a GCS's
     t = _run(ap, t, 3.5, heartbeat=(255, MAV_TYPE_QUADROTOR), setpoint=_climb(0.5))
     assert ap.mode == PX4.modes["OFFBOARD"] and not ap.gcs_failsafe
-    t = _run(ap, t, 1.0, setpoint=_climb(0.5))
-    assert ap.gcs_failsafe and ap.mode == PX4.modes["LAND"]
+    while not ap.gcs_failsafe and t < 30.0:
+        t = _run(ap, t, DT, setpoint=_climb(0.5) if round(t / DT) % 20 == 0 else None)
+    t_fail = t
+    assert ap.mode == PX4.modes["LOITER"] and ap.in_failsafe  # "entering Hold for 5 seconds"
+    t = _run(ap, t, 4.9, setpoint=_climb(0.5))
+    assert ap.mode == PX4.modes["LOITER"]
+    t = _run(ap, t, 0.2, setpoint=_climb(0.5))
+    assert t - t_fail == pytest.approx(5.1, abs=0.01)
+    assert ap.mode == PX4.modes["LAND"] and ap.intended_mode == PX4.modes["OFFBOARD"]
     height, t_land = -ap.state[2], t
     while ap.armed and t - t_land < 60.0:
         t = _run(ap, t, 0.1)
     assert ap.landed and not ap.armed
-    assert t - t_land < height / ap.cfg.land_speed_m_s + ap.cfg.land_disarm_s + 2.0
+    # MPC_LAND_SPEED descent, then the land detector (LNDMC_TRIG_TIME) and COM_DISARM_LAND
+    assert t - t_land < height / ap.cfg.land_speed_m_s + ap.cfg.land_detect_s + ap.cfg.land_disarm_s + 2.0
+    # disarmed, PX4 shows the mode the user asked for again (UserModeIntention::onDisarm)
+    assert ap.mode == PX4.modes["OFFBOARD"] and not ap.in_failsafe
 
 
 def test_px4_offboard_loss_land_when_asked():

@@ -20,12 +20,25 @@ PX4_MAIN_MANUAL = 1
 PX4_MAIN_ALTCTL = 2
 PX4_MAIN_POSCTL = 3
 PX4_MAIN_AUTO = 4
+PX4_MAIN_ACRO = 5
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_STABILIZED = 7
+PX4_MAIN_TERMINATION = 10
 # PX4 sub modes of AUTO
+PX4_SUB_AUTO_TAKEOFF = 2
 PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_MISSION = 4
 PX4_SUB_AUTO_RTL = 5
 PX4_SUB_AUTO_LAND = 6
+PX4_SUB_AUTO_FOLLOW_TARGET = 8
+PX4_SUB_AUTO_PRECLAND = 9
+PX4_SUB_AUTO_EXTERNAL1 = 11
+PX4_SUB_AUTO_EXTERNAL8 = 18
+#: The AUTO sub modes PX4's commander accepts in DO_SET_MODE (``Commander::handle_command``); any other
+#: non-zero sub mode is refused ("Unsupported auto mode"), sub mode 0 means AUTO_MISSION.
+PX4_AUTO_SUB_MODES = frozenset({PX4_SUB_AUTO_TAKEOFF, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_MISSION, PX4_SUB_AUTO_RTL,
+                                PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_FOLLOW_TARGET, PX4_SUB_AUTO_PRECLAND,
+                                *range(PX4_SUB_AUTO_EXTERNAL1, PX4_SUB_AUTO_EXTERNAL8 + 1)})
 
 
 def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
