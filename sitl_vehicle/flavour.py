@@ -260,6 +260,8 @@ class Flavour:
     #: Whether ARM_DISARM's force magic skips the arming checks for a command from the ground
     #: (ArduPilot: yes; PX4 runs them for every external command, ``Commander::handle_command``).
     force_arm_skips_checks = True
+    #: Whether SYS_STATUS reports a GPS (present, enabled, healthy): ArduPilot's GUIDED_NOGPS flies without.
+    has_gps = False
     #: STATUSTEXT of a refused in-flight disarm.
     disarm_refusal_text = "Disarm refused: in flight (use force)"
     #: PX4's failsafe state machine (``failsafe/framework.cpp``): the failsafe action, not the mode the
@@ -510,6 +512,7 @@ class Px4Flavour(Flavour):
     stream_outside_guided = True
     failsafe_framework = True
     force_arm_skips_checks = False
+    has_gps = True  # PX4's SITL simulates one (SIH: SENS_EN_GPSSIM)
     disarm_refusal_text = "Disarming denied: not landed"
     set_mode_ack_command = MAV_CMD_DO_SET_MODE  # PX4 turns SET_MODE into a DO_SET_MODE command
     refusal_result = MAV_RESULT_TEMPORARILY_REJECTED

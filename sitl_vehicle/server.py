@@ -740,11 +740,14 @@ class SitlServer:
             c = ap.counters
             rejected = sum(v for k, v in c.items() if k.startswith("setpoint_") and k not in
                            ("setpoint_accepted", "setpoint_timeout"))
-            enabled = _SENSORS | (_m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if ap.armed else 0)
+            # the PX4 flavour stands for PX4's SITL, which has a (simulated) GPS: MAVSDK's global-position
+            # health is this bit (TelemetryImpl::process_sys_status)
+            sensors = _SENSORS | (_m.MAV_SYS_STATUS_SENSOR_GPS if ap.flavour.has_gps else 0)
+            enabled = sensors | (_m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if ap.armed else 0)
             # ArduPilot reports GEOFENCE healthy while no fence has failed (MAVProxy reads it)
-            health = 0 if ap.crashed else _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _m.MAV_SYS_STATUS_GEOFENCE
+            health = 0 if ap.crashed else sensors | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _m.MAV_SYS_STATUS_GEOFENCE
             mav.sys_status_send(
-                _SENSORS | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, enabled, health,
+                sensors | _m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, enabled, health,
                 min(int(self.cpu_frac * 1000), 1000), 12600, -1, -1, 0,
                 min(c["bad_packet"], 65535), min(rejected, 65535),
                 min(self.lateness.late, 65535), min(self.step_clock.resyncs, 65535), 0)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import sys
 import time
 
 import numpy as np
@@ -194,3 +196,106 @@ def test_gcs_flies_the_mission_against_px4_through_the_link(tmp_path) -> None:  
     assert set_modes[0] == (6.0, 0.0)  # OFFBOARD: main mode 6
     assert (4.0, 6.0) in set_modes  # AUTO_LAND when the shortened mission ends airborne
     assert 0.45 < float(np.median(thrusts[-600:])) < 0.6  # hover thrust (MPC_THR_HOVER 0.5), tilt-divided
+
+
+# ---------------------------------------------------------------------------- MAVSDK's own example
+def _mavsdk_offboard_attitude_example(connection_url: str) -> dict:
+    """MAVSDK-Python's documented offboard attitude example (examples/offboard_attitude.py), step for step.
+
+    Its sequence unmodified, the same calls with the same values and waits, in the native binding's
+    synchronous API (``mavsdk`` >= 4): wait for a global position and home; arm; one initial setpoint
+    Attitude(0, 0, 0, 0); offboard start (disarm and stop if refused); 0.7 thrust for 2 s; roll 30 deg at
+    0.6 for 2 s; roll -30 deg at 0.6 for 2 s; level at 0.6 for 2 s; offboard stop; land.  What is recorded
+    in between (``out``) only reads telemetry.  Runs in a child process (as tests/test_interop_clients.py).
+    """
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.offboard import Attitude, Offboard, OffboardError
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    out: dict = {}
+
+    def wait(pred, timeout: float) -> bool:  # noqa: ANN001
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(0.05)
+        return False
+
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        m.add_any_connection(connection_url)
+        system = m.first_autopilot(15.0)
+        out["discovered"] = system is not None
+        if system is None:
+            return out
+        tel, action, offboard = Telemetry(system), Action(system), Offboard(system)
+        # "Waiting for drone to have a global position estimate..."
+        out["health_ok"] = wait(lambda: tel.health().is_global_position_ok and tel.health().is_home_position_ok,
+                                15.0)
+        action.arm()
+        offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+        try:
+            offboard.start()
+        except OffboardError as error:
+            out["start_error"] = str(error)
+            action.disarm()
+            return out
+        alt0 = tel.position().relative_altitude_m
+        offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.7))
+        time.sleep(2)
+        out["offboard"] = FlightMode(tel.flight_mode()).name
+        out["climb_after_0_7_m"] = tel.position().relative_altitude_m - alt0
+        offboard.set_attitude(Attitude(30.0, 0.0, 0.0, 0.6))
+        time.sleep(2)
+        out["roll_after_30_deg"] = tel.attitude_euler().roll_deg
+        offboard.set_attitude(Attitude(-30.0, 0.0, 0.0, 0.6))
+        time.sleep(2)
+        out["roll_after_minus_30_deg"] = tel.attitude_euler().roll_deg
+        offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.6))
+        time.sleep(2)
+        try:
+            offboard.stop()
+        except OffboardError as error:
+            out["stop_error"] = str(error)
+        action.land()
+        out["land_mode"] = wait(lambda: FlightMode(tel.flight_mode()) == FlightMode.LAND, 5.0)
+        out["disarmed"] = wait(lambda: not tel.armed(), 150.0)
+    finally:
+        m.destroy()
+    return out
+
+
+@pytest.mark.slow
+def test_mavsdk_documented_offboard_attitude_example_against_the_px4_flavour() -> None:
+    """PX4 accepts the example's one setpoint before start (offboardCheck.cpp): the same here, and what follows
+    is PX4's arithmetic: 0.7 against hover 0.5 is 0.4 g up; at 30 deg and 0.6, 0.6 cos 30 / 0.5 = 1.04 g."""
+    pytest.importorskip("mavsdk", reason="mavsdk not installed (pip install '.[test]')")
+    from tests.test_interop_clients import _mavsdk_runs
+
+    reason = _mavsdk_runs()
+    if reason:
+        pytest.skip(reason)
+    sitl = start_sitl(None, "--param", "MPC_LAND_SPEED=3", autopilot="px4")
+    with running(sitl):
+        proc = run_module("tests.test_interop_px4", "mavsdk-example", sitl.url.replace("udpin:", "udpout://"),
+                          timeout=200.0)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    result = json.loads(lines[-1][len("RESULT "):])
+    print("\nMAVSDK example:", result)
+    assert result["discovered"] and result["health_ok"], result
+    assert "start_error" not in result and result["offboard"] == "OFFBOARD", result
+    # 2 s at 0.4 g from rest: 7.8 m (less the motors' spin-up from the idle setpoint and telemetry age)
+    assert 4.0 < result["climb_after_0_7_m"] < 9.0, result
+    assert result["roll_after_30_deg"] == pytest.approx(30.0, abs=3.0), result
+    assert result["roll_after_minus_30_deg"] == pytest.approx(-30.0, abs=3.0), result
+    assert "stop_error" not in result, result  # Hold acknowledged (the 1 Hz HEARTBEAT may never show it before LAND)
+    assert result["land_mode"] and result["disarmed"], result
+    assert sitl.returncode == 0, sitl.text()
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "mavsdk-example":
+    os.environ.setdefault("MAVLINK20", "1")
+    print("RESULT " + json.dumps(_mavsdk_offboard_attitude_example(sys.argv[2])), flush=True)
