@@ -466,7 +466,8 @@ class Autopilot:
         """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1; returns a MAV_RESULT."""
         if self.armed:
             return MAV_RESULT_ACCEPTED
-        refusal = self.flavour.arm_refusal(self.mode, self.stream_ok(now))
+        gcs_connected = self.gcs_last_seen is not None and not self.gcs_failsafe
+        refusal = self.flavour.arm_refusal(self.mode, self.stream_ok(now), gcs_connected, self.cfg)
         if refusal is not None and not (force and self.flavour.force_arm_skips_checks):
             self.counters["arm_refused"] += 1
             self.say(SEV_WARNING, refusal)

@@ -92,6 +92,8 @@ MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_TEMPORARILY_REJECTED = 1
 MAV_RESULT_DENIED = 2
 MAV_RESULT_FAILED = 4
+#: PX4 ``TelemetryStatus.msg`` HEARTBEAT_TIMEOUT_US: a GCS HEARTBEAT counts this long [s].
+PX4_HEARTBEAT_TIMEOUT_S = 2.5
 
 @dataclass(frozen=True)
 class FlavourSettings:
@@ -403,8 +405,12 @@ class Flavour:
             return f"Mode change to {mode} failed: unsupported"
         return None
 
-    def arm_refusal(self, mode: int, stream_ok: bool) -> str | None:
-        """Why arming in ``mode`` is refused (None: allowed); ArduPilot: not in LAND."""
+    def arm_refusal(self, mode: int, stream_ok: bool, gcs_connected: bool = True,
+                    settings: FlavourSettings | None = None) -> str | None:
+        """Why arming in ``mode`` is refused (None: allowed); ArduPilot: not in LAND.
+
+        ``gcs_connected`` tells whether the ground's HEARTBEAT is current (PX4 asks it).
+        """
         if mode in self.land_modes:
             return f"Arm: Mode not armable ({self.mode_name(mode)})"
         return None
@@ -596,7 +602,9 @@ class Px4Flavour(Flavour):
             attitude_latency_s=_get(p, "SIM_ATT_LATENCY", 0.0),
             attitude_rate_ff=bool(_get(p, "SIM_ATT_RATE_FF", 1)),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
-            gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")),
+            # Commander: COM_DL_LOSS_T after the last telemetry_status that still counted a GCS HEARTBEAT,
+            # which mavlink_receiver keeps for HEARTBEAT_TIMEOUT_US (2.5 s) after the HEARTBEAT itself
+            gcs_loss_timeout_s=float(p.get("COM_DL_LOSS_T")) + PX4_HEARTBEAT_TIMEOUT_S,
             # framework.cpp checkFailsafe: the Hold first only when COM_FAIL_ACT_T > 0.1 s
             failsafe_hold_s=fail_hold if fail_hold > 0.1 else 0.0,
             land_detect_s=p.get("LNDMC_TRIG_TIME"),
@@ -663,13 +671,18 @@ class Px4Flavour(Flavour):
             return reject
         return None
 
-    def arm_refusal(self, mode: int, stream_ok: bool) -> str | None:
+    def arm_refusal(self, mode: int, stream_ok: bool, gcs_connected: bool = True,
+                    settings: FlavourSettings | None = None) -> str | None:
         """PX4 (``Commander::arm`` -> ``canArm``): not in a mode that prevents arming or cannot run.
 
         LAND, RTL and TERMINATION prevent arming (``checkArmingRequirement``); the manual modes cannot run
-        without manual control, OFFBOARD not without the offboard signal (``checks/modeCheck.cpp``).
+        without manual control, OFFBOARD not without the offboard signal (``checks/modeCheck.cpp``).  With
+        NAV_DLL_ACT set, not without a ground station (``checks/rcAndDataLinkCheck.cpp``: the connection
+        counts as lost until the first GCS HEARTBEAT).
         """
-        if mode in self.no_arm_modes or mode in self.manual_modes or (mode in self.guided_modes and not stream_ok):
+        no_gcs = settings is not None and settings.gcs_loss_action > 0 and not gcs_connected
+        if no_gcs or mode in self.no_arm_modes or mode in self.manual_modes or (
+                mode in self.guided_modes and not stream_ok):
             return "Arming denied: Resolve system health failures first"
         return None
 

@@ -64,6 +64,7 @@ def _vehicle(**params: float) -> Autopilot:
 def _airborne(**params: float) -> tuple[Autopilot, float]:
     """Armed in Hold, setpoints streamed, OFFBOARD, climbed to about 1 m: the ground station's sequence."""
     ap = _vehicle(**params)
+    ap.gcs_heartbeat(0.0, 255, MAV_TYPE_GCS)  # with NAV_DLL_ACT set PX4 arms only with a ground station
     assert ap.arm(0.0) == ACCEPTED
     t = _run(ap, 0.0, 0.5, thrust=0.0)
     assert ap.set_mode(t, M["OFFBOARD"]) == ACCEPTED
@@ -179,7 +180,7 @@ def test_offboard_loss_actions(action: int, mode: str, armed: bool):
 def test_data_link_loss_is_latched_ignored_in_land_and_cleared_by_a_mode_change():
     """NAV_DLL_ACT: ``dll_loss_ignored_land`` (LAND only, not RTL); ClearCondition OnModeChangeOrDisarm."""
     ap, t = _airborne(NAV_DLL_ACT=3, COM_DL_LOSS_T=5, COM_FAIL_ACT_T=0)
-    t = _run(ap, t, 5.5, thrust=0.5, gcs=False)
+    t = _run(ap, t, 8.0, thrust=0.5, gcs=False)  # COM_DL_LOSS_T + the 2.5 s HEARTBEAT timeout
     assert ap.mode == M["LAND"]  # COM_FAIL_ACT_T 0: no Hold first
     t = _run(ap, t, 1.0, thrust=0.5)  # the ground is back: the action stays
     assert ap.mode == M["LAND"] and ap.in_failsafe
@@ -189,9 +190,11 @@ def test_data_link_loss_is_latched_ignored_in_land_and_cleared_by_a_mode_change(
     # already landing (LAND asked for): ignored; in RTL: not ignored, Land takes over
     for asked, after in (("LAND", "LAND"), ("RTL", "LAND")):
         ap, t = _airborne(NAV_DLL_ACT=3, COM_DL_LOSS_T=5, COM_FAIL_ACT_T=0, MPC_LAND_SPEED=0.2)
-        t = _run(ap, t, 0.5, thrust=0.5)
+        t = _run(ap, t, 1.0, thrust=0.6)  # higher: the landing at 0.2 m/s must outlast the 7.5 s
+        t = _run(ap, t, 0.5, thrust=0.5, gcs=False)
         assert ap.set_mode(t, M[asked]) == ACCEPTED
-        t = _run(ap, t, 5.5, gcs=False)
+        t = _run(ap, t, 7.5, gcs=False)
+        assert ap.armed and not ap.landed, asked
         assert ap.mode == M[after] and ap.in_failsafe == (asked == "RTL"), asked
 
 
@@ -245,3 +248,20 @@ def test_set_attitude_target_as_mavlink_receiver_reads_it():
         decode_set_attitude_target_px4(ATTITUDE_IGNORE | BODY_ROLL_RATE_IGNORE, LEVEL_Q, rates, 0.5)
     with pytest.raises(ValueError, match="neither"):
         decode_set_attitude_target_px4(ATTITUDE_IGNORE | BODY_PITCH_RATE_IGNORE, LEVEL_Q, rates, 0.5)
+
+
+def test_data_link_loss_timing_and_arming_without_a_ground_station():
+    """``Commander``: gcs_connection_lost COM_DL_LOSS_T after the last telemetry_status counting a GCS HEARTBEAT,
+    which ``MavlinkReceiver::CheckHeartbeats`` keeps HEARTBEAT_TIMEOUT_US (2.5 s) after it; with NAV_DLL_ACT set,
+    arming needs the connection (``rcAndDataLinkCheck.cpp``), lost until the first GCS HEARTBEAT."""
+    ap = _vehicle(NAV_DLL_ACT=1, COM_DL_LOSS_T=5)
+    assert ap.arm(0.0) == TEMPORARILY_REJECTED  # no ground station seen yet
+    ap.gcs_heartbeat(0.0, 255, MAV_TYPE_GCS)
+    assert ap.arm(0.0) == ACCEPTED
+    t = _run(ap, 0.0, 0.5, thrust=0.0, gcs=False)
+    assert ap.set_mode(t, M["OFFBOARD"]) == ACCEPTED
+    t = _run(ap, t, 0.6, thrust=0.6, gcs=False)
+    t = _run(ap, t, 1.0, thrust=0.5, gcs=False)
+    while not ap.gcs_failsafe and t < 20.0:
+        t = _run(ap, t, DT, thrust=0.5 if round(t / DT) % 10 == 0 else None, gcs=False)
+    assert t == pytest.approx(5.0 + 2.5, abs=0.01) and ap.mode == M["LOITER"]  # NAV_DLL_ACT 1: Hold at once
