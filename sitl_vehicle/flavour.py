@@ -24,13 +24,16 @@ and ``mode_guided.cpp``: SET_ATTITUDE_TARGET only in GUIDED/GUIDED_NOGPS;
 ``thrust`` is a climb rate unless GUID_OPTIONS bit 3; angle boost; after
 GUID_TIMEOUT level at the current yaw and hold altitude, mode unchanged.
 
-PX4 -- ``mavlink_receiver.cpp`` (``handle_message_set_attitude_target``),
-``commander`` (DO_SET_MODE: param2 main mode, param3 sub mode; OFFBOARD
-needs the latest offboard setpoint younger than COM_OF_LOSS_T,
-``offboardCheck.cpp`` -- the "> 2 Hz for a second" of PX4's documentation is
-advice, not a check; COM_OF_LOSS_T / COM_OBL_RC_ACT failsafe, ``failsafe.cpp``
-``fromOffboardLossActParam``), and the HEARTBEAT stream
-(``get_mavlink_navigation_mode``): custom_mode = main << 16 | sub << 24.
+PX4 (main; each rule and its file in :class:`Px4Flavour` and docs/wire.md) --
+``mavlink_receiver.cpp`` (``handle_message_set_attitude_target``, ``fill_thrust``),
+``Commander.cpp`` (DO_SET_MODE, arming, ``handleAutoDisarm``, the data-link loss),
+``UserModeIntention.cpp``, ``ModeUtil/mode_requirements.cpp`` and ``control_mode.cpp``,
+``HealthAndArmingChecks/checks/offboardCheck.cpp`` (OFFBOARD needs the latest offboard
+setpoint younger than COM_OF_LOSS_T -- the "> 2 Hz for a second" of PX4's documentation
+is advice, not a check) and ``modeCheck.cpp``, ``failsafe/failsafe.cpp`` and
+``failsafe/framework.cpp``, ``land_detector/MulticopterLandDetector.cpp``,
+``mc_att_control/AttitudeControl/AttitudeControl.cpp``, ``mavlink/streams/HEARTBEAT.hpp``
+and ``px4_custom_mode.h`` (custom_mode = main << 16 | sub << 24).
 """
 
 from __future__ import annotations

@@ -176,10 +176,10 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
     ParamSpec("COM_SPOOLUP_TIME", 1.0, REAL32, 0.0, 5.0,
               "motor spool-up time [s]; the pre-flight auto-disarm waits it plus COM_DISARM_PRFLT"),
     ParamSpec("COM_DL_LOSS_T", 10, INT32, 5, 300,
-              "data-link loss after this long without a GCS HEARTBEAT [s]; then NAV_DLL_ACT"),
+              "data-link loss this long after a GCS HEARTBEAT stops counting (2.5 s after it) [s]; then NAV_DLL_ACT"),
     ParamSpec("NAV_DLL_ACT", 0, INT32, 0, 6,
-              "data-link loss action: 0 off, 1 hold, 2 return (lands where it is here), 3 land, "
-              "5 terminate, 6 disarm"),
+              "data-link loss action: 0 off, 1 hold, 2 return (lands where it is here), 3 land "
+              "(2 and 3 after a COM_FAIL_ACT_T hold), 5 terminate, 6 disarm"),
     ParamSpec("COM_OF_LOSS_T", 1.0, REAL32, 0.0, 60.0,
               "offboard setpoint loss timeout [s]; then the COM_OBL_RC_ACT failsafe"),
     ParamSpec("LNDMC_TRIG_TIME", 1.0, REAL32, 0.1, 10.0,

@@ -20,7 +20,8 @@ thrust             hover (g - nu_z)/g: the angle boost divides  hover (g - nu_z)
 type_mask / rates  0: body rates (p, q, r) = H (phi', th', psi')  3: roll/pitch rates ignored, body_yaw_rate
                    feed-forward                                 = psi_d' (PX4's yaw_sp_move_rate)
 timeout            GUID_TIMEOUT (3 s): level, hold altitude     COM_OF_LOSS_T (1 s): COM_OBL_RC_ACT
-                                                                failsafe (Hold), leaves OFFBOARD
+                                                                failsafe (default: Return; set to Land),
+                                                                back to OFFBOARD when setpoints return
 land mode          LAND (9)                                     AUTO_LAND (main 4, sub 6)
 =================  ===========================================  ==========================================
 """
