@@ -265,3 +265,15 @@ def test_data_link_loss_timing_and_arming_without_a_ground_station():
     while not ap.gcs_failsafe and t < 20.0:
         t = _run(ap, t, DT, thrust=0.5 if round(t / DT) % 10 == 0 else None, gcs=False)
     assert t == pytest.approx(5.0 + 2.5, abs=0.01) and ap.mode == M["LOITER"]  # NAV_DLL_ACT 1: Hold at once
+
+
+def test_sim_drag_is_sihs_linear_drag():
+    """SIM_DRAG is the drag of PX4's SIH simulator (``sih.cpp`` ``generate_force_and_torques``: F = -SIH_KDV v):
+    level at hover thrust, a horizontal velocity decays as exp(-KDV t / m); without it eq. (1) keeps it."""
+    for drag, expected in ((1.0, 2.0 * math.exp(-1.0)), (0.0, 2.0)):
+        ap, t = _airborne(SIM_DRAG=drag)
+        hover = ap.believed.mass_kg * ap.believed.gravity_m_s2 / ap.believed.max_thrust_n
+        t = _run(ap, t, 1.0, thrust=hover)
+        ap.state[3], ap.state[4] = 2.0, 0.0
+        t = _run(ap, t, 1.0, thrust=hover)
+        assert ap.state[3] == pytest.approx(expected, rel=0.02), drag
