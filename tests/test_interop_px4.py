@@ -198,6 +198,25 @@ def test_gcs_flies_the_mission_against_px4_through_the_link(tmp_path) -> None:  
     assert 0.45 < float(np.median(thrusts[-600:])) < 0.6  # hover thrust (MPC_THR_HOVER 0.5), tilt-divided
 
 
+def test_a_second_flight_on_the_same_px4_after_it_landed(tmp_path) -> None:  # noqa: ANN001 - pytest fixture
+    """Disarmed after the landing PX4 shows OFFBOARD again (``UserModeIntention::onDisarm``) and refuses to arm
+    there without setpoints; the ground station switches to Hold first and flies again."""
+    sitl = start_sitl(None, autopilot="px4")
+    connect = sitl.url.replace("udpin:", "udpout:")
+    with running(sitl):
+        for k in (1, 2):
+            out = tmp_path / f"fly{k}"
+            proc = run_module("gcs", "fly", "--connect", connect, "--duration", "10", "--out", str(out), "--quiet",
+                              timeout=120.0)
+            assert proc.returncode == 0, proc.stdout + proc.stderr
+            summary = json.loads((out / "summary.json").read_text())
+            assert summary["bounded"] and summary["disarm_result"] == 0
+    log = mavutil.mavlink_connection(str(tmp_path / "fly2" / "flight.tlog"))
+    first = log.recv_match(type="HEARTBEAT", condition="HEARTBEAT.autopilot == 12")
+    assert first.custom_mode == PX4_OFFBOARD and not first.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert sitl.returncode == 0, sitl.text()
+
+
 # ---------------------------------------------------------------------------- MAVSDK's own example
 def _mavsdk_offboard_attitude_example(connection_url: str) -> dict:
     """MAVSDK-Python's documented offboard attitude example (examples/offboard_attitude.py), step for step.

@@ -490,9 +490,15 @@ def _command_streaming(client: VehicleClient, profile, config: FlightConfig, com
 
 
 def _arm_then_offboard(client: VehicleClient, profile, config: FlightConfig) -> None:  # noqa: ANN001
-    """PX4: arm (in Hold), stream idle setpoints for more than a second, then OFFBOARD."""
+    """PX4: arm (in Hold), stream idle setpoints for more than a second, then OFFBOARD.
+
+    Disarmed in OFFBOARD (PX4 returns to the last armable mode asked for when it disarms, so after a landing
+    it shows OFFBOARD) PX4 refuses to arm without setpoints: switch to Hold first.
+    """
     tel = client.telemetry
     mode = profile.attitude_mode_number
+    if not tel.armed and tel.custom_mode is not None and profile.in_attitude_mode(tel.custom_mode):
+        client.command_long(mavlink.MAV_CMD_DO_SET_MODE, profile.set_mode_params(profile.mode_number("LOITER")))
     result = client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise FlightAborted(
