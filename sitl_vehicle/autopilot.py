@@ -671,7 +671,13 @@ class Autopilot:
             r, p, y = ref.angles
             er = body_rates_to_euler_rates(r, p, self._held_rates(demand.body_rates or _ZERO3))
             dt = self.dt
-            ref.angles = (r + er[0] * dt, p + er[1] * dt, wrap_angle(y + er[2] * dt))
+            yaw_next = wrap_angle(y + er[2] * dt)
+            if demand.body_rates is not None and demand.body_rates[2] != demand.body_rates[2]:
+                # PX4, yaw rate not finite: the rate loop holds the measured rate, no yaw torque; the
+                # eq. (3) angle loop does the same when its yaw reference is the heading and its rate now
+                er = (er[0], er[1], self.state[11])
+                yaw_next = wrap_angle(self.state[8])
+            ref.angles = (r + er[0] * dt, p + er[1] * dt, yaw_next)
             ref.rates = er
             ref.accels = _ZERO3
         b = self.believed

@@ -277,3 +277,30 @@ def test_sim_drag_is_sihs_linear_drag():
         ap.state[3], ap.state[4] = 2.0, 0.0
         t = _run(ap, t, 1.0, thrust=hover)
         assert ap.state[3] == pytest.approx(expected, rel=0.02), drag
+
+
+@pytest.mark.parametrize(("yaw_ignored", "rate_after"), [(True, 0.5), (False, 0.0)])
+def test_rates_only_with_the_yaw_rate_ignored_holds_the_current_yaw_rate(yaw_ignored: bool, rate_after: float):
+    """``MulticopterRateControl::Run``: a NaN yaw rate setpoint (PX4's reading of BODY_YAW_RATE_IGNORE,
+    ``handle_message_set_attitude_target``) is replaced by the measured rate: the yaw rate stays; 0 stops it."""
+    from sitl_vehicle.wire import euler_to_quaternion
+
+    ap, t = _airborne()
+    yaw = ap.state[8]
+    for i in range(2000):  # spin up: attitude setpoints turning at 0.5 rad/s with that yaw-rate feed-forward
+        if i % 10 == 0:
+            ap.handle_setpoint(t, decode_set_attitude_target_px4(
+                BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE,
+                euler_to_quaternion(0.0, 0.0, yaw), (0.0, 0.0, 0.5), 0.5))
+        yaw += 0.5 * DT
+        ap.step(t)
+        t += DT
+    assert ap.state[11] == pytest.approx(0.5, abs=0.02)
+    mask = ATTITUDE_IGNORE | (BODY_YAW_RATE_IGNORE if yaw_ignored else 0)
+    sp = decode_set_attitude_target_px4(mask, LEVEL_Q, (0.0, 0.0, 0.0), 0.5)
+    for i in range(1000):
+        if i % 10 == 0:
+            ap.handle_setpoint(t, sp)
+        ap.step(t)
+        t += DT
+    assert ap.state[11] == pytest.approx(rate_after, abs=0.02) and ap.mode == M["OFFBOARD"]
