@@ -291,8 +291,6 @@ class Autopilot:
             self.response_key = response
             self.shaping = roll_pitch_shaping(*response)
         self.accel_limit = 0.5 * self.believed.gravity_m_s2
-        #: velocity decay rate of the linear drag SIM_DRAG / true mass [1/s] (0: eq. 1 alone)
-        self.drag_per_s = (p.get("SIM_DRAG") if "SIM_DRAG" in p else 0.0) / self.plant.mass_kg
         if hasattr(self, "reference"):
             self.reference.gap_s = self.gains.derivative_gap_s
 
@@ -742,13 +740,6 @@ class Autopilot:
             new, on_ground, impact, crash = plant_step(prev, thrust, torque[0], torque[1], torque[2],
                                                        self.body, self.dt)
             state = list(new)
-            if self.drag_per_s > 0.0 and not on_ground:
-                # beyond eq. (1): linear drag -SIM_DRAG v, as PX4's SIH simulator applies it
-                # (sih.cpp generate_force_and_torques: _Fa_E = -_KDV * _v_E), exact decay over the step
-                decay = math.exp(-self.drag_per_s * self.dt)
-                state[3] *= decay
-                state[4] *= decay
-                state[5] *= decay
         t_end = now + self.dt
         if crash == CRASH_NONFINITE:  # NaN or inf somewhere
             self._reset_nonfinite(t_end, prev)

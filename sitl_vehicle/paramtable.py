@@ -116,9 +116,6 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_IZZ", _V.izz, REAL32, 1e-9, _BIG, "inertia I_zz [kg m^2]"),
     ParamSpec("SIM_MASS", _V.mass_kg, REAL32, 1e-6, _BIG,
               "nominal mass the vehicle believes [kg]"),
-    ParamSpec("SIM_DRAG", 0.0, REAL32, 0.0, 10.0,
-              "linear air drag on the true airframe, force -SIM_DRAG * v in the local frame [N/(m/s)]; "
-              "0 = eq. (1) (PX4's SIH simulator: SIH_KDV 1.0)"),
     ParamSpec("SIM_MASS_ERR", 0.0, REAL32, -0.99, 10.0,
               "true mass = SIM_MASS * (1 + SIM_MASS_ERR)"),
     ParamSpec("ATC_INPUT_TC", 0.0, REAL32, 0.0, 1.0,

@@ -268,8 +268,9 @@ def test_data_link_loss_timing_and_arming_without_a_ground_station():
 
 
 def test_sim_drag_is_sihs_linear_drag():
-    """SIM_DRAG is the drag of PX4's SIH simulator (``sih.cpp`` ``generate_force_and_torques``: F = -SIH_KDV v):
-    level at hover thrust, a horizontal velocity decays as exp(-KDV t / m); without it eq. (1) keeps it."""
+    """SIM_DRAG [1/s] is the drag of PX4's SIH simulator (``sih.cpp`` ``generate_force_and_torques``:
+    F = -SIH_KDV v, so SIM_DRAG = SIH_KDV / SIH_MASS = 1 1/s for ``sihsim_quadx``): level at hover thrust, a
+    horizontal velocity decays as exp(-t SIM_DRAG); without it eq. (1) keeps it."""
     for drag, expected in ((1.0, 2.0 * math.exp(-1.0)), (0.0, 2.0)):
         ap, t = _airborne(SIM_DRAG=drag)
         hover = ap.believed.mass_kg * ap.believed.gravity_m_s2 / ap.believed.max_thrust_n
