@@ -58,6 +58,7 @@ from sitl_vehicle.onboard import (
     AttitudeReference,
     AttitudeTarget,
     attitude_from_reduced_inputs,
+    eq3_reference,
     onboard_control,
     wrap_angle,
 )
@@ -234,7 +235,7 @@ class Autopilot:
         self.gcs_last_seen: float | None = None
         self.gcs_failsafe = False
         self.refresh_params()
-        self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.reference = AttitudeReference.for_gains(self.gains)
         self.shaping.reset()
 
     def place(self, north_m: float, east_m: float) -> None:
@@ -276,7 +277,7 @@ class Autopilot:
             self.shaping = roll_pitch_shaping(*response)
         self.accel_limit = 0.5 * self.believed.gravity_m_s2
         if hasattr(self, "reference"):
-            self.reference.gap_s = self.gains.derivative_gap_s
+            self.reference.configure(self.gains)
 
     def set_param(self, name: str, value: float) -> float:
         """Set a parameter (see :meth:`ParamTable.set`, raises ParamError) and apply it."""
@@ -439,7 +440,7 @@ class Autopilot:
         self.armed = True
         self.has_flown = False
         self.crashed = False
-        self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.reference = AttitudeReference.for_gains(self.gains)
         self.shaping.reset()
         self.vertical.reset()
         self.demand = None
@@ -465,7 +466,7 @@ class Autopilot:
     def _motors_off(self) -> None:
         self.armed = False
         self.demand = None
-        self.reference = AttitudeReference(gap_s=self.gains.derivative_gap_s)
+        self.reference = AttitudeReference.for_gains(self.gains)
         self.shaping.reset()
         self.vertical.reset()
         self.thrust_n = 0.0
@@ -608,7 +609,7 @@ class Autopilot:
         a, pt, yw = ref.angles
         ref.target = AttitudeTarget(a, pt, yw, None, nu_z)
         # the autopilot's own attitude response ahead of eq. (3) (ATC_INPUT_TC; 0 = the paper's loop)
-        shaped = self.shaping.apply(self.dt, ref)
+        shaped = eq3_reference(ref, self.shaping, self.dt)  # command filter (docs/noise.md), response stage
         return onboard_control(s, shaped, b, self.gains)
 
     def _hold_attitude(self, hold_xy: tuple[float, float], nu_z: float) -> None:

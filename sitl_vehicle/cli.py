@@ -16,6 +16,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sitl_vehicle.params import REFERENCE_MODES
 from sitl_vehicle.paramtable import GAIN_FIELDS, SPEC_BY_NAME, TORQUE_PARAMS, VEHICLE_FIELDS
 from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
 
@@ -57,6 +58,7 @@ GAIN_OPTIONS = {
     "kp_yaw": "SIM_ATT_KP_YAW",
     "kd_yaw": "SIM_ATT_KD_YAW",
     "derivative_gap": "SIM_ATT_DGAP",
+    "reference_omega": "SIM_ATT_REF_W",
 }
 #: Top-level keys a --config file may hold (besides the [vehicle], [onboard], [params] tables).
 CONFIG_KEYS = ("mavlink", "autopilot", "sysid", "stream_rate_hz", "mass_error", "noise_pos",
@@ -148,6 +150,11 @@ def build_parser() -> argparse.ArgumentParser:
         spec = SPEC_BY_NAME[name]
         g.add_argument(f"--{opt.replace('_', '-')}", type=float, default=None, metavar="V",
                        help=f"{spec.doc} ({name}, {spec.default:g})")
+    g.add_argument("--onboard-reference", default=None, choices=REFERENCE_MODES,
+                   help="how eq. (3) gets theta_d' and theta_d'': filter (a critically damped command filter of "
+                   "the received target, its rate feed-forward as the filter's rate input, natural frequency "
+                   "--reference-omega), filter-angle (the filter on the angles alone) or difference (the paper's "
+                   "differencing of the received rates) (SIM_ATT_REF, default filter; docs/noise.md)")
     return p
 
 
@@ -219,6 +226,11 @@ def _config_params(data: dict[str, Any], path: str) -> list[tuple[str, float]]:
     for key, value in data.get("onboard", {}).items():
         if key not in known_g:
             raise UsageError(f"--config {path}: unknown [onboard] key {key!r} (known: {sorted(known_g)})")
+        if key == "reference":
+            if value not in REFERENCE_MODES:
+                raise UsageError(f"--config {path}: [onboard] reference must be one of {', '.join(REFERENCE_MODES)}, "
+                                 f"got {value!r}")
+            value = REFERENCE_MODES.index(value)
         out.append((by_gain[key], value))
     for key, value in data.get("params", {}).items():
         out.append((str(key), value))
@@ -265,6 +277,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
     for opt, name in {**VEHICLE_OPTIONS, **GAIN_OPTIONS}.items():
         if getattr(args, opt) is not None:
             params.append((name, getattr(args, opt)))
+    if args.onboard_reference is not None:
+        params.append(("SIM_ATT_REF", REFERENCE_MODES.index(args.onboard_reference)))
     if args.max_torque is not None:
         try:
             torques = [float(v) for v in args.max_torque.split(",")]

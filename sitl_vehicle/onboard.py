@@ -1,11 +1,25 @@
 """The onboard (embedded) attitude loop, eqs. (2)-(3), and its setpoint handling.
 
 The ground sends attitude targets (the eq. 4 angles), Euler-rate
-feed-forward and a thrust acceleration nu_z.  Eq. (3) also needs the second
-derivatives of the targets, which no wire format carries: the vehicle gets
-them by differencing successive received rate feed-forwards (backward
-difference over the senders' stamps, docs/paper-notes.md C3).  When a setpoint carries
-no rates, the rates too come from differencing the angles.
+feed-forward and a thrust acceleration nu_z.  Eq. (3) also needs the first
+and second derivatives of the targets, which no wire format carries fully.
+Three ways to get them (``OnboardGains.reference``, ``--onboard-reference``):
+
+``filter`` (default)
+    a critically damped second-order command filter of the received target
+    (natural frequency ``OnboardGains.reference_omega_rad_s``), whose rate
+    input is the received rate feed-forward: theta_f'' = w^2 (theta_d - theta_f)
+    + 2 w (theta_d' - theta_f'), integrated exactly (:func:`command_filter_step`).
+    (theta_d, theta_f', theta_f'') is eq. (3)'s reference.  Nothing is
+    differenced, so measurement noise that reaches the commands is not
+    amplified by 1/dt^2 (docs/noise.md);
+``filter-angle``
+    the same filter without the rate input (theta_d' taken as 0);
+``difference``
+    the paper's reading: the received angles and rates, and theta_d'' by
+    differencing successive received rate feed-forwards (backward
+    difference over the senders' stamps, docs/paper-notes.md C3).  When a
+    setpoint carries no rates, the rates too come from differencing the angles.
 
 Yaw: the paper's reduced model takes nu_psi directly.  A real autopilot takes
 a heading, so yaw is tracked by a PD heading loop of the same form as eq. (3)
@@ -20,7 +34,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from sitl_vehicle.dynamics import h_dot_times_rates
-from sitl_vehicle.params import OnboardGains, VehicleParams
+from sitl_vehicle.params import DEFAULT_REFERENCE_OMEGA_RAD_S, REFERENCE_MODES, OnboardGains, VehicleParams
 
 
 def wrap_angle(angle: float) -> float:
@@ -83,12 +97,70 @@ def differencing_interval(has_previous: bool, arrival_dt: float, has_sender_dt: 
     return dt, fresh, same_instant
 
 
+def command_filter_step(x: float, v: float, u: float, w_in: float, omega: float, dt: float, wrap: bool) -> tuple:
+    """One exact step ``dt`` [s] of the critically damped command filter of one axis (leaf function).
+
+    The filter is theta_f'' = w^2 (theta_r - theta_f) + 2 w (w_in - theta_f'), driven by the
+    reference theta_r(t) = u + w_in (t - t0), the received target advanced by its rate feed-forward
+    w_in (0 without the rate input).  Over one step the error e = theta_f - theta_r obeys
+    e'' + 2 w e' + w^2 e = 0 (theta_r'' = 0), whose solution is exact:
+    e(t) = (e0 + (e0' + w e0) t) exp(-w t).  For a step of the target the output is the step
+    response 1 - (1 + w t) exp(-w t); for a ramp with w_in its slope, no lag at all.
+
+    Parameters
+    ----------
+    x, v : float
+        The filter's angle theta_f [rad] and rate theta_f' [rad/s] at the start of the step.
+    u : float
+        The reference angle theta_r at the start of the step [rad].
+    w_in : float
+        The reference's rate over the step [rad/s] (the received rate feed-forward, or 0).
+    omega : float
+        Natural frequency w [rad/s].
+    dt : float
+        Step [s].
+    wrap : bool
+        Angles on a circle (yaw): the error is wrapped to (-pi, pi] and so are the angles returned.
+
+    Returns
+    -------
+    tuple
+        (theta_f, theta_f', theta_f'' at the end of the step, theta_r at the end of the step)
+        [rad, rad/s, rad/s^2, rad].
+    """
+    e0 = x - u
+    if wrap:
+        e0 = wrap_angle(e0)
+    b = (v - w_in) + omega * e0
+    decay = math.exp(-omega * dt)
+    e_lin = e0 + b * dt
+    e = e_lin * decay
+    de = (b - omega * e_lin) * decay
+    dde = (omega * omega * e_lin - 2.0 * omega * b) * decay
+    u1 = u + w_in * dt
+    if wrap:
+        u1 = wrap_angle(u1)
+        return wrap_angle(u1 + e), w_in + de, dde, u1
+    return u1 + e, w_in + de, dde, u1
+
+
 @dataclass
 class AttitudeReference:
     """Turns received setpoints into (angle, rate, acceleration) references.
 
-    Explicit time only: :meth:`receive` takes the arrival time.  The result
-    is held until the next setpoint (zero-order hold).
+    Explicit time only: :meth:`receive` takes the arrival time.  ``angles``,
+    ``rates`` and ``accels`` are the received setpoint with its differenced
+    derivatives, held until the next setpoint (zero-order hold): eq. (3)'s
+    reference in ``difference`` mode.  :meth:`advance` gives eq. (3)'s
+    reference for one vehicle step in every mode (the command filter's in
+    ``filter`` and ``filter-angle``).
+
+    Attributes
+    ----------
+    mode : str
+        One of :data:`sitl_vehicle.params.REFERENCE_MODES`.
+    omega_rad_s : float
+        The command filter's natural frequency [rad/s].
     """
 
     gap_s: float = 0.1
@@ -98,6 +170,62 @@ class AttitudeReference:
     rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accels: tuple[float, float, float] = (0.0, 0.0, 0.0)
     sent_s: float | None = None
+    mode: str = "filter"
+    omega_rad_s: float = DEFAULT_REFERENCE_OMEGA_RAD_S
+    #: The command filter's state per axis, (theta_f, theta_f', theta_r), None before the first step.
+    filter_state: tuple | None = None
+    _filter_key: tuple | None = None
+
+    @classmethod
+    def for_gains(cls, gains: OnboardGains) -> AttitudeReference:
+        """An empty reference with the gap, mode and filter frequency of ``gains``."""
+        return cls(gap_s=gains.derivative_gap_s, mode=gains.reference, omega_rad_s=gains.reference_omega_rad_s)
+
+    def configure(self, gains: OnboardGains) -> None:
+        """Take the gap, mode and filter frequency of ``gains`` (a parameter changed in flight)."""
+        self.gap_s = gains.derivative_gap_s
+        if gains.reference != self.mode:
+            self.filter_state = None  # restart the filter from the current target
+            self._filter_key = None
+        self.mode = gains.reference
+        self.omega_rad_s = gains.reference_omega_rad_s
+
+    def advance(self, dt: float) -> AttitudeReference:
+        """Eq. (3)'s reference for the next vehicle step of ``dt`` [s].
+
+        ``difference``: this reference itself.  ``filter`` / ``filter-angle``: one step of
+        :func:`command_filter_step` per axis toward the received target (a new setpoint, i.e. a new
+        arrival time or new angles, restarts the filter's reference at the received angles; between
+        setpoints it advances by the received rate in ``filter`` mode), returned as a new reference
+        with the received angles and the filter's rate and acceleration (theta_f', theta_f'') as
+        theta_d', theta_d''.  The angle stays the received one: the filter's own angle lags it
+        (by theta_d'' / w^2 with the rate input, 2 / w without), a lag eq. (7) does not model,
+        which cost a factor 3 in the noise-free tracking error (docs/noise.md).  The filter starts
+        at the first target, at its rate.
+        """
+        if self.mode == "difference" or self.target is None:
+            return self
+        if self.mode not in REFERENCE_MODES:
+            raise ValueError(f"unknown onboard reference mode {self.mode!r}")
+        rate_input = self.mode == "filter"
+        w_in = self.rates if rate_input else (0.0, 0.0, 0.0)
+        key = (self.received_at, self.angles)
+        state = self.filter_state
+        if state is None:
+            state = tuple((self.angles[j], w_in[j], self.angles[j]) for j in range(3))
+        elif key != self._filter_key:
+            state = tuple((state[j][0], state[j][1], self.angles[j]) for j in range(3))
+        self._filter_key = key
+        out = [command_filter_step(state[j][0], state[j][1], state[j][2], w_in[j], self.omega_rad_s, dt, j == 2)
+               for j in range(3)]
+        self.filter_state = tuple((o[0], o[1], o[3]) for o in out)
+        return AttitudeReference(
+            gap_s=self.gap_s, target=self.target, received_at=self.received_at,
+            angles=self.angles,
+            rates=(out[0][1], out[1][1], out[2][1]),
+            accels=(out[0][2], out[1][2], out[2][2]),
+            sent_s=self.sent_s, mode="difference", omega_rad_s=self.omega_rad_s,
+        )
 
     def receive(self, t: float, target: AttitudeTarget, sent_s: float | None = None) -> None:
         """Take a new setpoint that arrived at time ``t`` [s].
@@ -365,8 +493,40 @@ class FirstOrderShaping:
         )
 
 
+def eq3_reference(reference: AttitudeReference, shaping, dt: float) -> AttitudeReference:  # noqa: ANN001
+    """The reference eq. (3) tracks over the next step ``dt`` [s]: the onboard reference and the response stage.
+
+    Without an attitude-response stage (``FirstOrderShaping`` with T = 0, the paper's loop) it is
+    :meth:`AttitudeReference.advance`.  With one (``--attitude-response``: ``FirstOrderShaping``
+    or :class:`sitl_vehicle.response.SqrtShaping`), the stage is the autopilot's own shaping of
+    its target: it takes the *received* roll and pitch (as before the command filter existed) and
+    its output replaces the filter's on those axes; yaw, which no stage shapes, is the filter's.
+    The filter is advanced either way, so it stays current.
+
+    Parameters
+    ----------
+    reference : AttitudeReference
+    shaping : FirstOrderShaping or SqrtShaping
+        Anything with ``apply(dt, reference) -> AttitudeReference``.
+    dt : float
+    """
+    filtered = reference.advance(dt)
+    if isinstance(shaping, FirstOrderShaping) and shaping.time_constant_s <= 0.0:
+        return filtered
+    shaped = shaping.apply(dt, reference)
+    if filtered is reference:
+        return shaped
+    return AttitudeReference(
+        gap_s=shaped.gap_s, target=shaped.target, received_at=shaped.received_at,
+        angles=(shaped.angles[0], shaped.angles[1], filtered.angles[2]),
+        rates=(shaped.rates[0], shaped.rates[1], filtered.rates[2]),
+        accels=(shaped.accels[0], shaped.accels[1], filtered.accels[2]),
+        mode="difference",
+    )
+
+
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (wrap_angle, differencing_interval, attitude_law, _clamp, first_order_lag)
+LEAVES = (wrap_angle, differencing_interval, command_filter_step, attitude_law, _clamp, first_order_lag)
 
 #: Attitude-response presets: ``--attitude-response NAME`` -> first-order time constant [s].
 ATTITUDE_RESPONSES = {"paper": 0.0, "ardupilot": 0.15, "px4": 1.0 / 6.5}

@@ -11,6 +11,12 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 GRAVITY_M_S2 = 9.81
+#: How eq. (3) gets its references (``OnboardGains.reference``, docs/noise.md): a command filter of the
+#: received target with its rate feed-forward as the filter's rate input, the same filter on the angles
+#: alone, or the paper's differencing of the received rates (docs/paper-notes.md C3).
+REFERENCE_MODES = ("filter", "filter-angle", "difference")
+#: Default natural frequency of the onboard command filter [rad/s] (chosen by measurement, docs/noise.md).
+DEFAULT_REFERENCE_OMEGA_RAD_S = 50.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,12 @@ class OnboardGains:
     derivative_gap_s : float
         Setpoints further apart than this are not differentiated (the
         feed-forward derivatives reset to zero) [s].
+    reference : str
+        How eq. (3) gets theta_d, theta_d', theta_d'' (one of ``REFERENCE_MODES``):
+        ``filter`` (default), ``filter-angle`` or ``difference`` (the paper's
+        reading); see :mod:`sitl_vehicle.onboard` and docs/noise.md.
+    reference_omega_rad_s : float
+        Natural frequency w of the critically damped command filter [rad/s].
     """
 
     kp_roll: float = 900.0
@@ -85,9 +97,15 @@ class OnboardGains:
     kp_yaw: float = 400.0
     kd_yaw: float = 40.0
     derivative_gap_s: float = 0.1
+    reference: str = "filter"
+    reference_omega_rad_s: float = DEFAULT_REFERENCE_OMEGA_RAD_S
 
     def __post_init__(self) -> None:
+        if self.reference not in REFERENCE_MODES:
+            raise ValueError(f"onboard reference must be one of {', '.join(REFERENCE_MODES)}, got {self.reference!r}")
         for f in fields(self):
+            if f.name == "reference":
+                continue
             value = getattr(self, f.name)
             if not (value > 0 and value < float("inf")):
                 raise ValueError(f"onboard gain {f.name} must be positive and finite, got {value}")

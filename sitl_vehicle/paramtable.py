@@ -20,7 +20,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from sitl_vehicle.params import OnboardGains, VehicleParams
+from sitl_vehicle.params import REFERENCE_MODES, OnboardGains, VehicleParams
 
 # MAV_PARAM_TYPE values
 INT8 = 2
@@ -65,6 +65,8 @@ GAIN_FIELDS = {
     "SIM_ATT_KP_YAW": "kp_yaw",
     "SIM_ATT_KD_YAW": "kd_yaw",
     "SIM_ATT_DGAP": "derivative_gap_s",
+    "SIM_ATT_REF": "reference",
+    "SIM_ATT_REF_W": "reference_omega_rad_s",
 }
 
 _BIG = 1e9
@@ -103,6 +105,11 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_ATT_KP_PIT", _G.kp_pitch, REAL32, 1e-6, _BIG, "onboard pitch k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_RLL", _G.kp_roll, REAL32, 1e-6, _BIG, "onboard roll k_p [1/s^2]"),
     ParamSpec("SIM_ATT_KP_YAW", _G.kp_yaw, REAL32, 1e-6, _BIG, "onboard yaw k_p [1/s^2]"),
+    ParamSpec("SIM_ATT_REF", REFERENCE_MODES.index(_G.reference), INT8, 0, len(REFERENCE_MODES) - 1,
+              "eq. (3) references: 0 command filter of the target with its rate feed-forward, 1 the filter "
+              "on the angles alone, 2 the paper's differencing of the received rates (docs/noise.md)"),
+    ParamSpec("SIM_ATT_REF_W", _G.reference_omega_rad_s, REAL32, 1.0, 10000.0,
+              "natural frequency of the onboard command filter [rad/s] (docs/noise.md)"),
     ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),
     ParamSpec("SIM_IXX", _V.ixx, REAL32, 1e-9, _BIG, "inertia I_xx [kg m^2]"),
     ParamSpec("SIM_IYY", _V.iyy, REAL32, 1e-9, _BIG, "inertia I_yy [kg m^2]"),
@@ -255,7 +262,8 @@ class ParamTable:
     def onboard_gains(self, values: dict[str, float] | None = None) -> OnboardGains:
         """Gains of the onboard attitude loop (SIM_ATT_* values)."""
         v = self._values if values is None else values
-        return OnboardGains(**{field: float(v[p]) for p, field in GAIN_FIELDS.items()})
+        kwargs: dict = {field: float(v[p]) for p, field in GAIN_FIELDS.items() if field != "reference"}
+        return OnboardGains(reference=REFERENCE_MODES[int(v["SIM_ATT_REF"])], **kwargs)
 
     # -- writing ---------------------------------------------------------
     @staticmethod

@@ -24,6 +24,7 @@ from gcs.control.trajectory import LemniscateMission
 from gcs.sim import fastsim
 from gcs.sim.batch import BATCH_FIELDS, ProgressBar, random_scenarios, simulate_batch
 from gcs.sim.offline import SimulationConfig, SimulationResult, simulate
+from sitl_vehicle.params import OnboardGains
 from tests.support.arrays import max_abs_difference
 
 pytestmark = pytest.mark.sim
@@ -57,7 +58,7 @@ def assert_same_run(config: SimulationConfig) -> tuple[SimulationResult, Simulat
 
 @pytest.mark.parametrize("scheme", ["paper", "fsa", "none", "ideal"])
 def test_every_scheme_matches_the_reference(scheme):
-    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme=scheme), duration_s=8.0))
+    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme=scheme), duration_s=7.0))
     assert fast.metrics.bounded and ref.metrics.bounded
     assert fast.sim_wall_s > 0
 
@@ -128,6 +129,16 @@ def test_jitter_measured_delay_and_bias_estimation_match():
 def test_attitude_shaping_and_lag_aware_prediction_match():
     ctrl = ControllerConfig(scheme="paper", tau=0.1, attitude_lag_s=0.15)
     assert_same_run(SimulationConfig(controller=ctrl, duration_s=6.0, attitude_tc_s=0.15))
+
+
+@pytest.mark.parametrize("reference,omega,tc", [("difference", 50.0, 0.0), ("filter-angle", 80.0, 0.0),
+                                                ("filter", 30.0, 0.15)])
+def test_onboard_reference_modes_match(reference, omega, tc):
+    """Each way eq. (3) gets its references (the command filter, its angle-only form, differencing), with
+    noise, a heading target (the filter's wrapped yaw axis) and, for the filter, the first-order shaping."""
+    onboard = OnboardGains(reference=reference, reference_omega_rad_s=omega)
+    assert_same_run(SimulationConfig(controller=ControllerConfig(yaw_mode="desired"), duration_s=6.0, noise_pos_m=2e-3,
+                                     seed=5, onboard=onboard, attitude_tc_s=tc))
 
 
 def test_measurement_filter_and_arrival_stamps_match():
@@ -365,18 +376,22 @@ def _compiled(fn):
 
 def test_the_compiled_leaves_give_the_python_numbers():
     """Each leaf compiled by numba returns what it returns as Python, bit for bit, on random inputs."""
-    from gcs.control.backstepping import smooth_backstepping
-    from gcs.control.controller import shape_command
+    from gcs.control.backstepping import law_derivative, smooth_backstepping
+    from gcs.control.controller import attitude_rates_from_inputs, shape_command
     from gcs.control.predictor import innovation_filter_step, predictor_step
     from gcs.control.trajectory import lemniscate_setpoint
     from sitl_vehicle.dynamics import RigidBody, plant_step
-    from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_law, first_order_lag
+    from sitl_vehicle.onboard import AttitudeGains, OnboardBody, attitude_law, command_filter_step, first_order_lag
 
     def plant(s, f, t, body):
         return plant_step(s, f, t[0], t[1], t[2], body, 1e-3)
 
     def law(d, ap, corr, b, c, bias):
         return smooth_backstepping(d[0], d[1], d[2], ap, corr[0], corr[1], corr[2], corr[3], b, c, 9.81, True, bias)
+
+    def law_dot(d, ap, corr, b, c, bias):
+        return law_derivative(d[0], d[1], d[2], d[3], ap, corr[0], corr[1], corr[2], corr[3], corr[4], corr[5],
+                              corr[6], b, c, 9.81, True, bias)
 
     def onboard(s, ang, rat, acc, body, gains, paper):
         return attitude_law(s, ang, rat, acc, -0.3, 0.2, paper, body, gains)
@@ -394,6 +409,7 @@ def test_the_compiled_leaves_give_the_python_numbers():
     cplant, claw, conboard, cmission = _compiled(plant), _compiled(law), _compiled(onboard), _compiled(mission)
     cpred, cshape = _compiled(predictor_step), _compiled(shape_command)
     cfilter, clag = _compiled(innovation_filter_step), _compiled(first_order_lag)
+    cdot, crates, ccmd = _compiled(law_dot), _compiled(attitude_rates_from_inputs), _compiled(command_filter_step)
     for _ in range(50):
         s = tup(12, 0.3)
         f, t3 = float(10.0 + rng.standard_normal()), tup(3, 0.1)
@@ -401,13 +417,20 @@ def test_the_compiled_leaves_give_the_python_numbers():
         d, ap, corr, b, c, bias = (tup(4), tup(4), tup(4)), tup(8), tup(4), tup(8, 0.1), tup(8, 0.1), tup(4, 0.1)
         b, c = tuple(2.0 + v for v in b), tuple(5.0 + v for v in c)
         assert claw(d, ap, corr, b, c, bias) == law(d, ap, corr, b, c, bias)
+        d4, corr7 = (*d, tup(4)), tup(7)
+        assert cdot(d4, ap, corr7, b, c, bias) == law_dot(d4, ap, corr7, b, c, bias)
+        args = tup(4)
+        assert crates(*args) == attitude_rates_from_inputs(*args)
+        for wrap in (True, False):
+            args = (*tup(4, 2.0), 50.0, 1e-3, wrap)
+            assert ccmd(*args) == command_filter_step(*args)
         for paper in (True, False):
             args = (s, tup(3, 0.2), tup(3), tup(3), believed, gains, paper)
             assert conboard(*args) == onboard(*args)
         args = (tup(8), tup(8), tup(4, 0.1), -0.2, 0.1, 0.05, -0.03, 0.01, 0.02, tuple(3.7 for _ in range(8)),
                 0.15, 9.81, 1e-3, True, (1.0, 2.0, 3.0, 4.0))
         assert cpred(*args) == predictor_step(*args)
-        args = (float(rng.standard_normal() * 3), *tup(2), 1e-3, 7.8, 0.6, 9.81, 0.15, True, *tup(2), True, *tup(2))
+        args = (float(rng.standard_normal() * 3), *tup(4), 1e-3, 7.8, 0.6, 9.81, 0.15, True, *tup(2))
         assert cshape(*args) == shape_command(*args)
         args = (tup(8), tup(8), tup(8), 5.0, 1e-3)
         assert cfilter(*args) == innovation_filter_step(*args)

@@ -246,6 +246,10 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--noise-pos", str(args.noise_pos)]
     if args.attitude_response != "paper":
         vehicle_argv += ["--attitude-response", args.attitude_response]
+    if args.onboard_reference is not None:
+        vehicle_argv += ["--onboard-reference", args.onboard_reference]
+    if args.reference_omega is not None:
+        vehicle_argv += ["--reference-omega", str(args.reference_omega)]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
     if args.realtime:
@@ -427,6 +431,8 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
             "mass_error": args.mass_error,
             "noise_pos": args.noise_pos,
             "attitude_response": args.attitude_response,
+            "onboard_reference": args.onboard_reference,
+            "reference_omega": args.reference_omega,
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
@@ -451,9 +457,12 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     from gcs.report.metrics import COLUMNS
     from gcs.report.results import write_json, write_series
     from gcs.sim.offline import SimulationConfig, config_summary, simulate
+    from sitl_vehicle.params import OnboardGains
     from sitl_vehicle.response import ATTITUDE_RESPONSE_MODELS
 
     model = ATTITUDE_RESPONSE_MODELS[plant.get("attitude_response", "paper")]
+    onboard = {k: v for k, v in (("reference", plant.get("onboard_reference")),
+                                 ("reference_omega_rad_s", plant.get("reference_omega"))) if v is not None}
     sim_config = SimulationConfig(
         controller=config.controller,
         duration_s=config.duration_s,
@@ -466,6 +475,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         measure_delay=config.measure_delay,
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
+        onboard=OnboardGains(**onboard),
         failure_criterion=config.failure_criterion,
     )
     print("demo: offline simulation of the same settings ...", file=sys.stderr)

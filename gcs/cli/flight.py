@@ -85,6 +85,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     demo.add_argument("--mass-error", type=float, default=0.0, help="the SITL's true mass = nominal x (1 + F)")
     demo.add_argument("--noise-pos", type=nonnegative_float, default=0.0, help="SITL position noise std [m]")
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
+    from gcs.cli.options import add_onboard_reference_options
+
+    add_onboard_reference_options(demo)  # the SITL's eq. (3) references (docs/noise.md)
     demo.add_argument(
         "--attitude-response",
         choices=("paper", "ardupilot", "ardupilot-first-order", "px4", "px4-first-order"),

@@ -141,6 +141,23 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--kd-att", type=positive_float, default=None, help="k_d of eq. (3), roll and pitch (default 60)")
     g.add_argument("--kp-yaw", type=positive_float, default=None, help="heading loop k_p (default 400)")
     g.add_argument("--kd-yaw", type=positive_float, default=None, help="heading loop k_d (default 40)")
+    add_onboard_reference_options(g)
+
+
+#: --onboard-reference choices (sitl_vehicle.params.REFERENCE_MODES; gcs fly must not import sitl_vehicle).
+ONBOARD_REFERENCES = ("filter", "filter-angle", "difference")
+
+
+def add_onboard_reference_options(g) -> None:  # noqa: ANN001 - an argparse group or parser
+    """``--onboard-reference`` and ``--reference-omega``: how eq. (3) gets theta_d', theta_d'' (docs/noise.md)."""
+    g.add_argument("--onboard-reference", choices=ONBOARD_REFERENCES, default=None,
+                   help="how the vehicle's eq. (3) gets theta_d' and theta_d'': filter (a critically damped command "
+                   "filter of the received target with its rate feed-forward as the filter's rate input), "
+                   "filter-angle (the filter on the angles alone) or difference (the paper's reading: differences "
+                   "of the received rates) (default filter; docs/noise.md)")
+    g.add_argument("--reference-omega", type=positive_float, default=None, metavar="RAD_S",
+                   help="natural frequency of that command filter [rad/s] (default 50, chosen by measurement: "
+                   "docs/noise.md)")
 
 
 def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
@@ -195,6 +212,8 @@ def simulation_config(args: argparse.Namespace, toml: dict):  # noqa: ANN201
             "kd_pitch": args.kd_att,
             "kp_yaw": args.kp_yaw,
             "kd_yaw": args.kd_yaw,
+            "reference": args.onboard_reference,
+            "reference_omega_rad_s": args.reference_omega,
         },
     )
     if args.mass is not None and args.max_thrust is None and "max_thrust_n" not in toml.get("vehicle", {}):

@@ -13,6 +13,12 @@ u_a' and u_b' come from the chain rule (docs/paper-notes.md P3, signs corrected)
     u_a' = a_d1'' + B1 C1 (1 - tanh^2(C1 e_s1)) (a_d1' - a_p2 - K1 e_p1(t - tau))
 
 since d/dt a_p1 = a_p2 + K1 e_p1(t - tau) by eq. (7); likewise for u_b'.
+
+Beyond the paper (docs/noise.md): the time derivative of the law's outputs, (nu_z', u2'), by the
+same chain rule one order further (:func:`law_derivative`), with eq. (7)'s own state derivatives
+a_p2' = nu_z + K2 e_p2(t - tau), a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t - tau) and the
+injection held (e_p(t - tau) is piecewise constant between measurements).  The ground turns it
+into the body-rate feed-forward through eq. (4) instead of differencing noisy commands.
 """
 
 from __future__ import annotations
@@ -66,6 +72,10 @@ class ControlOutput:
         The virtual inputs (desired a_2 and a_4) [m/s, rad/s].
     assumption5_violated : bool
         True when nu_z came within ASSUMPTION5_MARGIN of g and was limited.
+    u2_dot : tuple of float
+        d/dt u2 [1/s] along eq. (7) (:func:`law_derivative`; zeros unless asked for).
+    nu_z_dot : float
+        d/dt nu_z [m/s^3] (likewise).
     """
 
     u1: tuple[float, float]
@@ -75,6 +85,8 @@ class ControlOutput:
     u_a_dot: tuple[float, float]
     u_b_dot: tuple[float, float]
     assumption5_violated: bool
+    u2_dot: tuple[float, float] = (0.0, 0.0)
+    nu_z_dot: float = 0.0
 
 
 def smooth_backstepping(d0, d1, d2, ap, k1e_z: float, k1e_psi: float, k3e_x: float, k3e_y: float,
@@ -140,8 +152,103 @@ def smooth_backstepping(d0, d1, d2, ap, k1e_z: float, k1e_psi: float, k3e_x: flo
             violated)  # eq. (15), last row: u2 = (nu_z - g)^-1 G(psi_p1) v
 
 
+def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: float, k3e_y: float,
+                   k2e_z: float, k4e_x: float, k4e_y: float, b, c, gravity: float, has_bias: bool, bias) -> tuple:
+    """d/dt of the law (15)'s nu_z and u2 along eq. (7), injection held (leaf function: numba-compilable).
+
+    The chain rule through eq. (15), one order beyond u_a', u_b' (per channel, th = tanh(c e),
+    s = 1 - th^2; the primes on a_d are its time derivatives)::
+
+        e_s1' = a_d1' - a_p2 - K1 e_p1        e_s1'' = a_d1'' - a_p2'        a_p2' = w + K2 e_p2
+        u_a'' = a_d1^(3) + B1 C1 (s1 e_s1'' - 2 C1 th1 s1 e_s1'^2)
+        w'    = u_a'' + B2 C2 s2 (u_a' - a_p2')      (w: nu_z of eq. 15 before the bias transform)
+
+    and likewise u_b'', v' for (x, y) with a_p4' = v + K4 e_p4 (v = u_b' + B4 tanh(C4 e_s4), the
+    horizontal acceleration eq. (15) asks for, which eq. (7) integrates).  Then, from the last row
+    of eq. (15), u2 = (nu_z - g)^-1 G(psi_p1) (v - d) with psi_p1' = a_p2(psi) + K1 e_p1(psi)::
+
+        u2' = -(nu_z - g)^-2 nu_z' G v + (nu_z - g)^-1 (dG/dpsi psi_p1' v + G v')
+
+    At a limit (Assumption 5's margin on nu_z or on nu_z - g) the limited quantity's derivative is 0.
+
+    Parameters
+    ----------
+    d0, d1, d2, d3 : indexable of 4 floats
+        [x_d, y_d, z_d, psi_d] at t + tau and its first three time derivatives [m, rad, per s^k].
+    ap : indexable of 8 floats
+        a_p (z, psi, dz, dpsi, x, y, dx, dy) predicted for t + tau.
+    k1e_z, k1e_psi, k3e_x, k3e_y : float
+        K1 e_p1(t - tau), K3 e_p3(t - tau) (as in :func:`smooth_backstepping`).
+    k2e_z, k4e_x, k4e_y : float
+        K2 e_p2(t - tau) on z and K4 e_p4(t - tau) on (x, y), the correction terms of a_p2', a_p4'.
+    b, c : indexable of 8 floats
+    gravity : float
+    has_bias, bias :
+        As in :func:`smooth_backstepping` (the bias is a constant).
+
+    Returns
+    -------
+    tuple
+        (nu_z' [m/s^3], u2x', u2y' [1/s], psi_p1' [rad/s]).
+    """
+    # --- z: u_a, u_a', w as in smooth_backstepping, then one order more
+    th1 = math.tanh(c[0] * (d0[2] - ap[0]))
+    s1 = 1.0 - th1 * th1
+    de1 = d1[2] - (ap[2] + k1e_z)  # e_s1'
+    u_a = d1[2] + b[0] * th1
+    u_a_dot = d2[2] + b[0] * c[0] * s1 * de1
+    th2 = math.tanh(c[2] * (u_a - ap[2]))
+    w = u_a_dot + b[2] * th2
+    dz_dot = w + k2e_z  # a_p2' by eq. (7)
+    u_a_ddot = d3[2] + b[0] * c[0] * (s1 * (d2[2] - dz_dot) - 2.0 * c[0] * th1 * s1 * de1 * de1)
+    w_dot = u_a_ddot + b[2] * c[2] * (1.0 - th2 * th2) * (u_a_dot - dz_dot)
+    scale = 1.0 - bias[0] / gravity if has_bias else 1.0
+    nu_z = (w - bias[0]) / scale if has_bias else w
+    nu_z_dot = w_dot / scale
+    if nu_z > gravity - ASSUMPTION5_MARGIN_M_S2:  # limited: constant
+        nu_z = gravity - ASSUMPTION5_MARGIN_M_S2
+        nu_z_dot = 0.0
+    # --- x, y: the same one order further, eq. (7) third and fourth rows
+    v0, v0_dot = _horizontal_derivative(d0[0], d1[0], d2[0], d3[0], ap[4], ap[6], k3e_x, k4e_x, b[4], c[4], b[6],
+                                        c[6])
+    v1, v1_dot = _horizontal_derivative(d0[1], d1[1], d2[1], d3[1], ap[5], ap[7], k3e_y, k4e_y, b[5], c[5], b[7],
+                                        c[7])
+    if has_bias:
+        v0 = v0 - bias[2]
+        v1 = v1 - bias[3]
+    # --- u2 = (nu_z - g)^-1 G(psi_p1) v, eq. (15) last row
+    psi = ap[1]
+    psi_dot = ap[3] + k1e_psi
+    cs, sn = math.cos(psi), math.sin(psi)
+    gx, gy = cs * v0 + sn * v1, sn * v0 - cs * v1  # G(psi) v
+    dgx = (-sn * v0 + cs * v1) * psi_dot + cs * v0_dot + sn * v1_dot  # d/dt (G(psi) v)
+    dgy = (cs * v0 + sn * v1) * psi_dot + sn * v0_dot - cs * v1_dot
+    den = (nu_z - gravity) * scale
+    den_dot = nu_z_dot * scale
+    if den > -ASSUMPTION5_MARGIN_M_S2:  # limited to -margin: constant
+        den = -ASSUMPTION5_MARGIN_M_S2
+        den_dot = 0.0
+    inv = 1.0 / den
+    return nu_z_dot, inv * (dgx - inv * den_dot * gx), inv * (dgy - inv * den_dot * gy), psi_dot
+
+
+def _horizontal_derivative(xd0: float, xd1: float, xd2: float, xd3: float, pos: float, vel: float, k3e: float,
+                           k4e: float, b3: float, c3: float, b4: float, c4: float) -> tuple:
+    """(v, v') of one horizontal axis of eq. (15): v = u_b' + B4 tanh(C4 e_s4) and its derivative (leaf)."""
+    th3 = math.tanh(c3 * (xd0 - pos))
+    s3 = 1.0 - th3 * th3
+    de3 = xd1 - (vel + k3e)  # e_s3'
+    u_b = xd1 + b3 * th3
+    u_b_dot = xd2 + b3 * c3 * s3 * de3
+    th4 = math.tanh(c4 * (u_b - vel))
+    v = u_b_dot + b4 * th4
+    vel_dot = v + k4e  # a_p4' by eq. (7): the law's acceleration plus the correction
+    u_b_ddot = xd3 + b3 * c3 * (s3 * (xd2 - vel_dot) - 2.0 * c3 * th3 * s3 * de3 * de3)
+    return v, u_b_ddot + b4 * c4 * (1.0 - th4 * th4) * (u_b_dot - vel_dot)
+
+
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (smooth_backstepping,)
+LEAVES = (smooth_backstepping, law_derivative, _horizontal_derivative)
 
 
 def backstepping_control(
@@ -151,6 +258,7 @@ def backstepping_control(
     gains: BacksteppingGains,
     gravity: float = GRAVITY_M_S2,
     bias: Sequence[float] | None = None,
+    accel_corrections: Sequence[float] | None = None,
 ) -> ControlOutput:
     """Evaluate the control law (15) (:func:`smooth_backstepping` with dataclasses).
 
@@ -173,6 +281,10 @@ def backstepping_control(
         bias at hover, the true vertical acceleration is
         nu_z + d_z (g - nu_z)/g): nu_z = (w - d_z)/(1 - d_z/g) realises the
         law's w, and the thrust in the last row is scaled by (1 - d_z/g).
+    accel_corrections : 3 floats, optional
+        K2 e_p2(t - tau) on z and K4 e_p4(t - tau) on (x, y) (zeros without a predictor).  When
+        ``desired`` holds a third derivative (four rows), ``u2_dot`` and ``nu_z_dot`` are
+        :func:`law_derivative`'s; otherwise zeros.
 
     Returns
     -------
@@ -181,6 +293,13 @@ def backstepping_control(
     (k1e_z, k1e_psi), (k3e_x, k3e_y) = rate_corrections
     out = smooth_backstepping(desired[0], desired[1], desired[2], predicted_state, k1e_z, k1e_psi, k3e_x, k3e_y,
                               gains.b, gains.c, gravity, bias is not None, _NO_BIAS if bias is None else bias)
+    if len(desired) > 3:
+        acc = (0.0, 0.0, 0.0) if accel_corrections is None else accel_corrections
+        dot = law_derivative(desired[0], desired[1], desired[2], desired[3], predicted_state, k1e_z, k1e_psi,
+                             k3e_x, k3e_y, acc[0], acc[1], acc[2], gains.b, gains.c, gravity, bias is not None,
+                             _NO_BIAS if bias is None else bias)
+    else:
+        dot = (0.0, 0.0, 0.0, 0.0)
     return ControlOutput(
         u1=(out[0], out[1]),
         u2=(out[2], out[3]),
@@ -189,6 +308,8 @@ def backstepping_control(
         u_a_dot=(out[8], out[9]),
         u_b_dot=(out[10], out[11]),
         assumption5_violated=out[12],
+        u2_dot=(dot[1], dot[2]),
+        nu_z_dot=dot[0],
     )
 
 

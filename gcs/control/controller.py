@@ -212,7 +212,7 @@ class GroundController:
     _last_t: float | None = field(default=None, init=False)
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
-    _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
+    _last_law_rates: tuple[float, float] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -256,7 +256,7 @@ class GroundController:
             self.predictor.attitude_lag_s = lag_s
             if self._last_angles is not None:
                 self.predictor.attitude = list(self._last_angles)
-        self._last_law_angles = None
+        self._last_law_rates = None
 
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
@@ -265,7 +265,7 @@ class GroundController:
         self._last_t = t
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
-        self._last_law_angles = None
+        self._last_law_rates = None
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -298,9 +298,11 @@ class GroundController:
             fed = list(measured_state)
             corrections = ((0.0, 0.0), (0.0, 0.0))
         horizon = cfg.horizon
-        desired = self.mission.derivatives(t + horizon, order=2)  # a_d(t) = s_d(t + tau)
+        # a_d(t) = s_d(t + tau); the third derivative for the law's own derivative (the rate feed-forward)
+        desired = self.mission.derivatives(t + horizon, order=3)
         bias = self.predictor.bias if self.predictor is not None and cfg.estimate_bias else None
-        control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias)
+        control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias,
+                                       self._accel_corrections())
         if control.assumption5_violated:
             self.assumption5_count += 1
         command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)
@@ -320,17 +322,24 @@ class GroundController:
             thrust_limited=thrust_lim,
         )
 
+    def _accel_corrections(self) -> tuple[float, float, float]:
+        """K2 e_p2(t - tau) on z and K4 e_p4(t - tau) on (x, y): eq. (7)'s terms in a_p2', a_p4' (0 without it)."""
+        if self.predictor is None:
+            return (0.0, 0.0, 0.0)
+        k, e = self.predictor.gains, self.predictor.injection
+        return (k[2] * e[2], k[6] * e[6], k[7] * e[7])
+
     def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         cfg, lim = self.config, self.config.limits
         lead_s = cfg.attitude_lag_s if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor else 0.0
-        law, last = self._last_law_angles, self._last_angles
+        law = self._last_law_rates
         nu_psi = control.u1[1]
-        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
-         law_pitch) = shape_command(
-            control.u1[0], control.u2[0], control.u2[1], dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
-            lead_s, law is not None, *(law or (0.0, 0.0)), last is not None, *(last or (0.0, 0.0)))
+        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
+         law_pitch_rate) = shape_command(
+            control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
+            lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)))
         if lead_s > 0.0:
-            self._last_law_angles = (law_roll, law_pitch)
+            self._last_law_rates = (law_roll_rate, law_pitch_rate)
         if tilt_limited:
             self.tilt_limit_count += 1
         if thrust_limited:
@@ -344,14 +353,37 @@ class GroundController:
         return command, (nu_z, nu_psi), (u2x, u2y), tilt_limited, thrust_limited
 
 
-def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float, max_up_accel: float, max_tilt: float,
-                  gravity: float, lead_s: float, has_law_angles: bool, law_roll: float, law_pitch: float,
-                  has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
+def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float) -> tuple:
+    """d/dt of the eq. (4) angles from the inputs and their derivatives (leaf function: numba-compilable).
+
+    theta_d = atan(nu_x), phi_d = atan(r) with r = nu_y / sqrt(1 + nu_x^2)::
+
+        theta_d' = nu_x' / (1 + nu_x^2)
+        r'       = (nu_y' - nu_y nu_x nu_x' / (1 + nu_x^2)) / sqrt(1 + nu_x^2),   phi_d' = r' / (1 + r^2)
+
+    Returns
+    -------
+    tuple
+        (phi_d', theta_d') [rad/s].
+    """
+    q = 1.0 + nu_x * nu_x
+    root = math.sqrt(q)
+    r = nu_y / root
+    r_dot = (nu_y_dot - nu_y * nu_x * nu_x_dot / q) / root
+    return r_dot / (1.0 + r * r), nu_x_dot / q
+
+
+def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float, dt: float,
+                  max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_rates: bool,
+                  law_roll_rate: float, law_pitch_rate: float) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
     Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
     lead that cancels a modelled first-order attitude lag (beyond the paper), the tilt limit, and the
-    Euler-rate feed-forward by backward difference.
+    Euler-rate feed-forward: the analytic derivative of the eq. (4) angles
+    (:func:`attitude_rates_from_inputs` of u2 and u2' from :func:`gcs.control.backstepping.law_derivative`),
+    not a difference of successive commands, so noise in the commands is not differentiated
+    (docs/noise.md).  An axis held at the tilt limit has rate 0.
 
     Parameters
     ----------
@@ -359,23 +391,24 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float, max_up_accel
         nu_z of eq. (15) [m/s^2, NED].
     nu_x, nu_y : float
         u2 of eq. (15) [-].
+    nu_x_dot, nu_y_dot : float
+        d/dt u2 [1/s].
     dt : float
         Time since the last command [s] (0 on the first).
     max_up_accel, max_tilt : float
         SafetyLimits [m/s^2, rad].
     gravity : float
     lead_s : float
-        Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d'.
-    has_law_angles, law_roll, law_pitch :
-        The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
-    has_angles, last_roll, last_pitch :
-        The angles commanded last tick [rad] (for the rate feed-forward).
+        Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d' (theta_d' analytic); its rate
+        theta_d' + T theta_d'', with theta_d'' the backward difference of the analytic theta_d' over ``dt``.
+    has_law_rates, law_roll_rate, law_pitch_rate :
+        The law's analytic eq. (4) rates of the last tick [rad/s] (for the lead's rate).
 
     Returns
     -------
     tuple
         (nu_z, roll, pitch, roll_rate, pitch_rate, nu_x, nu_y of the commanded angles, tilt_limited,
-        thrust_limited, law_roll, law_pitch) [m/s^2, rad, rad/s, -].
+        thrust_limited, law_roll_rate, law_pitch_rate) [m/s^2, rad, rad/s, -].
     """
     thrust_limited = False
     if nu_z < -max_up_accel:
@@ -384,32 +417,31 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float, max_up_accel
     cap = gravity - ASSUMPTION5_MARGIN_M_S2
     nu_z = cap if cap < nu_z else nu_z  # min(nu_z, g - margin)
     roll, pitch = attitude_from_inputs(nu_x, nu_y)  # eq. (4)
+    roll_rate, pitch_rate = attitude_rates_from_inputs(nu_x, nu_y, nu_x_dot, nu_y_dot)  # d/dt eq. (4)
     if lead_s > 0.0:
         # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
-        if has_law_angles and dt > 0.0:
-            lead_roll = lead_s * (roll - law_roll) / dt
-            lead_pitch = lead_s * (pitch - law_pitch) / dt
-        else:
-            lead_roll = 0.0
-            lead_pitch = 0.0
-        law_roll, law_pitch = roll, pitch
-        roll, pitch = roll + lead_roll, pitch + lead_pitch
+        lead_roll_rate, lead_pitch_rate = 0.0, 0.0
+        if has_law_rates and dt > 0.0:
+            lead_roll_rate = lead_s * (roll_rate - law_roll_rate) / dt
+            lead_pitch_rate = lead_s * (pitch_rate - law_pitch_rate) / dt
+        law_roll_rate, law_pitch_rate = roll_rate, pitch_rate
+        roll, pitch = roll + lead_s * roll_rate, pitch + lead_s * pitch_rate
+        roll_rate, pitch_rate = roll_rate + lead_roll_rate, pitch_rate + lead_pitch_rate
     tilt_limited = False
     if abs(roll) > max_tilt or abs(pitch) > max_tilt:
+        if abs(roll) > max_tilt:
+            roll_rate = 0.0
+        if abs(pitch) > max_tilt:
+            pitch_rate = 0.0
         roll = roll if roll < max_tilt else max_tilt  # max(-m, min(m, roll))
         roll = roll if roll > -max_tilt else -max_tilt
         pitch = pitch if pitch < max_tilt else max_tilt
         pitch = pitch if pitch > -max_tilt else -max_tilt
         tilt_limited = True
-    if has_angles and dt > 0.0:
-        roll_rate = (roll - last_roll) / dt
-        pitch_rate = (pitch - last_pitch) / dt
-    else:
-        roll_rate = 0.0
-        pitch_rate = 0.0
     u2x, u2y = inputs_from_attitude(roll, pitch)  # inverse of eq. (4)
-    return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll, law_pitch
+    return (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
+            law_pitch_rate)
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (shape_command,)
+LEAVES = (attitude_rates_from_inputs, shape_command)

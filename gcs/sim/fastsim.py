@@ -7,11 +7,14 @@ functions the reference path runs as Python (plain functions on floats and
 tuples, listed in each module's ``LEAVES``):
 
 * eq. (1), RK4, ground contact and crash checks: :func:`sitl_vehicle.dynamics.plant_step`;
-* eqs. (2)-(3) and the attitude-response shaping: :func:`sitl_vehicle.onboard.attitude_law`,
+* eqs. (2)-(3), the onboard command filter and the attitude-response shaping:
+  :func:`sitl_vehicle.onboard.attitude_law`, :func:`sitl_vehicle.onboard.command_filter_step`,
   :func:`sitl_vehicle.onboard.first_order_lag`;
 * the predictor (7): :func:`gcs.control.predictor.predictor_step`;
-* the law (15): :func:`gcs.control.backstepping.smooth_backstepping`;
-* command shaping with eq. (4) and the safety limits: :func:`gcs.control.controller.shape_command`;
+* the law (15) and its derivative: :func:`gcs.control.backstepping.smooth_backstepping`,
+  :func:`gcs.control.backstepping.law_derivative`;
+* command shaping with eq. (4), its analytic rates and the safety limits:
+  :func:`gcs.control.controller.shape_command`;
 * mission (17): :func:`gcs.control.trajectory.lemniscate_setpoint`;
 * the time-series row (columns: :data:`gcs.report.metrics.COLUMNS`): :func:`gcs.sim.offline.series_row`.
 
@@ -82,7 +85,7 @@ from numba import njit
 from numba.extending import register_jitable
 
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
-from gcs.control.backstepping import smooth_backstepping
+from gcs.control.backstepping import law_derivative, smooth_backstepping
 from gcs.control.controller import shape_command
 from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innovation_filter_step, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
@@ -96,6 +99,7 @@ from sitl_vehicle.onboard import (
     OnboardBody,
     attitude_gains,
     attitude_law,
+    command_filter_step,
     differencing_interval,
     first_order_lag,
     onboard_body,
@@ -125,6 +129,8 @@ class RunPlan(NamedTuple):
     yaw_paper: bool  # nu_psi travels as a yaw acceleration (yaw_mode "paper")
     noisy: bool  # Gaussian measurement noise on
     has_bias: bool  # the bias-estimating predictor (beyond the paper)
+    ref_filter: bool  # eq. (3)'s references from the onboard command filter (OnboardGains.reference != difference)
+    ref_rate_input: bool  # the filter takes the received rates as its rate input (reference "filter")
 
 
 class LinkPlan(NamedTuple):
@@ -139,6 +145,7 @@ class LinkPlan(NamedTuple):
     jitter_s: float  # uplink jitter half-width [s]
     attitude_tc_s: float  # first-order attitude response T ahead of eq. (3) [s] (0: none)
     derivative_gap_s: float  # AttitudeReference.gap_s [s]
+    reference_omega_rad_s: float  # the onboard command filter's natural frequency [rad/s]
 
 
 class GroundPlan(NamedTuple):
@@ -460,15 +467,13 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     ci_s = np.empty(8)
     ci_t = 0.0
     fed = np.empty(8)
-    des = np.empty((3, 4))
+    des = np.empty((4, 4))
     now = np.empty((1, 4))
     has_last_t = False
     last_t = 0.0
     lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0  # last (u1, u2)
-    has_angles = False
-    last_roll, last_pitch = 0.0, 0.0
-    has_law_angles = False
-    law_roll, law_pitch = 0.0, 0.0
+    has_law_rates = False
+    law_roll_rate, law_pitch_rate = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -492,6 +497,15 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     # onboard setpoint reference (AttitudeReference): angles, rates, accels, thrust_accel, yaw_accel
     ref = np.zeros(11)
     sh_roll, sh_pitch = 0.0, 0.0  # FirstOrderShaping's state
+    # the onboard command filter (AttitudeReference.advance): per axis theta_f, theta_f', theta_r
+    f_x = np.zeros(3)
+    f_v = np.zeros(3)
+    f_u = np.zeros(3)
+    f_acc = np.zeros(3)
+    w_in = np.zeros(3)
+    f_init = False
+    f_at = 0.0
+    f_key = np.zeros(3)
     ref_has = False
     ref_at = -math.inf
     gap = link.derivative_gap_s
@@ -527,17 +541,17 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     hist_s[0, j] = ci_s[j]
                 bias = (0.0, 0.0, 0.0, 0.0)
                 p_att = (0.0, 0.0)
-                has_law_angles = False
+                has_law_rates = False
                 hist_t[0] = t
                 h_head = 0
                 h_tail = 1
                 last_t = t
                 has_last_t = True
                 lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0
-                has_angles = False
             dtc = t - last_t
             dtc = 0.0 if 0.0 > dtc else dtc
             k1e_z, k1e_psi, k3e_x, k3e_y = 0.0, 0.0, 0.0, 0.0
+            k2e_z, k4e_x, k4e_y = 0.0, 0.0, 0.0
             if fed_mode == FED_PREDICTOR:
                 if dtc > 0.0:
                     ap, bias, p_att = predictor_step(  # eq. (7)
@@ -556,29 +570,30 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     fed[j] = ap[j]
                 k = ground.k
                 k1e_z, k1e_psi, k3e_x, k3e_y = k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5]
+                k2e_z, k4e_x, k4e_y = k[2] * inj[2], k[6] * inj[6], k[7] * inj[7]
             elif fed_mode == FED_OPEN_LOOP:
                 ol_head = _open_loop_predict(t, t_m, tau, g_c, ci_s, ol_t, ol_u, ol_head, ol_tail, sc, fed)
             else:
                 for j in range(8):
                     fed[j] = ci_s[j]
-            lemniscate_setpoint(t + ground.horizon, 2, mission, des)  # a_d(t) = s_d(t + tau), eq. (17)
+            lemniscate_setpoint(t + ground.horizon, 3, mission, des)  # a_d(t) = s_d(t + tau), eq. (17)
             law = smooth_backstepping(des[0], des[1], des[2], fed, k1e_z, k1e_psi, k3e_x, k3e_y,  # eq. (15)
                                       ground.b, ground.c, g_c, run.has_bias, bias)
             nu_psi = law[1]
             if law[12]:
                 a5_count += 1
-            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
-             law_pitch) = shape_command(law[0], law[2], law[3], dtc, ground.max_up_accel_m_s2, ground.max_tilt_rad,
-                                        g_c, ground.lead_s, has_law_angles, law_roll, law_pitch, has_angles,
-                                        last_roll, last_pitch)
+            law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
+                                     k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias)
+            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
+             law_pitch_rate) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
+                                             ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
+                                             has_law_rates, law_roll_rate, law_pitch_rate)
             if ground.lead_s > 0.0:
-                has_law_angles = True
+                has_law_rates = True
             if tilt_limited:
                 tilt_count += 1
             if thrust_limited:
                 thrust_count += 1
-            has_angles = True
-            last_roll, last_pitch = roll, pitch
             if run.yaw_paper:
                 yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
             else:
@@ -614,10 +629,28 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
         ul_head, ref_has, ref_at = _deliver(t, ul_t, ul_c, ul_head, ul_tail, ref, ref_has, ref_at, gap)
         if ref_has:
             angles, rates, accels = (ref[0], ref[1], ref[2]), (ref[3], ref[4], ref[5]), (ref[6], ref[7], ref[8])
-            if link.attitude_tc_s > 0.0:  # FirstOrderShaping (beyond the paper)
+            if run.ref_filter:  # AttitudeReference.advance: the command filter (beyond the paper)
+                for j in range(3):
+                    w_in[j] = ref[3 + j] if run.ref_rate_input else 0.0
+                if not f_init:  # starts at the first target, at its rate
+                    for j in range(3):
+                        f_x[j], f_v[j], f_u[j] = ref[j], w_in[j], ref[j]
+                    f_init = True
+                elif ref_at != f_at or ref[0] != f_key[0] or ref[1] != f_key[1] or ref[2] != f_key[2]:
+                    for j in range(3):  # a new setpoint restarts the filter's reference
+                        f_u[j] = ref[j]
+                f_at = ref_at
+                for j in range(3):
+                    f_key[j] = ref[j]
+                for j in range(3):
+                    f_x[j], f_v[j], f_acc[j], f_u[j] = command_filter_step(
+                        f_x[j], f_v[j], f_u[j], w_in[j], link.reference_omega_rad_s, dt, j == 2)
+                rates, accels = (f_v[0], f_v[1], f_v[2]), (f_acc[0], f_acc[1], f_acc[2])  # angles: the received
+            if link.attitude_tc_s > 0.0:  # FirstOrderShaping (beyond the paper) on the received roll, pitch
                 sh_roll, sh_pitch, r_rate, p_rate, r_acc, p_acc = first_order_lag(
                     sh_roll, sh_pitch, ref[0], ref[1], ref[3], ref[4], link.attitude_tc_s, dt)
-                angles, rates, accels = (sh_roll, sh_pitch, ref[2]), (r_rate, p_rate, ref[5]), (r_acc, p_acc, ref[8])
+                angles, rates, accels = (sh_roll, sh_pitch, angles[2]), (r_rate, p_rate, rates[2]), (r_acc, p_acc,
+                                                                                                     accels[2])
             thrust, tq0, tq1, tq2 = attitude_law(x, angles, rates, accels, ref[9], ref[10], run.yaw_paper,
                                                  believed, gains)  # eqs. (2)-(3)
         else:
@@ -698,7 +731,8 @@ MODELLED_FIELDS = {
         "origin",
     },
     "VehicleParams": {"mass_kg", "ixx", "iyy", "izz", "gravity_m_s2", "max_thrust_n", "max_torque_nm"},
-    "OnboardGains": {"kp_roll", "kd_roll", "kp_pitch", "kd_pitch", "kp_yaw", "kd_yaw", "derivative_gap_s"},
+    "OnboardGains": {"kp_roll", "kd_roll", "kp_pitch", "kd_pitch", "kp_yaw", "kd_yaw", "derivative_gap_s",
+                     "reference", "reference_omega_rad_s"},
 }
 
 
@@ -782,12 +816,13 @@ def pack(config: SimulationConfig) -> KernelArgs:
     has_bias = fed_mode == FED_PREDICTOR and ctrl.estimate_bias and bias_gains is not None
     mission = config.mission.times
     return KernelArgs(
-        run=RunPlan(steps, every, fed_mode, ctrl.yaw_mode == "paper", bool(noisy), bool(has_bias)),
+        run=RunPlan(steps, every, fed_mode, ctrl.yaw_mode == "paper", bool(noisy), bool(has_bias),
+                    config.onboard.reference != "difference", config.onboard.reference == "filter"),
         link=LinkPlan(*_floats((
             dt, config.plant_delay_s, config.downlink_delay_s, config.noise_pos_m, config.noise_vel_m_s,
             0.0 if config.measure_delay or config.measurement_stamps == "arrival" else config.downlink_delay_s,
             config.jitter_s, config.attitude_tc_s,
-            config.onboard.derivative_gap_s,
+            config.onboard.derivative_gap_s, config.onboard.reference_omega_rad_s,
         ))),
         ground=GroundPlan(
             *_floats((ctrl.tau, ctrl.horizon, ctrl.gravity, ctrl.limits.max_tilt_rad, ctrl.limits.max_up_accel_m_s2,

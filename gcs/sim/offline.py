@@ -43,6 +43,7 @@ from sitl_vehicle.onboard import (
     FirstOrderShaping,
     attitude_gains,
     attitude_law,
+    eq3_reference,
     onboard_body,
 )
 from sitl_vehicle.params import OnboardGains, VehicleParams
@@ -248,7 +249,7 @@ class _ReferenceLoop:
         self.last_release = -math.inf
         origin = config.mission.origin
         self.state: tuple[float, ...] | list[float] = initial_state(origin[0], origin[1], 0.0, origin[2])
-        self.reference = AttitudeReference(gap_s=config.onboard.derivative_gap_s)
+        self.reference = AttitudeReference.for_gains(config.onboard)
         self.shaping = FirstOrderShaping(config.attitude_tc_s) if config.attitude_model is None \
             else make_shaping(config.attitude_model)
         self.uplink: deque[tuple[float, AttitudeTarget]] = deque()
@@ -306,7 +307,7 @@ class _ReferenceLoop:
         if reference.target is None:
             thrust, tq0, tq1, tq2 = 0.0, 0.0, 0.0, 0.0  # armed, idle, waiting for setpoints
         else:
-            ref = self.shaping.apply(self.dt, reference)
+            ref = eq3_reference(reference, self.shaping, self.dt)  # command filter, attitude-response stage
             yaw_accel = ref.target.yaw_accel
             thrust, tq0, tq1, tq2 = attitude_law(
                 self.state, ref.angles, ref.rates, ref.accels, ref.target.thrust_accel,
