@@ -172,6 +172,8 @@ class AttitudeReference:
     sent_s: float | None = None
     mode: str = "filter"
     omega_rad_s: float = DEFAULT_REFERENCE_OMEGA_RAD_S
+    #: Per axis, whether the last setpoint carried its rate (else ``rates`` holds a difference of the angles).
+    rates_given: tuple[bool, bool, bool] = (False, False, False)
     #: The command filter's state per axis, (theta_f, theta_f', theta_r), None before the first step.
     filter_state: tuple | None = None
     _filter_key: tuple | None = None
@@ -194,7 +196,8 @@ class AttitudeReference:
         """Eq. (3)'s reference for the next vehicle step of ``dt`` [s].
 
         ``difference``: this reference itself.  ``filter`` / ``filter-angle``: one step of
-        :func:`command_filter_step` per axis toward the received target (a new setpoint, i.e. a new
+        :func:`command_filter_step` per axis toward the received target, with the received rate
+        feed-forward of the axes that carry one as the rate input in ``filter`` mode (a new setpoint, i.e. a new
         arrival time or new angles, restarts the filter's reference at the received angles; between
         setpoints it advances by the received rate in ``filter`` mode), returned as a new reference
         with the received angles and the filter's rate and acceleration (theta_f', theta_f'') as
@@ -208,7 +211,9 @@ class AttitudeReference:
         if self.mode not in REFERENCE_MODES:
             raise ValueError(f"unknown onboard reference mode {self.mode!r}")
         rate_input = self.mode == "filter"
-        w_in = self.rates if rate_input else (0.0, 0.0, 0.0)
+        # the rate input is the received feed-forward only: a rate differenced from the angles would feed the
+        # filter noise / dt (the PX4 profile sends the yaw rate alone)
+        w_in = tuple(r if rate_input and g else 0.0 for r, g in zip(self.rates, self.rates_given))
         key = (self.received_at, self.angles)
         state = self.filter_state
         if state is None:
@@ -266,6 +271,7 @@ class AttitudeReference:
             # a second setpoint in the same instant (or a copy of the last one)
             # replaces the first one without differencing over a zero interval
             accels = self.accels
+        self.rates_given = (False, False, False) if given is None else tuple(g is not None for g in given)
         self.sent_s = sent_s
         self.target = target
         self.received_at = t

@@ -19,7 +19,6 @@ from gcs.control.predictor import predictor_step
 from gcs.control.reduced_model import attitude_from_inputs
 from gcs.control.stability import paper_predictor_gain
 from gcs.control.trajectory import LemniscateMission
-from gcs.sim import offline
 from gcs.sim.offline import SimulationConfig, simulate
 from sitl_vehicle.onboard import (
     AttitudeReference,
@@ -29,6 +28,7 @@ from sitl_vehicle.onboard import (
     eq3_reference,
 )
 from sitl_vehicle.params import OnboardGains
+from tests.support.commands import flight_commands
 
 W = 50.0  # rad/s
 DT = 1e-3
@@ -188,33 +188,13 @@ def test_law_derivative_is_the_derivative_of_the_law_along_eq7(t0):
         assert rates[j] == pytest.approx(fd, rel=1e-5, abs=1e-8)
 
 
-def _flight_commands(config: SimulationConfig) -> np.ndarray:
-    """(t, roll, pitch, roll_rate, pitch_rate) of every command the ground sent in an offline run."""
-    loop = offline._ReferenceLoop(config)
-    sent = []
-    send = loop.send
-
-    def record(t, target):
-        sent.append((t, target.roll, target.pitch, target.euler_rates[0], target.euler_rates[1]))
-        send(t, target)
-
-    loop.send = record
-    for i in range(loop.steps):
-        t = i * loop.dt
-        if i % loop.every == 0:
-            loop.ground_tick(t)
-        loop.deliver(t)
-        loop.vehicle_step()
-    return np.array(sent)
-
-
 @pytest.mark.sim
 def test_the_sent_rates_are_the_derivative_of_the_sent_angles_without_noise():
     """Noise-free closed loop (the paper's mission, 1 kHz, lemniscate under way 6-13.5 s): the rate feed-forward
     the ground sends matches a central difference of the angles it sends to 2 % of the rate's RMS.  What is
     left is the derivative of the injected error e_p(t - tau), which the analytic rate leaves out by design
     (it is where the measurement noise is)."""
-    cmd = _flight_commands(SimulationConfig(duration_s=13.5))
+    cmd = flight_commands(SimulationConfig(duration_s=13.5))
     t = cmd[:, 0]
     window = (t > 6.0) & (t < 13.4)
     for angle, rate in ((1, 3), (2, 4)):

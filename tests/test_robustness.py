@@ -33,6 +33,7 @@ from gcs.control.stability import (
 from gcs.report.metrics import COLUMNS
 from gcs.sim.compare import CONDITIONS, ground_clock_shift, observed_error, run_offline, simulation_for
 from gcs.sim.offline import SimulationConfig, simulate
+from sitl_vehicle.params import OnboardGains
 
 TAU = 0.1
 K = paper_predictor_gain(TAU)
@@ -242,10 +243,13 @@ def test_arrival_stamps_option() -> None:
 
 # ------------------------------------------------------------------ noise
 @pytest.mark.sim
-def test_position_noise_diverges_without_and_is_bounded_with_the_measurement_filter(nominal) -> None:  # noqa: ANN001
-    raw = run(duration=6.0, noise_pos_m=0.01)
-    assert not raw.metrics.bounded and raw.metrics.diverged_at_s < 3.0
-    filt = run(controller=ControllerConfig(tau=TAU, measurement_filter_hz=5.0), noise_pos_m=0.01)
+def test_position_noise_is_amplified_by_differencing_and_bounded_with_the_measurement_filter(nominal) -> None:  # noqa: ANN001
+    # the vehicle differencing the received rates (the paper's reading, docs/noise.md): 1 cm of noise costs
+    # centimetres; the measurement filter takes the noise out before it reaches the commands
+    differencing = OnboardGains(reference="difference")
+    raw = run(noise_pos_m=0.01, onboard=differencing)
+    assert raw.metrics.rms_position_error_m > 0.01
+    filt = run(controller=ControllerConfig(tau=TAU, measurement_filter_hz=5.0), noise_pos_m=0.01, onboard=differencing)
     m = filt.metrics
     assert m.bounded and m.rms_position_error_m < 0.002 and m.max_tilt_deg < 9.0, m  # 1 cm noise -> < 2 mm
     # without noise the filter costs little, and off (the default) it changes nothing

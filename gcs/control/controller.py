@@ -212,7 +212,7 @@ class GroundController:
     _last_t: float | None = field(default=None, init=False)
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
-    _last_law_rates: tuple[float, float] | None = field(default=None, init=False)
+    _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -256,7 +256,7 @@ class GroundController:
             self.predictor.attitude_lag_s = lag_s
             if self._last_angles is not None:
                 self.predictor.attitude = list(self._last_angles)
-        self._last_law_rates = None
+        self._last_law_angles = None
 
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
@@ -265,7 +265,7 @@ class GroundController:
         self._last_t = t
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
-        self._last_law_rates = None
+        self._last_law_angles = None
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -332,14 +332,15 @@ class GroundController:
     def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         cfg, lim = self.config, self.config.limits
         lead_s = cfg.attitude_lag_s if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor else 0.0
-        law = self._last_law_rates
+        law, last = self._last_law_angles, self._last_angles
         nu_psi = control.u1[1]
-        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
-         law_pitch_rate) = shape_command(
+        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
+         law_pitch) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
-            lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)))
+            lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
+            last is not None, *(last or (0.0, 0.0)))
         if lead_s > 0.0:
-            self._last_law_rates = (law_roll_rate, law_pitch_rate)
+            self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
             self.tilt_limit_count += 1
         if thrust_limited:
@@ -374,8 +375,8 @@ def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
 
 
 def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float, dt: float,
-                  max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_rates: bool,
-                  law_roll_rate: float, law_pitch_rate: float) -> tuple:
+                  max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_angles: bool,
+                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
     Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
@@ -384,6 +385,11 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     (:func:`attitude_rates_from_inputs` of u2 and u2' from :func:`gcs.control.backstepping.law_derivative`),
     not a difference of successive commands, so noise in the commands is not differentiated
     (docs/noise.md).  An axis held at the tilt limit has rate 0.
+
+    With the lead (a lag-aware predictor, ``lead_s`` > 0) the lead and the rate stay backward
+    differences (of the law's angles, and of the commanded angles): that predictor's a_p4 follows
+    the predicted lagging attitude, not the law's u2, so :func:`law_derivative`'s a_p4' = v + K4 e_p4
+    does not hold there (the analytic lead flew 0.40 m RMS instead of 0.26 mm, docs/noise.md).
 
     Parameters
     ----------
@@ -399,16 +405,17 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         SafetyLimits [m/s^2, rad].
     gravity : float
     lead_s : float
-        Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d' (theta_d' analytic); its rate
-        theta_d' + T theta_d'', with theta_d'' the backward difference of the analytic theta_d' over ``dt``.
-    has_law_rates, law_roll_rate, law_pitch_rate :
-        The law's analytic eq. (4) rates of the last tick [rad/s] (for the lead's rate).
+        Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d'.
+    has_law_angles, law_roll, law_pitch :
+        The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
+    has_angles, last_roll, last_pitch :
+        The angles commanded last tick [rad] (for the rate feed-forward with the lead).
 
     Returns
     -------
     tuple
         (nu_z, roll, pitch, roll_rate, pitch_rate, nu_x, nu_y of the commanded angles, tilt_limited,
-        thrust_limited, law_roll_rate, law_pitch_rate) [m/s^2, rad, rad/s, -].
+        thrust_limited, law_roll, law_pitch) [m/s^2, rad, rad/s, -].
     """
     thrust_limited = False
     if nu_z < -max_up_accel:
@@ -420,13 +427,14 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     roll_rate, pitch_rate = attitude_rates_from_inputs(nu_x, nu_y, nu_x_dot, nu_y_dot)  # d/dt eq. (4)
     if lead_s > 0.0:
         # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
-        lead_roll_rate, lead_pitch_rate = 0.0, 0.0
-        if has_law_rates and dt > 0.0:
-            lead_roll_rate = lead_s * (roll_rate - law_roll_rate) / dt
-            lead_pitch_rate = lead_s * (pitch_rate - law_pitch_rate) / dt
-        law_roll_rate, law_pitch_rate = roll_rate, pitch_rate
-        roll, pitch = roll + lead_s * roll_rate, pitch + lead_s * pitch_rate
-        roll_rate, pitch_rate = roll_rate + lead_roll_rate, pitch_rate + lead_pitch_rate
+        if has_law_angles and dt > 0.0:
+            lead_roll = lead_s * (roll - law_roll) / dt
+            lead_pitch = lead_s * (pitch - law_pitch) / dt
+        else:
+            lead_roll = 0.0
+            lead_pitch = 0.0
+        law_roll, law_pitch = roll, pitch
+        roll, pitch = roll + lead_roll, pitch + lead_pitch
     tilt_limited = False
     if abs(roll) > max_tilt or abs(pitch) > max_tilt:
         if abs(roll) > max_tilt:
@@ -438,9 +446,15 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         pitch = pitch if pitch < max_tilt else max_tilt
         pitch = pitch if pitch > -max_tilt else -max_tilt
         tilt_limited = True
+    if lead_s > 0.0:  # the rate of the commanded (led, limited) angles
+        if has_angles and dt > 0.0:
+            roll_rate = (roll - last_roll) / dt
+            pitch_rate = (pitch - last_pitch) / dt
+        else:
+            roll_rate = 0.0
+            pitch_rate = 0.0
     u2x, u2y = inputs_from_attitude(roll, pitch)  # inverse of eq. (4)
-    return (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
-            law_pitch_rate)
+    return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll, law_pitch
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).

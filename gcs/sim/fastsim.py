@@ -472,8 +472,10 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     has_last_t = False
     last_t = 0.0
     lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0  # last (u1, u2)
-    has_law_rates = False
-    law_roll_rate, law_pitch_rate = 0.0, 0.0
+    has_angles = False
+    last_roll, last_pitch = 0.0, 0.0
+    has_law_angles = False
+    law_roll, law_pitch = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -541,7 +543,8 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     hist_s[0, j] = ci_s[j]
                 bias = (0.0, 0.0, 0.0, 0.0)
                 p_att = (0.0, 0.0)
-                has_law_rates = False
+                has_law_angles = False
+                has_angles = False
                 hist_t[0] = t
                 h_head = 0
                 h_tail = 1
@@ -584,16 +587,18 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                 a5_count += 1
             law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
                                      k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias)
-            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll_rate,
-             law_pitch_rate) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
-                                             ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
-                                             has_law_rates, law_roll_rate, law_pitch_rate)
+            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
+             law_pitch) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
+                                        ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
+                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch)
             if ground.lead_s > 0.0:
-                has_law_rates = True
+                has_law_angles = True
             if tilt_limited:
                 tilt_count += 1
             if thrust_limited:
                 thrust_count += 1
+            has_angles = True
+            last_roll, last_pitch = roll, pitch
             if run.yaw_paper:
                 yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
             else:
