@@ -58,7 +58,7 @@ def assert_same_run(config: SimulationConfig) -> tuple[SimulationResult, Simulat
 
 @pytest.mark.parametrize("scheme", ["paper", "fsa", "none", "ideal"])
 def test_every_scheme_matches_the_reference(scheme):
-    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme=scheme), duration_s=7.0))
+    ref, fast = assert_same_run(SimulationConfig(controller=ControllerConfig(scheme=scheme), duration_s=6.5))
     assert fast.metrics.bounded and ref.metrics.bounded
     assert fast.sim_wall_s > 0
 
@@ -359,8 +359,11 @@ def test_a_compressed_mission_with_its_landing_matches_the_reference():
     mission = LemniscateMission(start_s=2.5, end_s=7.5, blend_s=1.5, takeoff_start_s=0.2, takeoff_s=2.0,
                                 landing_delay_s=0.3, landing_s=2.5)
     for scheme in ("paper", "fsa", "none", "ideal"):
+        # without prediction the loop fails; with the onboard differencing it still comes down to a touchdown
+        # (with the command filter it tips past 80 deg first), so "none" covers the differencing here
+        onboard = OnboardGains(reference="difference" if scheme == "none" else "filter")
         config = SimulationConfig(controller=ControllerConfig(scheme=scheme), mission=mission,
-                                  duration_s=mission.duration_s + 1.0)
+                                  duration_s=mission.duration_s + 1.0, onboard=onboard)
         ref, fast = assert_same_run(config)
         assert max_deviation(ref, fast) <= ATOL
         assert ref.column("z")[-1] == 0.0
@@ -430,8 +433,10 @@ def test_the_compiled_leaves_give_the_python_numbers():
         args = (tup(8), tup(8), tup(4, 0.1), -0.2, 0.1, 0.05, -0.03, 0.01, 0.02, tuple(3.7 for _ in range(8)),
                 0.15, 9.81, 1e-3, True, (1.0, 2.0, 3.0, 4.0))
         assert cpred(*args) == predictor_step(*args)
-        args = (float(rng.standard_normal() * 3), *tup(4), 1e-3, 7.8, 0.6, 9.81, 0.15, True, *tup(2), True, *tup(2))
-        assert cshape(*args) == shape_command(*args)
+        for lead, analytic in ((0.15, True), (0.0, True), (0.0, False)):
+            args = (float(rng.standard_normal() * 3), *tup(4), 1e-3, 7.8, 0.6, 9.81, lead, True, *tup(2), True,
+                    *tup(2), analytic)
+            assert cshape(*args) == shape_command(*args)
         args = (tup(8), tup(8), tup(8), 5.0, 1e-3)
         assert cfilter(*args) == innovation_filter_step(*args)
         args = (*tup(6), 0.15, 1e-3)

@@ -338,7 +338,7 @@ class GroundController:
          law_pitch) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
-            last is not None, *(last or (0.0, 0.0)))
+            last is not None, *(last or (0.0, 0.0)), cfg.uses_predictor)
         if lead_s > 0.0:
             self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
@@ -376,7 +376,8 @@ def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
 
 def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float, dt: float,
                   max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_angles: bool,
-                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
+                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float,
+                  analytic_rates: bool) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
     Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
@@ -386,10 +387,13 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     not a difference of successive commands, so noise in the commands is not differentiated
     (docs/noise.md).  An axis held at the tilt limit has rate 0.
 
-    With the lead (a lag-aware predictor, ``lead_s`` > 0) the lead and the rate stay backward
-    differences (of the law's angles, and of the commanded angles): that predictor's a_p4 follows
-    the predicted lagging attitude, not the law's u2, so :func:`law_derivative`'s a_p4' = v + K4 e_p4
-    does not hold there (the analytic lead flew 0.40 m RMS instead of 0.26 mm, docs/noise.md).
+    The analytic rate is the derivative along eq. (7), which holds when the law is fed the eq. (7)
+    predictor (``analytic_rates``: the ``paper`` scheme).  Otherwise, and with the lead (a lag-aware
+    predictor, ``lead_s`` > 0), the rate stays the backward difference of the commanded angles and
+    the lead that of the law's angles: a measured or open-loop-predicted state does not move by
+    eq. (7)'s a_p4' = v + K4 e_p4, nor does the lag-aware predictor's a_p4 (it follows the predicted
+    lagging attitude), and a rate that is not the derivative of the angle sent misleads eq. (3)
+    (docs/noise.md).
 
     Parameters
     ----------
@@ -409,7 +413,9 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     has_law_angles, law_roll, law_pitch :
         The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
     has_angles, last_roll, last_pitch :
-        The angles commanded last tick [rad] (for the rate feed-forward with the lead).
+        The angles commanded last tick [rad] (for the backward-difference rate).
+    analytic_rates : bool
+        Send the analytic rate (the law is fed the eq. (7) predictor).
 
     Returns
     -------
@@ -446,7 +452,7 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         pitch = pitch if pitch < max_tilt else max_tilt
         pitch = pitch if pitch > -max_tilt else -max_tilt
         tilt_limited = True
-    if lead_s > 0.0:  # the rate of the commanded (led, limited) angles
+    if lead_s > 0.0 or not analytic_rates:  # the backward difference of the commanded (led, limited) angles
         if has_angles and dt > 0.0:
             roll_rate = (roll - last_roll) / dt
             pitch_rate = (pitch - last_pitch) / dt

@@ -590,7 +590,8 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
              law_pitch) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
                                         ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
-                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch)
+                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch,
+                                        fed_mode == FED_PREDICTOR)
             if ground.lead_s > 0.0:
                 has_law_angles = True
             if tilt_limited:
