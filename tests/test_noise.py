@@ -230,3 +230,68 @@ def test_noise_free_section5_stays_within_twice_the_paper_reproduction(reference
     assert m.bounded, m.failure
     assert m.rms_position_error_m <= 2.0 * 0.044e-3
     assert m.max_tilt_deg == pytest.approx(8.1, abs=0.2)
+
+
+# ------------------------------------------------------------------------------------ options
+@pytest.mark.unit
+def test_sitl_options_and_parameters_select_the_reference():
+    """--onboard-reference / --reference-omega become SIM_ATT_REF / SIM_ATT_REF_W, which the vehicle applies in
+    flight (a parameter set changes the reference mode of the running autopilot); out of range is refused."""
+    from sitl_vehicle.autopilot import Autopilot
+    from sitl_vehicle.cli import UsageError, settings_from_args
+    from sitl_vehicle.flavour import FLAVOURS
+    from sitl_vehicle.paramtable import ParamError, ParamTable
+
+    params = dict(settings_from_args(["--onboard-reference", "difference", "--reference-omega", "80"]).params)
+    assert params["SIM_ATT_REF"] == 2 and params["SIM_ATT_REF_W"] == 80.0
+    table = ParamTable()
+    assert table.onboard_gains().reference == "filter" and table.onboard_gains().reference_omega_rad_s == 50.0
+    table.set("SIM_ATT_REF", 1)
+    assert table.onboard_gains().reference == "filter-angle"
+    with pytest.raises(ParamError):
+        table.set("SIM_ATT_REF", 3)
+    ap = Autopilot(FLAVOURS["ardupilot"], ParamTable())
+    assert ap.reference.mode == "filter"
+    ap.set_param("SIM_ATT_REF", 2)
+    ap.set_param("SIM_ATT_REF_W", 30.0)
+    assert ap.reference.mode == "difference" and ap.reference.omega_rad_s == 30.0
+    with pytest.raises(UsageError, match="onboard-reference"):
+        settings_from_args(["--onboard-reference", "bogus"])
+    with pytest.raises(UsageError):
+        settings_from_args(["--param", "SIM_ATT_REF=7"])
+
+
+@pytest.mark.sim
+def test_simulate_takes_the_reference_options_and_refuses_a_bad_one(tmp_path, capsys):
+    """gcs simulate --onboard-reference/--reference-omega reach the vehicle's OnboardGains (summary.json); a bad
+    [onboard] reference in a config file is one line and exit 2."""
+    import json
+
+    from gcs.cli import main
+
+    out = tmp_path / "run"
+    code = main(["simulate", "--duration", "6", "--onboard-reference", "filter-angle", "--reference-omega", "70",
+                 "--no-figures", "--quiet", "--out", str(out)])
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == 0 and summary["onboard_gains"]["reference"] == "filter-angle"
+    assert summary["onboard_gains"]["reference_omega_rad_s"] == 70.0
+    config = tmp_path / "bad.toml"
+    config.write_text('[onboard]\nreference = "guess"\n')
+    capsys.readouterr()
+    assert main(["simulate", "--config", str(config), "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reference" in err[0]
+
+
+@pytest.mark.unit
+def test_demo_passes_the_reference_options_to_the_sitl(tmp_path):
+    """gcs demo --onboard-reference/--reference-omega start the SITL with the same options."""
+    from gcs.cli import build_parser
+    from gcs.cli.demo import _vehicle_child
+
+    args = build_parser().parse_args(["demo", "--onboard-reference", "difference", "--reference-omega", "40"])
+    argv = _vehicle_child(args, tmp_path, 14560, 1, "ardupilot", None).argv
+    assert argv[argv.index("--onboard-reference") + 1] == "difference"
+    assert float(argv[argv.index("--reference-omega") + 1]) == 40.0
+    default = _vehicle_child(build_parser().parse_args(["demo"]), tmp_path, 14560, 1, "ardupilot", None).argv
+    assert "--onboard-reference" not in default  # the SITL's own default (filter)
