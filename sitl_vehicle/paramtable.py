@@ -54,6 +54,7 @@ VEHICLE_FIELDS = {
     "SIM_IZZ": "izz",
     "SIM_GRAVITY": "gravity_m_s2",
     "SIM_THRUST_MAX": "max_thrust_n",
+    "SIM_DRAG": "drag_per_s",
 }
 TORQUE_PARAMS = ("SIM_TRQ_MAX_X", "SIM_TRQ_MAX_Y", "SIM_TRQ_MAX_Z")
 #: Parameter name -> OnboardGains field.
@@ -110,6 +111,11 @@ SPECS: tuple[ParamSpec, ...] = (
               "on the angles alone, 2 the paper's differencing of the received rates (docs/noise.md)"),
     ParamSpec("SIM_ATT_REF_W", _G.reference_omega_rad_s, REAL32, 1.0, 10000.0,
               "natural frequency of the onboard command filter [rad/s] (docs/noise.md)"),
+    ParamSpec("SIM_CLK_DRIFT", 0.0, REAL32, -0.1, 0.1,
+              "rate error of the vehicle's clock: time_boot_ms and TIMESYNC run (1 + F) times true time "
+              "(PX4's SITL with SIH ran at F = -0.017 in the recorded flights)"),
+    ParamSpec("SIM_DRAG", _V.drag_per_s, REAL32, 0.0, 99.0,
+              "linear air drag of the airframe [1/s] (acceleration -c v; 0 = the paper's eq. 1)"),
     ParamSpec("SIM_GRAVITY", _V.gravity_m_s2, REAL32, 1e-3, 100.0, "gravity g [m/s^2]"),
     ParamSpec("SIM_IXX", _V.ixx, REAL32, 1e-9, _BIG, "inertia I_xx [kg m^2]"),
     ParamSpec("SIM_IYY", _V.iyy, REAL32, 1e-9, _BIG, "inertia I_yy [kg m^2]"),

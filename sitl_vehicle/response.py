@@ -333,3 +333,38 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
         last = i
         out[k] = state[which]
     return np.interp(t_out, grid, out)
+
+
+class Airframe(NamedTuple):
+    """The airframe that goes with an attitude-response preset (beyond eq. 1; docs/robust.md).
+
+    Attributes
+    ----------
+    drag_per_s : float
+        Linear air drag c [1/s] (docs/paper-notes.md B6).
+    mass_error : float
+        True mass = nominal x (1 + F) (SIM_MASS_ERR): the vehicle reports the nominal hover thrust
+        (MOT_THST_HOVER, MPC_THR_HOVER) but needs nominal x (1 + F).
+    clock_drift : float
+        The vehicle clock's rate error (SIM_CLK_DRIFT): its stamps run (1 + F) times true time.
+    """
+
+    drag_per_s: float
+    mass_error: float
+    clock_drift: float = 0.0
+
+
+#: The airframe of each preset (``--plant-drag`` and ``--mass-error`` defaults), fitted on the recorded
+#: real flights (docs/robust.md).  Drag by :func:`gcs.control.identification.fit_translational_drag` on the
+#: recorded ground-station flights (tests/data/drag_flights.npz): ardupilot 0.255 1/s (ArduPilot's SITL
+#: multicopter frame has momentum drag, libraries/SITL/SIM_Motor.cpp, linear in the airspeed: 0.245 1/s at
+#: hover from its formula), px4 0.957 1/s (PX4 SIH's D = -SIH_KDV v, SIH_KDV = 1 N s/m on SIH_MASS = 1 kg:
+#: 1.0 1/s; src/modules/simulation/simulator_sih/sih.cpp).  Hover: the identification flights' thrust fit
+#: (docs/identification.md) against the hover thrust the vehicle reported: ArduCopter hovered at 0.369 while
+#: its MOT_THST_HOVER said 0.39 (0.369 / 0.39 - 1 = -0.054), PX4 at 0.496 with MPC_THR_HOVER 0.5 (-0.008).
+#: Clock: PX4's SITL stamps ran 1.7 % slow against the ground's clock in every recorded PX4 flight (a line
+#: through time_boot_ms against the arrival times: slope 1.0173 of arrival per stamp, tests/data/drag_flights.npz);
+#: ArduCopter's kept the ground's rate (1.0001).
+AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008, 1.0 / 1.0173 - 1.0)}
+#: The presets' drag alone (what the ground's --robust prior must equal; tests/test_robust.py).
+AIRFRAME_DRAG_PER_S = {name: a.drag_per_s for name, a in AIRFRAMES.items()}
