@@ -78,6 +78,11 @@ class Condition:
         Telemetry delay [s].
     jitter, mass_error, noise_pos : float
         As ``gcs simulate --jitter``, ``--mass-error``, ``--noise-pos``.
+    noise_vel : float
+        As ``gcs simulate --noise-vel`` [m/s].
+    measurement : tuple of (str, float) pairs, or None
+        The vehicle's measurement model (``gcs simulate --measurement-model gps``, docs/measurement-model.md)
+        with these parameter overrides by SITL name; None: the true state (plus the white noise).
     attitude_response : str
         ``paper``, ``ardupilot`` or ``px4`` (the vehicle's attitude response).
     control_rate_hz : float
@@ -94,9 +99,20 @@ class Condition:
     jitter: float = 0.0
     mass_error: float = 0.0
     noise_pos: float = 0.0
+    noise_vel: float = 0.0
+    measurement: tuple[tuple[str, float], ...] | None = None
     attitude_response: str = "paper"
     control_rate_hz: float = 1000.0
     realtime: bool = False
+
+    @property
+    def measurement_params(self):  # noqa: ANN201 - sitl_vehicle.sensors.MeasurementParams or None
+        """The measurement model's settings (None: the true state)."""
+        if self.measurement is None:
+            return None
+        from sitl_vehicle.paramtable import measurement_params
+
+        return measurement_params(self.measurement)
 
     @property
     def true_uplink(self) -> float:
@@ -125,15 +141,47 @@ _CONDITION_LIST = (
     Condition("ardupilot-mass8", "ArduPilot response + 8 % hover-thrust error, 100 Hz",
               attitude_response="ardupilot", mass_error=0.08, control_rate_hz=100.0),
 )
-#: Every condition by name, in table order.
+#: The noise study (``gcs compare --study noise``, docs/measurement-model.md): white position noise, a
+#: random walk, velocity noise and the GPS + IMU + estimator model; ``realtime`` marks its real-time subset.
+NOISE_STUDY = (
+    Condition("pos-0", "no noise", realtime=True),
+    Condition("pos-0.5mm", "white position noise 0.5 mm", noise_pos=0.0005, realtime=True),
+    Condition("pos-1mm", "white position noise 1 mm", noise_pos=0.001),
+    Condition("pos-3mm", "white position noise 3 mm", noise_pos=0.003),
+    Condition("pos-10mm", "white position noise 10 mm", noise_pos=0.01),
+    Condition("pos-0.5mm-100Hz", "white position noise 0.5 mm, ground loop 100 Hz (as in real time)",
+              noise_pos=0.0005, control_rate_hz=100.0),
+    Condition("pos-3mm-100Hz", "white position noise 3 mm, ground loop 100 Hz", noise_pos=0.003,
+              control_rate_hz=100.0),
+    Condition("vel-10mm-s", "white velocity noise 10 mm/s", noise_vel=0.01),
+    Condition("walk", "GPS random walk 5 mm/sqrt(s) through the estimator (delay matched), nothing else",
+              measurement=(("SIM_GPS1_DRIFT", 0.005), ("SIM_GPS1_QUANT", 0.0), ("SIM_ACC1_RND", 0.0),
+                           ("SIM_GYR1_RND", 0.0), ("SIM_ATT_RND", 0.0), ("GPS1_DELAY_MS", 100.0))),
+    Condition("estimator", "GPS 5 Hz + IMU + estimator, defaults (as ArduCopter's SITL)",
+              measurement=(), realtime=True),
+    Condition("estimator-matched", "the same, the estimator's GPS delay matched (GPS1_DELAY_MS = SIM_GPS1_LAG_MS)",
+              measurement=(("GPS1_DELAY_MS", 100.0),)),
+)
+#: Every condition of the robustness comparison by name, in table order.
 CONDITIONS: dict[str, Condition] = {c.name: c for c in _CONDITION_LIST}
-#: Schemes in column order.
+#: Every condition of every study by name.
+ALL_CONDITIONS: dict[str, Condition] = {c.name: c for c in (*_CONDITION_LIST, *NOISE_STUDY)}
+#: Studies ``--study`` selects: name -> (conditions, default schemes).
+STUDIES: dict[str, tuple[tuple[Condition, ...], tuple[str, ...]]] = {
+    "robustness": (_CONDITION_LIST, ("paper", "extended", "fsa", "none")),
+    "noise": (NOISE_STUDY, ("paper", "fsa", "robust")),
+}
+#: Schemes of the robustness comparison, in column order.
 COMPARE_SCHEMES = ("paper", "extended", "fsa", "none")
+#: Every scheme ``--schemes`` accepts: those, and ``robust`` (the paper's scheme with ``--robust``,
+#: docs/robust.md: for the emulated vehicle of the condition's attitude response).
+ALL_SCHEMES = (*COMPARE_SCHEMES, "robust")
 SCHEME_LABELS = {
     "paper": "paper (as published)",
     "extended": "paper + additions",
     "fsa": "fsa (open loop)",
     "none": "no prediction",
+    "robust": "paper --robust",
 }
 
 #: Columns of compare.csv.
@@ -147,6 +195,8 @@ FIELDS = (
     "jitter_s",
     "mass_error",
     "noise_pos_m",
+    "noise_vel_m_s",
+    "measurement",
     "attitude_response",
     "control_rate_hz",
     "duration_s",
@@ -177,8 +227,13 @@ FIELDS = (
 # ------------------------------------------------------------------ configurations
 def controller_for(condition: Condition, scheme: str, yaw_mode: str = "paper") -> ControllerConfig:
     """The ground's configuration of one scheme under one condition."""
-    if scheme not in COMPARE_SCHEMES:
-        raise ConfigError(f"unknown scheme {scheme!r}; choose from {', '.join(COMPARE_SCHEMES)}")
+    if scheme not in ALL_SCHEMES:
+        raise ConfigError(f"unknown scheme {scheme!r}; choose from {', '.join(ALL_SCHEMES)}")
+    if scheme == "robust":
+        from gcs.control.robust import robust_controller, vehicle_model_for
+
+        return robust_controller(ControllerConfig(scheme="paper", tau=condition.tau, yaw_mode=yaw_mode),
+                                 vehicle_model_for(condition.attitude_response))
     if scheme == "extended":
         return ControllerConfig(
             scheme="paper",
@@ -204,7 +259,9 @@ def simulation_for(condition: Condition, scheme: str, duration_s: float):  # noq
         jitter_s=condition.jitter,
         mass_error=condition.mass_error,
         noise_pos_m=condition.noise_pos,
-        measure_delay=scheme == "extended",
+        noise_vel_m_s=condition.noise_vel,
+        measurement=condition.measurement_params,
+        measure_delay=scheme in ("extended", "robust"),
         attitude_tc_s=condition.attitude_tc_s,
         # as gcs fly does (only matters with a downlink delay; left at the default otherwise so that
         # the compiled twin, which models the default, can run it)
@@ -283,6 +340,9 @@ def _base_row(condition: Condition, scheme: str, duration_s: float, mode: str, c
         "jitter_s": condition.jitter,
         "mass_error": condition.mass_error,
         "noise_pos_m": condition.noise_pos,
+        "noise_vel_m_s": condition.noise_vel,
+        "measurement": "" if condition.measurement is None else
+        "gps" + "".join(f" {k}={v:g}" for k, v in condition.measurement),
         "attitude_response": condition.attitude_response,
         "control_rate_hz": control_rate_hz,
         "duration_s": duration_s,
@@ -297,7 +357,7 @@ def run_offline(condition_name: str, scheme: str, duration_s: float, engine: str
     """One offline run; returns its table row (worker function: arguments are plain values)."""
     from gcs.report.metrics import COLUMNS
 
-    condition = CONDITIONS[condition_name]
+    condition = ALL_CONDITIONS[condition_name]
     config = simulation_for(condition, scheme, duration_s)
     simulate, used = _engine(config, engine)
     wall0 = time.perf_counter()
@@ -378,6 +438,12 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
         argv += ["--mass-error", f"{condition.mass_error:g}"]
     if condition.noise_pos:
         argv += ["--noise-pos", f"{condition.noise_pos:g}"]
+    if condition.noise_vel:
+        argv += ["--sitl-param", f"SIM_NOISE_VEL={condition.noise_vel:g}"]
+    if condition.measurement is not None:
+        argv += ["--measurement-model", "gps"]
+        for k, v in condition.measurement:
+            argv += ["--measurement-param", f"{k}={v:g}"]
     if condition.attitude_response != "paper":
         # the condition's first-order lag (attitude_tc_s), as the offline half models it
         response = condition.attitude_response
@@ -387,18 +453,20 @@ def demo_argv(condition: Condition, scheme: str, duration_s: float, out: Path) -
         argv += ["--estimate-bias", "--measure-delay", "--measurement-filter", f"{EXTENDED_FILTER_HZ:g}"]
         if ctrl.attitude_lag_s > 0:
             argv += ["--attitude-lag", f"{ctrl.attitude_lag_s:g}"]
+    if scheme == "robust":
+        argv.append("--robust")
     return argv
 
 
 def run_realtime(condition_name: str, scheme: str, duration_s: float, out: Path,
                  timeout_s: float | None = None) -> dict[str, Any]:
     """Fly one (condition, scheme) pair through the three processes; returns its table row."""
-    condition = CONDITIONS[condition_name]
+    condition = ALL_CONDITIONS[condition_name]
     run_dir = out / "realtime" / condition.name / scheme
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = demo_argv(condition, scheme, duration_s, run_dir)
     ctrl = controller_for(condition, scheme, yaw_mode="desired")
-    row = _base_row(condition, scheme, duration_s, "realtime", ctrl, scheme == "extended", 100.0)
+    row = _base_row(condition, scheme, duration_s, "realtime", ctrl, scheme in ("extended", "robust"), 100.0)
     wall0 = time.perf_counter()
     timeout = timeout_s if timeout_s is not None else duration_s + 120.0
     try:
@@ -488,7 +556,7 @@ def _cell(row: dict[str, Any] | None, key: str = "rms_position_error_m") -> str:
 def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str:
     """The comparison as Markdown: rows = conditions, columns = schemes."""
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
-    schemes = [s for s in COMPARE_SCHEMES if any(r["scheme"] == s for r in rows)]
+    schemes = [s for s in ALL_SCHEMES if any(r["scheme"] == s for r in rows)]
     cell = {(r["condition"], r["scheme"]): r for r in rows}
     duration = rows[0]["duration_s"] if rows else 0.0
     window_end = min(45.0, duration)
@@ -501,10 +569,10 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
         "|---|" + "---|" * len(schemes),
     ]
     for c in conditions:
-        label = CONDITIONS[c].label if c in CONDITIONS else c
+        label = ALL_CONDITIONS[c].label if c in ALL_CONDITIONS else c
         lines.append(f"| {label} | " + " | ".join(_cell(cell.get((c, s))) for s in schemes) + " |")
     if mode == "offline":
-        split = [c for c in conditions if CONDITIONS[c].downlink > 0]
+        split = [c for c in conditions if ALL_CONDITIONS[c].downlink > 0]
         if split:
             lines += [
                 "",
@@ -523,13 +591,13 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
                     if r is not None and r.get("bounded") and r.get("ground_clock_shift_s") is not None:
                         text += f" (early {r['ground_clock_shift_s']:.3f} s)"
                     cells.append(text)
-                lines.append(f"| {CONDITIONS[c].label} | " + " | ".join(cells) + " |")
+                lines.append(f"| {ALL_CONDITIONS[c].label} | " + " | ".join(cells) + " |")
         offsets = [r for r in rows if r["scheme"] == "paper" and r.get("mass_error") and r.get("bounded")]
         if offsets:
             lines += ["", "Steady offset of the paper's scheme (mean error over the window, x / y / z) [mm]:", ""]
             for r in offsets:
                 lines.append(
-                    f"- {CONDITIONS[r['condition']].label}: {r['mean_error_x_m'] * 1000:.2f} / "
+                    f"- {ALL_CONDITIONS[r['condition']].label}: {r['mean_error_x_m'] * 1000:.2f} / "
                     f"{r['mean_error_y_m'] * 1000:.2f} / {r['mean_error_z_m'] * 1000:.2f}"
                 )
     noisy = sorted({r["noise_pos_m"] for r in rows if r.get("noise_pos_m")})
@@ -537,12 +605,17 @@ def markdown_table(rows: Sequence[dict[str, Any]], mode: str = "offline") -> str
         floor = ", ".join(f"{math.sqrt(3) * n * 1000:.1g} mm" for n in noisy)
         lines += ["", "Real-time errors are computed from the telemetry, noise included: position noise of "
                   f"{', '.join(f'{n * 100:g} cm' for n in noisy)} per axis alone gives {floor} RMS."]
-    lines += [
-        "",
-        f"`paper + additions` = `--estimate-bias --measure-delay --measurement-filter {EXTENDED_FILTER_HZ:g}` "
-        "(+ `--attitude-lag 0.15` with the ArduPilot response).  The ground time-stamps telemetry by its "
-        "arrival, as `gcs fly` does.",
-    ]
+    if "extended" in schemes:
+        lines += [
+            "",
+            f"`paper + additions` = `--estimate-bias --measure-delay --measurement-filter {EXTENDED_FILTER_HZ:g}` "
+            "(+ `--attitude-lag 0.15` with the ArduPilot response).  The ground time-stamps telemetry by its "
+            "arrival, as `gcs fly` does.",
+        ]
+    if any(r.get("measurement") for r in rows):
+        lines += ["", "With the measurement model the errors are against the vehicle's true position (offline)"
+                  if mode == "offline" else "With the measurement model the errors are against what the "
+                  "vehicle reported (its estimator's LOCAL_POSITION_NED: the ground station has nothing else)"]
     return "\n".join(lines) + "\n"
 
 
@@ -563,7 +636,7 @@ def plot(rows: Sequence[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
-    schemes = [s for s in COMPARE_SCHEMES if any(r["scheme"] == s for r in rows)]
+    schemes = [s for s in ALL_SCHEMES if any(r["scheme"] == s for r in rows)]
     cell = {(r["condition"], r["scheme"]): r for r in rows}
     finite = [r[k] * 1000 for r in rows for k in ("rms_position_error_m", "rms_observed_error_m")
               if r.get("bounded") and r.get(k) and math.isfinite(r[k])]
@@ -624,7 +697,7 @@ def write_outputs(rows: Sequence[dict[str, Any]], out: Path, mode: str, command:
     write_json(out / f"{stem}.json", {
         "mode": mode,
         "command": command,
-        "conditions": {c: asdict(CONDITIONS[c]) for c in dict.fromkeys(r["condition"] for r in rows)},
+        "conditions": {c: asdict(ALL_CONDITIONS[c]) for c in dict.fromkeys(r["condition"] for r in rows)},
         "extended": {"estimate_bias": True, "measure_delay": True, "measurement_filter_hz": EXTENDED_FILTER_HZ,
                      "attitude_lag_s": "the attitude response's time constant"},
         "rows": list(rows),
@@ -664,12 +737,18 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "compare.json and compare.png.  Conditions: "
         + "; ".join(f"{c.name}: {c.label}" for c in _CONDITION_LIST) + ".",
     )
+    p.add_argument("--study", choices=tuple(STUDIES), default="robustness",
+                   help="robustness (the conditions above) or noise (white position noise 0 to 10 mm, velocity "
+                   "noise, a GPS random walk and the GPS + IMU + estimator model: "
+                   + "; ".join(f"{c.name}: {c.label}" for c in NOISE_STUDY)
+                   + "; schemes paper,fsa,robust; docs/measurement-model.md) (default robustness)")
     p.add_argument("--duration", type=positive_float, default=50.0, help="mission length [s] (default 50)")
     p.add_argument("--out", metavar="DIR", default="runs/compare", help="output directory (default runs/compare)")
     p.add_argument("--conditions", default=None,
                    help="comma-separated conditions (default: all offline; nominal,mass+20,updown,ardupilot "
                    "with --realtime)")
-    p.add_argument("--schemes", default=None, help=f"comma-separated schemes (default {','.join(COMPARE_SCHEMES)})")
+    p.add_argument("--schemes", default=None, help=f"comma-separated schemes: {', '.join(ALL_SCHEMES)} "
+                   f"(default {','.join(COMPARE_SCHEMES)}; with --study noise paper,fsa,robust)")
     p.add_argument("--jobs", type=int, default=2, help="offline worker processes (default 2)")
     p.add_argument("--engine", choices=("auto", "fast", "reference"), default="auto",
                    help="offline engine: auto (compiled twin where it models the run, else the reference "
@@ -682,14 +761,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """``gcs compare``."""
-    default_conditions = [c.name for c in _CONDITION_LIST if c.realtime] if args.realtime else list(CONDITIONS)
-    conditions = _names(args.conditions, list(CONDITIONS), "conditions") if args.conditions else default_conditions
-    schemes = _names(args.schemes, COMPARE_SCHEMES, "schemes")
+    study, study_schemes = STUDIES[getattr(args, "study", "robustness")]
+    names = [c.name for c in study]
+    default_conditions = [c.name for c in study if c.realtime] if args.realtime else names
+    conditions = _names(args.conditions, names, "conditions") if args.conditions else default_conditions
+    schemes = _names(args.schemes or ",".join(study_schemes), ALL_SCHEMES, "schemes")
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     for c in conditions:  # refuse unstable configurations before anything runs
         for s in schemes:
-            controller_for(CONDITIONS[c], s)
+            controller_for(ALL_CONDITIONS[c], s)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = [(c, s) for c in conditions for s in schemes]
