@@ -28,5 +28,5 @@ def flight_commands(config: SimulationConfig) -> np.ndarray:
         if i % loop.every == 0:
             loop.ground_tick(t)
         loop.deliver(t)
-        loop.vehicle_step()
+        loop.vehicle_step(t)
     return np.array(sent)
