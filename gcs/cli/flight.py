@@ -90,6 +90,9 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
 
     add_measurement_options(demo)
     demo.add_argument("--seed", type=int, default=0, help="seed of the link's and the SITL's randomness")
+    from gcs.cli.options import add_onboard_reference_options
+
+    add_onboard_reference_options(demo)  # the SITL's eq. (3) references (docs/noise.md)
     demo.add_argument(
         "--attitude-response",
         choices=("paper", "ardupilot", "ardupilot-first-order", "px4", "px4-first-order"),
