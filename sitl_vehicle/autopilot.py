@@ -705,7 +705,10 @@ class Autopilot:
         ff = ref.rates if demand.body_rates is not None and demand.hold_xy is None and not demand.rate_only else None
         ref.target = AttitudeTarget(a, pt, yw, ff, nu_z)
         # the autopilot's own attitude response ahead of eq. (3) (ATC_INPUT_TC; 0 = the paper's loop)
-        shaped = eq3_reference(ref, self.shaping, self.dt)  # command filter (docs/noise.md), response stage
+        if demand.rate_only:  # the rates are the demand's own and the angles their integral: nothing to filter
+            shaped = self.shaping.apply(self.dt, ref)
+        else:
+            shaped = eq3_reference(ref, self.shaping, self.dt)  # command filter (docs/noise.md), response stage
         return onboard_control(s, shaped, b, self.gains)
 
     def _hold_attitude(self, hold_xy: tuple[float, float], nu_z: float) -> None:
