@@ -269,6 +269,10 @@ def _vehicle_child(args: argparse.Namespace, out: Path, vehicle_port: int, vehic
         vehicle_argv += ["--param", param]
     if getattr(args, "plant_drag", None) is not None:
         vehicle_argv += ["--drag", str(args.plant_drag)]
+    if args.onboard_reference is not None:
+        vehicle_argv += ["--onboard-reference", args.onboard_reference]
+    if args.reference_omega is not None:
+        vehicle_argv += ["--reference-omega", str(args.reference_omega)]
     for param in args.sitl_param:
         vehicle_argv += ["--param", param]
     if args.realtime:
@@ -465,6 +469,8 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
             "measurement_param": args.measurement_param,
             "drag_per_s": args.plant_drag,
             "autopilot": args.autopilot,
+            "onboard_reference": args.onboard_reference,
+            "reference_omega": args.reference_omega,
         }
         summary.update(_offline_side_by_side(config, out, plant))
         summary["plant"] = plant
@@ -491,7 +497,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     from gcs.report.metrics import COLUMNS
     from gcs.report.results import write_json, write_series
     from gcs.sim.offline import SimulationConfig, config_summary, simulate
-    from sitl_vehicle.params import VehicleParams
+    from sitl_vehicle.params import OnboardGains, VehicleParams
     from sitl_vehicle.response import AIRFRAMES, ATTITUDE_RESPONSE_MODELS, Airframe
 
     response = plant.get("attitude_response", "paper")
@@ -502,6 +508,8 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
     controller = config.controller
     if config.robust:  # as the flight does once it knows the autopilot (gcs.flight.mission)
         controller = robust_controller(controller, vehicle_model_for(plant.get("autopilot", "ardupilot")))
+    onboard = {k: v for k, v in (("reference", plant.get("onboard_reference")),
+                                 ("reference_omega_rad_s", plant.get("reference_omega"))) if v is not None}
     sim_config = SimulationConfig(
         controller=controller,
         vehicle=VehicleParams(drag_per_s=airframe.drag_per_s if drag is None else drag),
@@ -515,6 +523,7 @@ def _offline_side_by_side(config: FlightConfig, out: Path, plant: dict) -> dict:
         measure_delay=config.measure_delay or config.robust,
         attitude_tc_s=model.input_tc_s if model.first_order else 0.0,
         attitude_model=None if model.first_order else model,
+        onboard=OnboardGains(**onboard),
         failure_criterion=config.failure_criterion,
         measurement=measurement_config(plant.get("measurement_model"), plant.get("measurement_param")),
     )
