@@ -150,6 +150,8 @@ def check_options(args: argparse.Namespace, config: FlightConfig) -> None:
         refused.append("--measurement-model/--measurement-param (ArduCopter has its own sensors and EKF)")
     if getattr(args, "plant_drag", None) is not None:
         refused.append("--plant-drag")
+    if getattr(args, "onboard_reference", None) is not None or getattr(args, "reference_omega", None) is not None:
+        refused.append("--onboard-reference/--reference-omega")
     if config.signing_key is not None:
         refused.append("signing (--signing-key-file / MAVLINK_SIGNING_KEY: the demo does not set up ArduCopter's "
                        "signing)")
