@@ -394,7 +394,7 @@ def test_the_compiled_leaves_give_the_python_numbers():
 
     def law_dot(d, ap, corr, b, c, bias):
         return law_derivative(d[0], d[1], d[2], d[3], ap, corr[0], corr[1], corr[2], corr[3], corr[4], corr[5],
-                              corr[6], b, c, 9.81, True, bias)
+                              corr[6], b, c, 9.81, True, bias, (0.01, 0.0, -0.02, 0.03), 0.3)
 
     def onboard(s, ang, rat, acc, body, gains, paper):
         return attitude_law(s, ang, rat, acc, -0.3, 0.2, paper, body, gains)

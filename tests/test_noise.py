@@ -176,7 +176,7 @@ def test_law_derivative_is_the_derivative_of_the_law_along_eq7(t0):
     h = 1e-5
     plus, minus = law(t0 + h, _law_along_eq7(h, ap0, inj, k, u)), law(t0 - h, _law_along_eq7(-h, ap0, inj, k, u))
     dot = law_derivative(d[0], d[1], d[2], d[3], ap0, k1e_z, k1e_psi, k3e_x, k3e_y, k[2] * inj[2], k[6] * inj[6],
-                         k[7] * inj[7], b, c, 9.81, False, (0.0,) * 4)
+                         k[7] * inj[7], b, c, 9.81, False, (0.0,) * 4, (0.0,) * 4, 0.0)
     for j, idx in ((0, 0), (1, 2), (2, 3)):  # nu_z', u2x', u2y'
         fd = (plus[idx] - minus[idx]) / (2.0 * h)
         assert dot[j] == pytest.approx(fd, rel=1e-5, abs=1e-8), j

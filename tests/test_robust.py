@@ -196,3 +196,44 @@ def test_robust_through_the_three_processes(tmp_path: Path, autopilot: str, rms_
     assert summary["rms_position_error_m"] < rms_mm * 1e-3, summary["rms_position_error_m"]
     assert summary["max_tilt_deg"] < tilt_deg
     assert summary["drag_estimate_per_s"] == pytest.approx(response.AIRFRAMES[autopilot].drag_per_s, abs=0.3)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("t0", [9.0, 23.7])
+def test_law_derivative_carries_the_moving_bias_and_drag(t0):
+    """With the bias state and the drag model the law's offsets (bias - c v_p) move: law_derivative's
+    nu_z', u2' against a central difference of eq. (15) on a_p and the bias moving by eq. (7) with both."""
+    from gcs.control.backstepping import BacksteppingGains, law_derivative, smooth_backstepping
+    from gcs.control.stability import default_bias_gain, paper_predictor_gain
+    from gcs.control.trajectory import LemniscateMission
+
+    mission, tau, drag = LemniscateMission(), 0.1, 0.4
+    k = (paper_predictor_gain(tau),) * 8
+    lg = tuple(default_bias_gain(v) for v in (k[2], k[3], k[6], k[7]))
+    b, c = BacksteppingGains().b, BacksteppingGains().c
+    d = mission.derivatives(t0 + tau, order=3)
+    ap0 = (d[0][2] + 0.03, d[0][3] + 0.2, 0.0, 0.1, d[0][0] - 0.04, d[0][1] + 0.02, d[1][0] + 0.03, d[1][1] - 0.06)
+    inj = (0.002, -0.01, 0.003, 0.004, -0.001, 0.002, -0.005, 0.004)
+    bias0 = (0.05, 0.01, -0.03, 0.02)
+    kc = (k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5])
+
+    def law(t, ap, bias):
+        dd = mission.derivatives(t + tau, order=2)
+        return smooth_backstepping(dd[0], dd[1], dd[2], ap, *kc, b, c, 9.81, True,
+                                   drag_compensated_bias(bias, ap, drag))
+
+    out = law(t0, ap0, bias0)
+    u = (out[0], out[1], out[2], out[3])
+    h = 1e-5
+
+    def moved(step):
+        ap, bias, _ = predictor_step(ap0, inj, bias0, *u, 0.0, 0.0, k, 0.0, 9.81, step, True, lg, drag)
+        return law(t0 + step, ap, bias)
+
+    plus, minus = moved(h), moved(-h)
+    bias_dot = (lg[0] * inj[2], lg[1] * inj[3], lg[2] * inj[6], lg[3] * inj[7])
+    dot = law_derivative(d[0], d[1], d[2], d[3], ap0, *kc, k[2] * inj[2], k[6] * inj[6], k[7] * inj[7], b, c, 9.81,
+                         True, drag_compensated_bias(bias0, ap0, drag), bias_dot, drag)
+    for j, idx in ((0, 0), (1, 2), (2, 3)):  # nu_z', u2x', u2y'
+        fd = (plus[idx] - minus[idx]) / (2.0 * h)
+        assert dot[j] == pytest.approx(fd, rel=1e-5, abs=1e-8), (j, dot[j], fd)

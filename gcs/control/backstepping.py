@@ -153,7 +153,8 @@ def smooth_backstepping(d0, d1, d2, ap, k1e_z: float, k1e_psi: float, k3e_x: flo
 
 
 def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: float, k3e_y: float,
-                   k2e_z: float, k4e_x: float, k4e_y: float, b, c, gravity: float, has_bias: bool, bias) -> tuple:
+                   k2e_z: float, k4e_x: float, k4e_y: float, b, c, gravity: float, has_bias: bool, bias,
+                   bias_dot, drag_per_s: float) -> tuple:
     """d/dt of the law (15)'s nu_z and u2 along eq. (7), injection held (leaf function: numba-compilable).
 
     The chain rule through eq. (15), one order beyond u_a', u_b' (per channel, th = tanh(c e),
@@ -184,7 +185,13 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
     b, c : indexable of 8 floats
     gravity : float
     has_bias, bias :
-        As in :func:`smooth_backstepping` (the bias is a constant).
+        As in :func:`smooth_backstepping`: the offsets the law cancels (the estimated bias, and with the
+        drag model of docs/paper-notes.md B6 the drag at a_p, bias - c v_p).
+    bias_dot : indexable of 4 floats
+        d/dt of the estimated bias (l e_p(t - tau) of the bias state; zeros for a constant bias).
+    drag_per_s : float
+        c of the drag model (0: none); the offsets' derivative is then bias_dot - c a_p' on the
+        velocity rows, with a_p' = w + K2 e_p2 on z and v + K4 e_p4 on (x, y).
 
     Returns
     -------
@@ -205,6 +212,11 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
     scale = 1.0 - bias[0] / gravity if has_bias else 1.0
     nu_z = (w - bias[0]) / scale if has_bias else w
     nu_z_dot = w_dot / scale
+    if has_bias:  # the offsets move too: the bias state's rate and the drag on the moving a_p (B6)
+        off_dot = bias_dot[0] - drag_per_s * dz_dot
+        nu_z_dot = (w_dot - off_dot) / scale + (w - bias[0]) * off_dot / (gravity * scale * scale)
+    else:
+        off_dot = 0.0
     if nu_z > gravity - ASSUMPTION5_MARGIN_M_S2:  # limited: constant
         nu_z = gravity - ASSUMPTION5_MARGIN_M_S2
         nu_z_dot = 0.0
@@ -214,6 +226,8 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
     v1, v1_dot = _horizontal_derivative(d0[1], d1[1], d2[1], d3[1], ap[5], ap[7], k3e_y, k4e_y, b[5], c[5], b[7],
                                         c[7])
     if has_bias:
+        v0_dot = v0_dot - (bias_dot[2] - drag_per_s * (v0 + k4e_x))  # a_p4' = v + K4 e_p4 before the offset
+        v1_dot = v1_dot - (bias_dot[3] - drag_per_s * (v1 + k4e_y))
         v0 = v0 - bias[2]
         v1 = v1 - bias[3]
     # --- u2 = (nu_z - g)^-1 G(psi_p1) v, eq. (15) last row
@@ -224,7 +238,7 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
     dgx = (-sn * v0 + cs * v1) * psi_dot + cs * v0_dot + sn * v1_dot  # d/dt (G(psi) v)
     dgy = (cs * v0 + sn * v1) * psi_dot + sn * v0_dot - cs * v1_dot
     den = (nu_z - gravity) * scale
-    den_dot = nu_z_dot * scale
+    den_dot = nu_z_dot * scale - (nu_z - gravity) * off_dot / gravity
     if den > -ASSUMPTION5_MARGIN_M_S2:  # limited to -margin: constant
         den = -ASSUMPTION5_MARGIN_M_S2
         den_dot = 0.0
@@ -259,6 +273,8 @@ def backstepping_control(
     gravity: float = GRAVITY_M_S2,
     bias: Sequence[float] | None = None,
     accel_corrections: Sequence[float] | None = None,
+    bias_dot: Sequence[float] | None = None,
+    drag_per_s: float = 0.0,
 ) -> ControlOutput:
     """Evaluate the control law (15) (:func:`smooth_backstepping` with dataclasses).
 
@@ -285,6 +301,10 @@ def backstepping_control(
         K2 e_p2(t - tau) on z and K4 e_p4(t - tau) on (x, y) (zeros without a predictor).  When
         ``desired`` holds a third derivative (four rows), ``u2_dot`` and ``nu_z_dot`` are
         :func:`law_derivative`'s; otherwise zeros.
+    bias_dot : sequence of 4 floats, optional
+        d/dt of the estimated bias (for ``u2_dot``; zeros: constant).
+    drag_per_s : float
+        c of the drag model whose drag at a_p is in ``bias`` (docs/paper-notes.md B6; for ``u2_dot``).
 
     Returns
     -------
@@ -297,7 +317,8 @@ def backstepping_control(
         acc = (0.0, 0.0, 0.0) if accel_corrections is None else accel_corrections
         dot = law_derivative(desired[0], desired[1], desired[2], desired[3], predicted_state, k1e_z, k1e_psi,
                              k3e_x, k3e_y, acc[0], acc[1], acc[2], gains.b, gains.c, gravity, bias is not None,
-                             _NO_BIAS if bias is None else bias)
+                             _NO_BIAS if bias is None else bias, _NO_BIAS if bias_dot is None else bias_dot,
+                             drag_per_s)
     else:
         dot = (0.0, 0.0, 0.0, 0.0)
     return ControlOutput(

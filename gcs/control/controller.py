@@ -165,6 +165,18 @@ class ControllerConfig:
         return round_trip_s + self.vehicle_latency_s
 
     @property
+    def sends_analytic_rates(self) -> bool:
+        """The rate feed-forward is the law's analytic derivative (docs/noise.md): the paper's predictor alone.
+
+        With the bias state or the drag model the injected error moves the law's offsets and its state
+        by more than eq. (7) with the injection held says, and an autopilot that integrates the rate it
+        is sent (ArduCopter's input shaping) drifts off the angle: on the calibrated ArduPilot emulator
+        ``--estimate-bias --measure-delay`` went from 8.9 mm with the backward difference to 1.0 m with
+        the analytic rate.  There the rate stays the backward difference of the angles sent.
+        """
+        return self.uses_predictor and not self.estimate_bias and not self.models_drag
+
+    @property
     def resolved_drag_gain(self) -> float:
         """gamma of the online drag estimate (0: c fixed, or no predictor)."""
         if not (self.estimate_drag and self.uses_predictor):
@@ -345,10 +357,13 @@ class GroundController:
         # a_d(t) = s_d(t + tau); the third derivative for the law's own derivative (the rate feed-forward)
         desired = self.mission.derivatives(t + horizon, order=3)
         bias = self.predictor.bias if self.predictor is not None and cfg.estimate_bias else None
+        bias_dot = self._bias_rate() if bias is not None else None
+        drag = 0.0
         if self.predictor is not None and cfg.models_drag:  # beyond the paper (B6): cancel the drag too
-            bias = drag_compensated_bias(bias or (0.0,) * 4, fed, self.predictor.drag_per_s)
+            drag = self.predictor.drag_per_s
+            bias = drag_compensated_bias(bias or (0.0,) * 4, fed, drag)
         control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias,
-                                       self._accel_corrections())
+                                       self._accel_corrections(), bias_dot, drag)
         if control.assumption5_violated:
             self.assumption5_count += 1
         command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)
@@ -368,6 +383,14 @@ class GroundController:
             thrust_limited=thrust_lim,
         )
 
+    def _bias_rate(self) -> tuple[float, float, float, float]:
+        """d/dt of the bias estimate: l e_p(t - tau) on the velocity rows (docs/paper-notes.md B2)."""
+        predictor = self.predictor
+        if predictor is None or predictor.bias_gains is None:
+            return (0.0, 0.0, 0.0, 0.0)
+        lg, e = predictor.bias_gains, predictor.injection
+        return (lg[0] * e[2], lg[1] * e[3], lg[2] * e[6], lg[3] * e[7])
+
     def _accel_corrections(self) -> tuple[float, float, float]:
         """K2 e_p2(t - tau) on z and K4 e_p4(t - tau) on (x, y): eq. (7)'s terms in a_p2', a_p4' (0 without it)."""
         if self.predictor is None:
@@ -384,7 +407,7 @@ class GroundController:
          law_pitch) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
-            last is not None, *(last or (0.0, 0.0)), cfg.uses_predictor and not cfg.models_drag)
+            last is not None, *(last or (0.0, 0.0)), cfg.sends_analytic_rates)
         if lead_s > 0.0:
             self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
@@ -434,8 +457,8 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     (docs/noise.md).  An axis held at the tilt limit has rate 0.
 
     The analytic rate is the derivative along eq. (7), which holds when the law is fed the eq. (7)
-    predictor (``analytic_rates``: the ``paper`` scheme, without the drag model of
-    docs/paper-notes.md B6).  Otherwise, and with the lead (a lag-aware predictor, ``lead_s`` > 0),
+    predictor alone (``analytic_rates``: :attr:`ControllerConfig.sends_analytic_rates`).  Otherwise, and
+    with the lead (a lag-aware predictor, ``lead_s`` > 0),
     the rate stays the backward difference of the commanded angles and the lead that of the law's
     angles: a measured or open-loop-predicted state does not move by eq. (7)'s a_p4' = v + K4 e_p4,
     nor does the lag-aware predictor's a_p4 (it follows the predicted lagging attitude), and a rate

@@ -585,13 +585,15 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             nu_psi = law[1]
             if law[12]:
                 a5_count += 1
+            bl = ground.bias_gains  # d/dt of the bias state, l e_p(t - tau) (as GroundController._bias_rate)
+            bias_dot = (bl[0] * inj[2], bl[1] * inj[3], bl[2] * inj[6], bl[3] * inj[7])
             law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
-                                     k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias)
+                                     k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias, bias_dot, 0.0)
             (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
              law_pitch) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
                                         ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
                                         has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch,
-                                        fed_mode == FED_PREDICTOR)
+                                        fed_mode == FED_PREDICTOR and not run.has_bias)  # sends_analytic_rates
             if ground.lead_s > 0.0:
                 has_law_angles = True
             if tilt_limited:
