@@ -237,3 +237,20 @@ def test_law_derivative_carries_the_moving_bias_and_drag(t0):
     for j, idx in ((0, 0), (1, 2), (2, 3)):  # nu_z', u2x', u2y'
         fd = (plus[idx] - minus[idx]) / (2.0 * h)
         assert dot[j] == pytest.approx(fd, rel=1e-5, abs=1e-8), (j, dot[j], fd)
+
+
+@pytest.mark.sim
+def test_robust_survives_white_position_noise_on_the_ardupilot_emulator():
+    """3 mm of white position noise per tick at the flight's 100 Hz: --robust's rate feed-forward (the analytic
+    rate plus a low-passed remainder of the difference) keeps it bounded and within a few millimetres; with the
+    backward difference alone the same flight failed (2.4 m RMS, 69 deg)."""
+    from gcs.cli import build_parser
+    from gcs.cli.options import simulation_config
+    from gcs.sim.offline import simulate
+
+    argv = ["simulate", "--attitude-response", "ardupilot", "--control-rate", "100", "--yaw-mode", "desired",
+            "--robust", "--noise-pos", "0.003"]
+    result = simulate(simulation_config(build_parser().parse_args(argv), {}))
+    assert result.metrics.bounded
+    assert result.metrics.rms_position_error_m < 5e-3
+    assert result.metrics.max_tilt_deg < 12.0

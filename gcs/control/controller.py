@@ -38,6 +38,8 @@ from gcs.control.stability import (
 from gcs.control.trajectory import LemniscateMission
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
+#: Cut-off of the low-pass on the backward difference's remainder over the analytic rate (drag model) [Hz].
+RATE_BLEND_HZ = 2.0
 YAW_MODES = ("paper", "desired")
 
 
@@ -267,6 +269,7 @@ class GroundController:
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
     _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
+    _rate_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -322,6 +325,7 @@ class GroundController:
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
         self._last_law_angles = None
+        self._rate_remainder = (0.0, 0.0)
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -383,6 +387,25 @@ class GroundController:
             thrust_limited=thrust_lim,
         )
 
+    def _blended_rates(self, dt: float, control: ControlOutput, diff_roll: float, diff_pitch: float,
+                       tilt_limited: bool) -> tuple[float, float]:
+        """The analytic rate plus a low-passed remainder of the backward difference (drag model, no lead).
+
+        The analytic rate misses the injected error's own motion; the backward difference carries it and
+        the noise.  Sent: analytic + LPF(difference - analytic), a first-order low-pass at RATE_BLEND_HZ,
+        so the slow part of the remainder stays and the noise above it is attenuated (docs/noise.md).
+        """
+        analytic = attitude_rates_from_inputs(control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1])
+        if tilt_limited or dt <= 0.0:
+            self._rate_remainder = (0.0, 0.0)
+            return diff_roll, diff_pitch
+        a = 1.0 - math.exp(-2.0 * math.pi * RATE_BLEND_HZ * dt)
+        r0, r1 = self._rate_remainder
+        r0 += a * ((diff_roll - analytic[0]) - r0)
+        r1 += a * ((diff_pitch - analytic[1]) - r1)
+        self._rate_remainder = (r0, r1)
+        return analytic[0] + r0, analytic[1] + r1
+
     def _bias_rate(self) -> tuple[float, float, float, float]:
         """d/dt of the bias estimate: l e_p(t - tau) on the velocity rows (docs/paper-notes.md B2)."""
         predictor = self.predictor
@@ -408,6 +431,8 @@ class GroundController:
             control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
             last is not None, *(last or (0.0, 0.0)), cfg.sends_analytic_rates)
+        if cfg.models_drag and lead_s == 0.0 and cfg.uses_predictor and RATE_BLEND_HZ > 0.0:
+            roll_rate, pitch_rate = self._blended_rates(dt, control, roll_rate, pitch_rate, tilt_limited)
         if lead_s > 0.0:
             self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
