@@ -38,7 +38,7 @@ from gcs.control.stability import (
 from gcs.control.trajectory import LemniscateMission
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
-#: Cut-off of the low-pass on the backward difference's remainder over the analytic rate (drag model) [Hz].
+#: Cut-off of the low-pass on the backward difference's remainder over the analytic rate (blend_rates) [Hz].
 RATE_BLEND_HZ = 2.0
 YAW_MODES = ("paper", "desired")
 
@@ -167,16 +167,16 @@ class ControllerConfig:
         return round_trip_s + self.vehicle_latency_s
 
     @property
-    def sends_analytic_rates(self) -> bool:
-        """The rate feed-forward is the law's analytic derivative (docs/noise.md): the paper's predictor alone.
+    def blends_rates(self) -> bool:
+        """The rate feed-forward is :func:`blend_rates`'s (the analytic rate plus a low-passed remainder).
 
-        With the bias state or the drag model the injected error moves the law's offsets and its state
-        by more than eq. (7) with the injection held says, and an autopilot that integrates the rate it
-        is sent (ArduCopter's input shaping) drifts off the angle: on the calibrated ArduPilot emulator
-        ``--estimate-bias --measure-delay`` went from 8.9 mm with the backward difference to 1.0 m with
-        the analytic rate.  There the rate stays the backward difference of the angles sent.
+        With the eq. (7) predictor and no lead of a modelled attitude lag.  Not the analytic rate alone:
+        on ArduPilot's own ArduCopter SITL (it integrates the rate it is sent) the paper's scheme
+        tracked at 68.8 mm with it against 62.4 mm with the backward difference, and with the bias
+        state the calibrated ArduPilot emulator went to 1.0 m (docs/noise.md).  Otherwise (``fsa``,
+        ``none``, ``ideal``, the lead) the backward difference of the angles sent.
         """
-        return self.uses_predictor and not self.estimate_bias and not self.models_drag
+        return self.uses_predictor and not (self.attitude_lag_s > 0.0)
 
     @property
     def resolved_drag_gain(self) -> float:
@@ -387,25 +387,6 @@ class GroundController:
             thrust_limited=thrust_lim,
         )
 
-    def _blended_rates(self, dt: float, control: ControlOutput, diff_roll: float, diff_pitch: float,
-                       tilt_limited: bool) -> tuple[float, float]:
-        """The analytic rate plus a low-passed remainder of the backward difference (drag model, no lead).
-
-        The analytic rate misses the injected error's own motion; the backward difference carries it and
-        the noise.  Sent: analytic + LPF(difference - analytic), a first-order low-pass at RATE_BLEND_HZ,
-        so the slow part of the remainder stays and the noise above it is attenuated (docs/noise.md).
-        """
-        analytic = attitude_rates_from_inputs(control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1])
-        if tilt_limited or dt <= 0.0:
-            self._rate_remainder = (0.0, 0.0)
-            return diff_roll, diff_pitch
-        a = 1.0 - math.exp(-2.0 * math.pi * RATE_BLEND_HZ * dt)
-        r0, r1 = self._rate_remainder
-        r0 += a * ((diff_roll - analytic[0]) - r0)
-        r1 += a * ((diff_pitch - analytic[1]) - r1)
-        self._rate_remainder = (r0, r1)
-        return analytic[0] + r0, analytic[1] + r1
-
     def _bias_rate(self) -> tuple[float, float, float, float]:
         """d/dt of the bias estimate: l e_p(t - tau) on the velocity rows (docs/paper-notes.md B2)."""
         predictor = self.predictor
@@ -430,9 +411,12 @@ class GroundController:
          law_pitch) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
-            last is not None, *(last or (0.0, 0.0)), cfg.sends_analytic_rates)
-        if cfg.models_drag and lead_s == 0.0 and cfg.uses_predictor and RATE_BLEND_HZ > 0.0:
-            roll_rate, pitch_rate = self._blended_rates(dt, control, roll_rate, pitch_rate, tilt_limited)
+            last is not None, *(last or (0.0, 0.0)), False)  # the backward difference ...
+        if cfg.blends_rates:  # ... and with the predictor, the analytic rate + its low-passed remainder
+            roll_rate, pitch_rate, r0, r1 = blend_rates(
+                roll_rate, pitch_rate, control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1],
+                *self._rate_remainder, dt, RATE_BLEND_HZ, tilt_limited)
+            self._rate_remainder = (r0, r1)
         if lead_s > 0.0:
             self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
@@ -468,6 +452,46 @@ def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     return r_dot / (1.0 + r * r), nu_x_dot / q
 
 
+def blend_rates(diff_roll: float, diff_pitch: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float,
+                rem_roll: float, rem_pitch: float, dt: float, cutoff_hz: float, tilt_limited: bool) -> tuple:
+    """The rate feed-forward sent: the analytic rate plus a low-passed remainder of the difference (leaf function).
+
+    The analytic rate (:func:`attitude_rates_from_inputs` of u2 and u2') is the law's derivative along
+    eq. (7) with the injected error held; the backward difference of the angles sent carries what it
+    misses (the injected error's own motion, which an autopilot that integrates the rate it is sent,
+    ArduCopter's input shaping, needs) and the measurement noise.  Sent: analytic + r, with
+    r' = 2 pi f (difference - analytic - r) (first order, exact for the step): the remainder's slow part
+    kept, its noise above f attenuated (docs/noise.md).  At the tilt limit the difference is sent and r
+    restarts.
+
+    Parameters
+    ----------
+    diff_roll, diff_pitch : float
+        The backward difference of the angles sent [rad/s].
+    nu_x, nu_y, nu_x_dot, nu_y_dot : float
+        u2 of eq. (15) and its derivative [-, 1/s].
+    rem_roll, rem_pitch : float
+        r of the last tick [rad/s].
+    dt : float
+        Time since the last command [s].
+    cutoff_hz : float
+        f [Hz].
+    tilt_limited : bool
+
+    Returns
+    -------
+    tuple
+        (roll rate, pitch rate, r_roll, r_pitch) [rad/s].
+    """
+    if tilt_limited or dt <= 0.0:
+        return diff_roll, diff_pitch, 0.0, 0.0
+    a_roll, a_pitch = attitude_rates_from_inputs(nu_x, nu_y, nu_x_dot, nu_y_dot)
+    a = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt)
+    rem_roll += a * ((diff_roll - a_roll) - rem_roll)
+    rem_pitch += a * ((diff_pitch - a_pitch) - rem_pitch)
+    return a_roll + rem_roll, a_pitch + rem_pitch, rem_roll, rem_pitch
+
+
 def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float, dt: float,
                   max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_angles: bool,
                   law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float,
@@ -482,8 +506,8 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     (docs/noise.md).  An axis held at the tilt limit has rate 0.
 
     The analytic rate is the derivative along eq. (7), which holds when the law is fed the eq. (7)
-    predictor alone (``analytic_rates``: :attr:`ControllerConfig.sends_analytic_rates`).  Otherwise, and
-    with the lead (a lag-aware predictor, ``lead_s`` > 0),
+    predictor (``analytic_rates``; the controller then blends it with the difference,
+    :func:`blend_rates`).  Otherwise, and with the lead (a lag-aware predictor, ``lead_s`` > 0),
     the rate stays the backward difference of the commanded angles and the lead that of the law's
     angles: a measured or open-loop-predicted state does not move by eq. (7)'s a_p4' = v + K4 e_p4,
     nor does the lag-aware predictor's a_p4 (it follows the predicted lagging attitude), and a rate
@@ -559,4 +583,4 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (attitude_rates_from_inputs, shape_command)
+LEAVES = (attitude_rates_from_inputs, blend_rates, shape_command)

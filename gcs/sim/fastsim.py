@@ -86,7 +86,7 @@ from numba.extending import register_jitable
 
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
 from gcs.control.backstepping import law_derivative, smooth_backstepping
-from gcs.control.controller import shape_command
+from gcs.control.controller import RATE_BLEND_HZ, blend_rates, shape_command
 from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innovation_filter_step, predictor_step
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS
@@ -474,6 +474,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     lu0, lu1, lu2, lu3 = 0.0, 0.0, 0.0, 0.0  # last (u1, u2)
     has_angles = False
     last_roll, last_pitch = 0.0, 0.0
+    rem_roll, rem_pitch = 0.0, 0.0  # blend_rates' low-passed remainder
     has_law_angles = False
     law_roll, law_pitch = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
@@ -545,6 +546,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                 p_att = (0.0, 0.0)
                 has_law_angles = False
                 has_angles = False
+                rem_roll, rem_pitch = 0.0, 0.0
                 hist_t[0] = t
                 h_head = 0
                 h_tail = 1
@@ -593,7 +595,11 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
              law_pitch) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
                                         ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
                                         has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch,
-                                        fed_mode == FED_PREDICTOR and not run.has_bias)  # sends_analytic_rates
+                                        False)  # the backward difference ...
+            if fed_mode == FED_PREDICTOR and ground.lead_s == 0.0:  # ... blended (ControllerConfig.blends_rates)
+                roll_rate, pitch_rate, rem_roll, rem_pitch = blend_rates(
+                    roll_rate, pitch_rate, law[2], law[3], law_dot[1], law_dot[2], rem_roll, rem_pitch, dtc,
+                    RATE_BLEND_HZ, tilt_limited)
             if ground.lead_s > 0.0:
                 has_law_angles = True
             if tilt_limited:
