@@ -170,13 +170,15 @@ class ControllerConfig:
     def blends_rates(self) -> bool:
         """The rate feed-forward is :func:`blend_rates`'s (the analytic rate plus a low-passed remainder).
 
-        With the eq. (7) predictor and no lead of a modelled attitude lag.  Not the analytic rate alone:
-        on ArduPilot's own ArduCopter SITL (it integrates the rate it is sent) the paper's scheme
-        tracked at 68.8 mm with it against 62.4 mm with the backward difference, and with the bias
-        state the calibrated ArduPilot emulator went to 1.0 m (docs/noise.md).  Otherwise (``fsa``,
-        ``none``, ``ideal``, the lead) the backward difference of the angles sent.
+        With the eq. (7) predictor, no lead of a modelled attitude lag, and not the bias state without the
+        drag model.  Not the analytic rate alone: on ArduPilot's own ArduCopter SITL (it integrates the
+        rate it is sent) the paper's scheme tracked at 68.8 mm with it against 62.4 mm with the backward
+        difference, and with the bias state the calibrated ArduPilot emulator went to 1.0 m.  With the bias
+        state alone even the blend failed on ArduCopter's SITL (198 mm, 54 deg, at 40 s; 19.0 mm with the
+        difference), so it keeps the difference, as do ``fsa``, ``none``, ``ideal`` and the lead
+        (docs/noise.md).
         """
-        return self.uses_predictor and not (self.attitude_lag_s > 0.0)
+        return self.uses_predictor and not (self.attitude_lag_s > 0.0) and (self.models_drag or not self.estimate_bias)
 
     @property
     def resolved_drag_gain(self) -> float:

@@ -596,7 +596,7 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                                         ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
                                         has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch,
                                         False)  # the backward difference ...
-            if fed_mode == FED_PREDICTOR and ground.lead_s == 0.0:  # ... blended (ControllerConfig.blends_rates)
+            if fed_mode == FED_PREDICTOR and ground.lead_s == 0.0 and not run.has_bias:  # ... blended (blends_rates)
                 roll_rate, pitch_rate, rem_roll, rem_pitch = blend_rates(
                     roll_rate, pitch_rate, law[2], law[3], law_dot[1], law_dot[2], rem_roll, rem_pitch, dtc,
                     RATE_BLEND_HZ, tilt_limited)
