@@ -57,7 +57,7 @@ def _run(tmp_path: Path, *extra: str, lock_time_s: int = LOCK_TIME_S, timeout: f
 @pytest.mark.process
 @pytest.mark.realtime
 def test_the_demo_waits_for_the_ekf_flies_and_stops_the_stand_in(tmp_path: Path) -> None:
-    proc, record = _run(tmp_path, "--duration", "10", "--measure-delay")
+    proc, record = _run(tmp_path, "--duration", "10", "--robust")
     text = proc.text()
     assert proc.returncode == 0, text
     out = tmp_path / "out"
@@ -91,9 +91,11 @@ def test_the_demo_waits_for_the_ekf_flies_and_stops_the_stand_in(tmp_path: Path)
     ready_line = next(i for i, line in enumerate(lines) if "ArduCopter ready after" in line)
     first_gcs = next(i for i, line in enumerate(lines) if line.startswith("[gcs]"))
     assert wait_line < ready_line < first_gcs
-    # and flew the mission through the link (uplink = tau), with the gcs fly option it was given
+    # and flew the mission through the link (uplink = tau), with the gcs fly option it was given (--robust: the
+    # ArduPilot model from HEARTBEAT, which implies the measured delay)
     assert summary["bounded"] is True and summary["ended"].startswith(("landed", "LAND mode"))
     assert summary["setpoints_sent"] > 900 and summary["measure_delay"] is True
+    assert summary["robust"]["autopilot_model"] == "ardupilot"
     assert summary["measured_rtt_s"] == pytest.approx(0.1, abs=0.01)
     assert summary["link_stats"]["uplink"]["delay_ms"]["p50"] == pytest.approx(100.0, abs=2.0)
     # nothing left running
