@@ -245,13 +245,14 @@ def test_arrival_stamps_option() -> None:
 @pytest.mark.sim
 def test_position_noise_is_amplified_by_differencing_and_bounded_with_the_measurement_filter(nominal) -> None:  # noqa: ANN001
     # the vehicle differencing the received rates (the paper's reading, docs/noise.md): 1 cm of noise costs
-    # centimetres; the measurement filter takes the noise out before it reaches the commands
+    # millimetres (centimetres before the ground's rate became the analytic one blended with a low-passed
+    # difference, 2.8 mm since); the measurement filter takes the noise out before it reaches the commands
     differencing = OnboardGains(reference="difference")
     raw = run(noise_pos_m=0.01, onboard=differencing)
-    assert raw.metrics.rms_position_error_m > 0.01
     filt = run(controller=ControllerConfig(tau=TAU, measurement_filter_hz=5.0), noise_pos_m=0.01, onboard=differencing)
     m = filt.metrics
     assert m.bounded and m.rms_position_error_m < 0.002 and m.max_tilt_deg < 9.0, m  # 1 cm noise -> < 2 mm
+    assert raw.metrics.rms_position_error_m > 2.0 * m.rms_position_error_m
     # without noise the filter costs little, and off (the default) it changes nothing
     quiet = run(controller=ControllerConfig(tau=TAU, measurement_filter_hz=5.0))
     assert quiet.metrics.rms_position_error_m < 2.0 * nominal.metrics.rms_position_error_m
