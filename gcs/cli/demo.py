@@ -212,6 +212,19 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     ground = _ground_child(args, config, ground_ports, autopilot, key_file)
     where = _where_line(vehicle_port, ground_ports, uplink, args.downlink_delay)
     run = run_processes(vehicle, links, ground, where, echo=not args.quiet)
+    summary = _flown_summary(run, ground, out)
+    if isinstance(summary, int):
+        return summary
+    if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
+        return _finish_fleet(summary, out, run.codes)
+    return _finish_single(args, config, summary, uplink, run.codes)
+
+
+def _flown_summary(run: ProcessRun, ground: Child, out: Path) -> dict | int:
+    """The ground station's summary.json with how the processes ended, or the demo's exit code when there is none.
+
+    130 when interrupted, 4 when a process died or the ground station wrote no summary.
+    """
     if run.interrupted:
         return 130
     if run.died:
@@ -224,9 +237,7 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     summary["exit_codes"] = run.codes
     summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in run.children}
     summary["cpu_percent"] = {c.name: c.cpu_percent for c in run.children}
-    if vehicles > 1:  # the fleet's summary is per vehicle: no single offline side-by-side
-        return _finish_fleet(summary, out, run.codes)
-    return _finish_single(args, config, summary, uplink, run.codes)
+    return summary
 
 
 def allocate_ports(vehicles: int) -> tuple[int, list[int]]:
@@ -646,21 +657,12 @@ def run_ardupilot_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     record = {"executable": str(executable), "argv": argv, "defaults": str(defaults), "workdir": str(workdir),
               "rc_in_port": rc_in_port, "ready": ready or None, "logs": str(logs) if logs else None}
     (out / "ardupilot_sitl.json").write_text(json.dumps(record, indent=1) + "\n")
-    if run.interrupted:
-        return 130
-    if run.died:
-        return 4
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
-        print(f"demo: the ground station wrote no summary: {_why(ground)} (exit codes {run.codes})",
-              file=sys.stderr)
-        return 4
     from gcs.report.results import write_json
 
-    summary = json.loads(summary_path.read_text())
-    summary["exit_codes"] = run.codes
-    summary["peak_rss_mib"] = {c.name: c.peak_rss_mib for c in run.children}
-    summary["cpu_percent"] = {c.name: c.cpu_percent for c in run.children}
+    summary = _flown_summary(run, ground, out)
+    if isinstance(summary, int):
+        return summary
+    summary_path = out / "summary.json"
     summary["ardupilot_sitl"] = record
     link_stats = out / "link_stats.json"
     if link_stats.exists():
