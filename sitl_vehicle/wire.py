@@ -23,6 +23,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from gcs.protocol.feed_forward import arducopter_flown_rates
+
 # ATTITUDE_TARGET_TYPEMASK bits
 BODY_ROLL_RATE_IGNORE = 1
 BODY_PITCH_RATE_IGNORE = 2
@@ -132,7 +134,9 @@ def decode_set_attitude_target(
     q : sequence of 4 float
         Attitude quaternion (w, x, y, z).
     body_rates : sequence of 3 float
-        body_roll_rate, body_pitch_rate, body_yaw_rate [rad/s].
+        body_roll_rate, body_pitch_rate, body_yaw_rate [rad/s].  With an attitude they are turned by
+        it, as ArduCopter's ``AC_AttitudeControl::input_quaternion`` does
+        (:func:`gcs.protocol.feed_forward.arducopter_flown_rates`).
     thrust : float
         The thrust field.
     thrust_as_thrust : bool
@@ -165,6 +169,8 @@ def decode_set_attitude_target(
         if not _finite(body_rates):
             raise SetpointRejected("non_finite", "body rates not finite")
         rates = (float(body_rates[0]), float(body_rates[1]), float(body_rates[2]))
+        if attitude is not None:  # ArduCopter's input_quaternion turns them by the attitude first
+            rates = arducopter_flown_rates((w / n, x / n, y / n, z / n), rates)
     elif ignored != RATES_IGNORE:
         raise SetpointRejected("mixed_rates", "body rates partly ignored")
     if not math.isfinite(thrust):

@@ -14,7 +14,7 @@ import math
 
 import pytest
 
-from gcs.control.attitude import euler_rates_to_body_rates
+from gcs.control.attitude import euler_rates_to_body_rates, quaternion_from_euler
 from gcs.flight.autopilot import (
     GUID_OPTIONS_THRUST,
     PROFILES,
@@ -25,6 +25,7 @@ from gcs.flight.autopilot import (
     profile_for,
 )
 from gcs.flight.mission import FlightAborted, FlightConfig, ensure_param, param_permissions, preflight_requirements
+from gcs.protocol.feed_forward import arducopter_flown_rates, arducopter_rates_to_send
 from gcs.protocol.modes import px4_custom_mode
 
 pytestmark = pytest.mark.unit
@@ -62,13 +63,26 @@ def test_thrust_mapping(name: str, reference) -> None:  # noqa: ANN001
 
 
 def test_rate_feed_forward_and_typemask() -> None:
-    for roll, pitch in itertools.product(ANGLES, ANGLES):
+    for roll, pitch, yaw in itertools.product(ANGLES, ANGLES, (0.0, 0.5, -2.0)):
         rates = (0.3, -0.2, 0.7)
-        mask, fields = PROFILES["ardupilot"].setpoint_fields(roll, pitch, rates)
+        mask, fields = PROFILES["ardupilot"].setpoint_fields(roll, pitch, yaw, rates)
         assert mask == 0
-        assert fields == pytest.approx(euler_rates_to_body_rates(roll, pitch, rates))
-        mask, fields = PROFILES["px4"].setpoint_fields(roll, pitch, rates)
+        # what ArduCopter's input_quaternion flies (it turns the fields by the attitude) is H rho'
+        flown = arducopter_flown_rates(quaternion_from_euler(roll, pitch, yaw), fields)
+        assert flown == pytest.approx(euler_rates_to_body_rates(roll, pitch, rates), abs=1e-12)
+        if roll == pitch == yaw == 0.0:
+            assert fields == pytest.approx(euler_rates_to_body_rates(0.0, 0.0, rates), abs=1e-12)
+        mask, fields = PROFILES["px4"].setpoint_fields(roll, pitch, yaw, rates)
         assert mask == 3 and tuple(fields) == (0.0, 0.0, 0.7)
+
+
+def test_arducopter_turns_the_rates_by_the_attitude() -> None:
+    """q omega q*: at 90 deg of heading a body roll rate is read as a pitch rate (AC_AttitudeControl)."""
+    q = quaternion_from_euler(0.0, 0.0, math.pi / 2)
+    assert arducopter_flown_rates(q, (0.1, 0.0, 0.0)) == pytest.approx((0.0, 0.1, 0.0), abs=1e-15)
+    q = quaternion_from_euler(0.3, -0.2, 1.1)
+    v = (0.1, -0.4, 0.25)
+    assert arducopter_rates_to_send(q, arducopter_flown_rates(q, v)) == pytest.approx(v, abs=1e-15)
 
 
 def test_mode_tables() -> None:

@@ -7,6 +7,7 @@ import random
 
 import pytest
 
+from gcs.protocol.feed_forward import arducopter_flown_rates
 from sitl_vehicle.autopilot import (
     FORCE_DISARM_MAGIC,
     MAV_RESULT_ACCEPTED,
@@ -147,7 +148,10 @@ def test_set_attitude_target_accepted_forms() -> None:
     sp = _decode(mask=0, q=q, rates=(0.1, 0.2, 0.3), thrust=0.7, options=8)
     assert sp.use_thrust and sp.thrust == pytest.approx(0.7)
     assert sp.attitude == pytest.approx((0.1, -0.2, 2.5))
-    assert sp.body_rates == pytest.approx((0.1, 0.2, 0.3))
+    # with an attitude the rates are read turned by it (ArduCopter's input_quaternion: q omega q*)
+    assert sp.body_rates == pytest.approx(arducopter_flown_rates(q, (0.1, 0.2, 0.3)))
+    level = _decode(mask=0, q=euler_to_quaternion(0.0, 0.0, math.pi / 2), rates=(0.1, 0.0, 0.0))
+    assert level.body_rates == pytest.approx((0.0, 0.1, 0.0), abs=1e-9)  # roll rate read as pitch rate
     assert _decode(thrust=1.7, options=8).thrust == 1.0
     assert _decode(thrust=-0.3, options=8).thrust == 0.0
     # attitude ignored: NaN quaternion is fine, rates carry the demand

@@ -338,6 +338,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--fail-window", config.failure_criterion.window_s),
         ("--geofence-margin", config.failure_criterion.geofence_margin_m),
         ("--live", getattr(args, "live", None)),
+        ("--velocity-offset", getattr(args, "velocity_offset", None)),
     ):
         if value is not None:
             gcs_argv += [flag, str(value)]

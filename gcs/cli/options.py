@@ -96,9 +96,13 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    "--estimate-drag the estimate's start; default 0 = eqs. (7) and (15) as published)")
     p.add_argument("--estimate-drag", action="store_true", default=None,
                    help="beyond the paper: estimate the linear drag online from the predictor's velocity error")
+    p.add_argument("--velocity-offset", type=nonnegative_float, default=None, metavar="HZ",
+                   help="beyond the paper: estimate the measured velocity's offset from the measured position's "
+                   "rate (an observer of bandwidth HZ, e.g. 0.2) and remove it before the predictor (an EKF's "
+                   "velocity need not match its position; default 0 = off)")
     p.add_argument("--robust", action="store_true", default=None,
                    help="everything a real vehicle needs (docs/robust.md): --estimate-bias --estimate-drag "
-                   "--measure-delay (default off: the paper's scheme as published)")
+                   "--velocity-offset 0.2 --measure-delay (default off: the paper's scheme as published)")
     add_failure_options(p)
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
 
@@ -251,8 +255,10 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     drag = float(pick(getattr(args, "drag", None), table, "drag", 0.0))
     estimate_drag = bool(pick(getattr(args, "estimate_drag", None), table, "estimate_drag", False))
     drag_gain = table.get("drag_gain")
+    velocity_offset = float(pick(getattr(args, "velocity_offset", None), table, "velocity_offset", 0.0))
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
-                            "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust"}
+                            "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust",
+                            "velocity_offset"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -268,6 +274,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         drag_per_s=drag,
         estimate_drag=estimate_drag,
         drag_gain=None if drag_gain is None else float(drag_gain),
+        velocity_offset_hz=velocity_offset,
     )
 
 

@@ -36,6 +36,7 @@ from gcs.control.stability import (
     paper_predictor_gain,
 )
 from gcs.control.trajectory import LemniscateMission
+from gcs.control.velocity_offset import VelocityOffsetObserver
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
 #: Cut-off of the low-pass on the backward difference's remainder over the analytic rate (blend_rates) [Hz].
@@ -107,6 +108,11 @@ class ControllerConfig:
         Beyond the paper: the vehicle's own delay from a setpoint's arrival to its effect [s];
         where the link's delay is measured (``--measure-delay``) the horizon is the measured
         round trip plus this (:meth:`measured_horizon`).  0 (default): the round trip alone.
+    velocity_offset_hz : float
+        Beyond the paper (docs/paper-notes.md B7): bandwidth [Hz] of an observer of the measured
+        velocity's offset from the measured position's rate, removed before the predictor sees it
+        (:mod:`gcs.control.velocity_offset`; ``paper`` scheme only).  0 (default): eq. (7) gets the
+        velocity as measured.
     """
 
     scheme: str = "paper"
@@ -124,6 +130,7 @@ class ControllerConfig:
     estimate_drag: bool = False
     drag_gain: float | None = None
     vehicle_latency_s: float = 0.0
+    velocity_offset_hz: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -142,6 +149,8 @@ class ControllerConfig:
             raise ValueError(f"drag gain must be a finite number >= 0, got {self.drag_gain}")
         if not (self.measurement_filter_hz >= 0.0 and math.isfinite(self.measurement_filter_hz)):
             raise ValueError(f"measurement filter cut-off must be >= 0 Hz, got {self.measurement_filter_hz}")
+        if not (0.0 <= self.velocity_offset_hz <= 2.0):
+            raise ValueError(f"velocity offset bandwidth must be in [0, 2] Hz, got {self.velocity_offset_hz}")
         if self.uses_predictor:
             check_predictor_gains(self.tau, self.resolved_predictor_gains)
             if self.estimate_bias:
@@ -272,9 +281,12 @@ class GroundController:
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
     _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
     _rate_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
+    velocity_offset: VelocityOffsetObserver | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
+        if cfg.uses_predictor and cfg.velocity_offset_hz > 0.0:
+            self.velocity_offset = VelocityOffsetObserver(cfg.velocity_offset_hz)
         if cfg.uses_predictor:
             self.predictor = StatePredictor(
                 cfg.tau,
@@ -321,6 +333,8 @@ class GroundController:
 
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
+        if self.velocity_offset is not None:
+            self.velocity_offset.reset()
         if self.predictor is not None:
             self.predictor.reset(t, measured_state)
         self._last_t = t
@@ -350,6 +364,8 @@ class GroundController:
         if self.predictor is not None:
             if dt > 0.0:
                 self.predictor.step(dt, *self._last_u)
+            if self.velocity_offset is not None:  # beyond the paper (B7): velocity consistent with position
+                measured_state = self.velocity_offset.correct(t_m, measured_state)
             self.predictor.measure(t_m, measured_state)
             fed = list(self.predictor.predicted_state)
             corrections = self.predictor.rate_corrections()

@@ -26,6 +26,10 @@ from dataclasses import dataclass, replace
 
 from gcs.control.controller import ControllerConfig
 
+#: The velocity-offset observer's bandwidth under ``--robust`` [Hz] (docs/robust.md): slow next to the
+#: loop (the law's 2-5 rad/s), fast enough to follow an EKF's offset that wanders over tens of seconds.
+ROBUST_VELOCITY_OFFSET_HZ = 0.2
+
 
 @dataclass(frozen=True)
 class VehicleModel:
@@ -85,4 +89,5 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
         drag_per_s=config.drag_per_s if config.drag_per_s > 0.0 else model.drag_prior_per_s,
         attitude_lag_s=config.attitude_lag_s if config.attitude_lag_s > 0.0 else model.attitude_lag_s,
         vehicle_latency_s=model.latency_s,
+        velocity_offset_hz=config.velocity_offset_hz if config.velocity_offset_hz > 0.0 else ROBUST_VELOCITY_OFFSET_HZ,
     )

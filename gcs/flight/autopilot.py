@@ -31,8 +31,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from gcs.control.attitude import euler_rates_to_body_rates
+from gcs.control.attitude import euler_rates_to_body_rates, quaternion_from_euler
 from gcs.control.reduced_model import GRAVITY_M_S2
+from gcs.protocol.feed_forward import arducopter_rates_to_send
 from gcs.protocol.modes import (
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     MAV_AUTOPILOT_PX4,
@@ -54,18 +55,28 @@ SET_MODE_WHOLE = ((0, ALL_MODE_BITS),)
 SET_MODE_PX4_MAIN_SUB = ((16, 0xFF), (24, 0xFF))
 
 
-def body_rate_feed_forward(roll: float, pitch: float, euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
+def body_rate_feed_forward(roll: float, pitch: float, yaw: float,
+                           euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
     """All three body rates omega = H(phi, theta) rho' [rad/s] from the Euler rates rho' [rad/s]."""
     return euler_rates_to_body_rates(roll, pitch, euler_rates)
 
 
-def yaw_rate_feed_forward(roll: float, pitch: float, euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
+def arducopter_rate_feed_forward(roll: float, pitch: float, yaw: float,
+                                 euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
+    """The fields that make ArduCopter fly omega = H rho': q* omega q (gcs.protocol.feed_forward) [rad/s]."""
+    return arducopter_rates_to_send(quaternion_from_euler(roll, pitch, yaw),
+                                    euler_rates_to_body_rates(roll, pitch, euler_rates))
+
+
+def yaw_rate_feed_forward(roll: float, pitch: float, yaw: float,
+                          euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
     """Zero roll and pitch rates and psi_d' as the body yaw rate [rad/s] (PX4's yaw_sp_move_rate)."""
     return 0.0, 0.0, float(euler_rates[2])
 
 
 #: Rate feed-forward rules by name: how the Euler-rate feed-forward fills the body-rate fields.
-RATE_FEED_FORWARD = {"body_rates": body_rate_feed_forward, "yaw_rate": yaw_rate_feed_forward}
+RATE_FEED_FORWARD = {"body_rates": body_rate_feed_forward, "arducopter_body_rates": arducopter_rate_feed_forward,
+                     "yaw_rate": yaw_rate_feed_forward}
 
 
 @dataclass(frozen=True)
@@ -222,7 +233,8 @@ class AutopilotProfile:
     typemask : int
         ATTITUDE_TARGET_TYPEMASK sent with every setpoint.
     rate_feed_forward : str
-        Key of :data:`RATE_FEED_FORWARD`: ``body_rates`` (all three, H rho') or ``yaw_rate`` (psi' only).
+        Key of :data:`RATE_FEED_FORWARD`: ``body_rates`` (all three, H rho'), ``arducopter_body_rates``
+        (H rho' turned by the inverse attitude, which ArduCopter turns back) or ``yaw_rate`` (psi' only).
     stream_before_mode : bool
         True if the attitude mode can only be entered while setpoints stream (PX4 offboard): arm first,
         stream, then switch.
@@ -285,18 +297,19 @@ class AutopilotProfile:
         return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), *fields)
 
     def setpoint_fields(
-        self, roll: float, pitch: float, euler_rates: tuple[float, float, float]
+        self, roll: float, pitch: float, yaw: float, euler_rates: tuple[float, float, float]
     ) -> tuple[int, tuple[float, float, float]]:
         """(type_mask, body-rate fields [rad/s]) of SET_ATTITUDE_TARGET for the Euler-rate feed-forward.
 
         Parameters
         ----------
-        roll, pitch : float
-            Commanded roll and pitch [rad] (the body-rate map H depends on them).
+        roll, pitch, yaw : float
+            The commanded attitude [rad] (the body-rate map H depends on roll and pitch; ArduCopter's
+            reading of the rates on the whole attitude).
         euler_rates : tuple of float
             Feed-forward (phi', theta', psi') [rad/s].
         """
-        return self.typemask, RATE_FEED_FORWARD[self.rate_feed_forward](roll, pitch, euler_rates)
+        return self.typemask, RATE_FEED_FORWARD[self.rate_feed_forward](roll, pitch, yaw, euler_rates)
 
     def normalised_thrust(
         self, thrust_accel: float, roll: float, pitch: float, hover_thrust: float, gravity: float = GRAVITY_M_S2
@@ -331,7 +344,9 @@ class ArduPilotProfile(AutopilotProfile):
     exactly eq. (2)'s tilt compensation, so the ground sends the *level*
     thrust hover * (g - nu_z) / g.  Without the bit, thrust would mean a
     climb rate (docs/wire.md): the ground sets the bit or refuses.
-    The attitude target also flies in GUIDED (4).
+    The attitude target also flies in GUIDED (4).  ArduCopter turns the body-rate feed-forward by the
+    desired attitude before it uses it as a body-frame rate (:mod:`gcs.protocol.feed_forward`): the
+    ground sends H rho' turned back by the inverse.
     """
 
     name: str = "ardupilot"
@@ -359,7 +374,7 @@ class ArduPilotProfile(AutopilotProfile):
     default_setpoint_timeout_s: float = 3.0
     tilt_compensated: bool = True
     typemask: int = 0
-    rate_feed_forward: str = "body_rates"
+    rate_feed_forward: str = "arducopter_body_rates"
     stream_before_mode: bool = False
     stream_before_mode_s: float = 0.0
 

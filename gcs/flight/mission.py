@@ -456,7 +456,7 @@ def _last_text(client: VehicleClient) -> str:
 def _idle_setpoint(client: VehicleClient, profile) -> None:  # noqa: ANN001
     """Level at the current heading, idle (zero) thrust: what streams before the mission starts."""
     yaw = client.telemetry.attitude[2] if client.telemetry.attitude is not None else 0.0
-    type_mask, rates = profile.setpoint_fields(0.0, 0.0, (0.0, 0.0, 0.0))
+    type_mask, rates = profile.setpoint_fields(0.0, 0.0, yaw, (0.0, 0.0, 0.0))
     client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, 0.0, type_mask)
 
 
@@ -826,7 +826,8 @@ class MissionFlight:
             model = vehicle_model_for(profile.name)
             self.say(f"--robust: {profile.name} model: attitude lag {model.attitude_lag_s * 1000:.0f} ms, latency "
                      f"{model.latency_s * 1000:.0f} ms, drag estimate from {ctrl_config.drag_per_s:.2f} 1/s, "
-                     "bias estimated, horizon = measured round trip + latency")
+                     f"bias estimated, velocity offset observed at {ctrl_config.velocity_offset_hz:g} Hz, "
+                     "horizon = measured round trip + latency")
             self.summary["robust"] = {"autopilot_model": profile.name, "attitude_lag_s": ctrl_config.attitude_lag_s,
                                       "vehicle_latency_s": ctrl_config.vehicle_latency_s,
                                       "drag_prior_per_s": ctrl_config.drag_per_s}
@@ -976,8 +977,10 @@ class MissionFlight:
         """SET_ATTITUDE_TARGET for a command, as the profile encodes it; returns the normalised thrust sent."""
         profile = self.profile
         q = quaternion_from_euler(cmd.roll, cmd.pitch, cmd.yaw)
-        # ArduPilot: body-rate feed-forward H rho'; PX4: yaw rate only (it ignores roll/pitch rates)
-        type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
+        # ArduPilot: body-rate feed-forward H rho' (turned so that its input_quaternion turns it back);
+        # PX4: yaw rate only (it ignores roll/pitch rates)
+        type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, cmd.yaw,
+                                                   (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
         thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, self.hover)
         self.client.send_attitude_target(q, rates, thrust, type_mask)
         return thrust
@@ -1206,6 +1209,10 @@ class MissionFlight:
         summary["estimate_drag"] = config.controller.estimate_drag
         predictor = self.controller.predictor if self.controller is not None else None
         summary["drag_estimate_per_s"] = None if predictor is None else predictor.drag_per_s
+        summary["velocity_offset_hz"] = config.controller.velocity_offset_hz
+        observer = self.controller.velocity_offset if self.controller is not None else None
+        # the measured velocity's last estimated offset from the measured position's rate (z, x, y) [m/s]
+        summary["velocity_offset_m_s"] = None if observer is None else list(observer.offset)
         write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
         written = write_figures(out, series, FLIGHT_COLUMNS, horizon) if figures and len(series) > 10 else []
         summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *written]

@@ -354,6 +354,8 @@ class _ReferenceLoop:
                 estimates["bias_estimate"] = list(ctrl.predictor.bias)
             if ctrl.config.models_drag:
                 estimates["drag_estimate_per_s"] = ctrl.predictor.drag_per_s
+        if ctrl.velocity_offset is not None:
+            estimates["velocity_offset_m_s"] = list(ctrl.velocity_offset.offset)
         return SimulationResult(self.config, series, metrics, sim_wall, counters, estimates)
 
 
@@ -443,6 +445,7 @@ def config_summary(config: SimulationConfig) -> dict:
         "estimate_drag": ctrl.estimate_drag,
         "vehicle_latency_s": ctrl.vehicle_latency_s,
         "measurement_filter_hz": ctrl.measurement_filter_hz,
+        "velocity_offset_hz": ctrl.velocity_offset_hz,
         "horizon_s": ctrl.tau if not config.measure_delay
         else ctrl.measured_horizon(config.plant_delay_s + config.downlink_delay_s),
         "seed": config.seed,

@@ -1,0 +1,133 @@
+"""The velocity-offset observer (beyond the paper, docs/paper-notes.md B7; gcs/control/velocity_offset.py).
+
+Checked against its equations (a constant offset is found, consistent measurements are left alone),
+against eq. (7)'s steady state (a velocity offset b leaves the predictor a position error b / k, which
+the law turns into a tracking offset) and against a recorded flight of ArduPilot's own ArduCopter,
+whose EKF3 reports a velocity that is not the rate of its reported position.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.control.controller import ControllerConfig, GroundController
+from gcs.control.reduced_model import horizontal_accel, inputs_from_attitude
+from gcs.control.trajectory import LemniscateMission
+from gcs.control.velocity_offset import VelocityOffsetObserver, velocity_offset_step
+
+RECORDED = Path(__file__).parent / "data" / "ardupilot_local_position.npz"
+
+
+def _state(z: float, dz: float, x: float, y: float, dx: float, dy: float) -> list[float]:
+    return [z, 0.0, dz, 0.0, x, y, dx, dy]
+
+
+@pytest.mark.unit
+def test_a_constant_offset_is_found_and_removed():
+    """Moving at 0.3 m/s along x while the velocity reads 0.3 + 0.02: b -> 0.02, the corrected velocity 0.3."""
+    obs = VelocityOffsetObserver(0.2)
+    for i in range(3001):  # 30 s at 100 Hz
+        t = 0.01 * i
+        out = obs.correct(t, _state(-1.0, -0.01, 0.3 * t, -0.1 * t, 0.32, -0.1))
+    assert obs.offset == pytest.approx([-0.01, 0.02, 0.0], abs=2e-5)
+    assert out[6] == pytest.approx(0.3, abs=2e-5) and out[7] == pytest.approx(-0.1, abs=2e-5)
+    assert out[2] == pytest.approx(0.0, abs=2e-5)  # z: reads -0.01 while holding height
+    assert out[4] == 0.3 * 30.0 and out[0] == -1.0  # positions untouched
+
+
+@pytest.mark.unit
+def test_consistent_measurements_are_left_alone():
+    """A sinusoid whose velocity is its position's rate: the offset stays below 1 % of the speed."""
+    obs = VelocityOffsetObserver(0.5)
+    w = 2.0 * math.pi / 5.0
+    worst = 0.0
+    for i in range(2001):
+        t = 0.01 * i
+        obs.correct(t, _state(0.0, 0.0, 0.5 * math.sin(w * t), 0.0, 0.5 * w * math.cos(w * t), 0.0))
+        worst = max(worst, abs(obs.offset[1]))
+    assert worst < 0.01 * 0.5 * w
+
+
+@pytest.mark.unit
+def test_the_same_measurement_twice_does_not_advance_it_and_a_gap_reseeds():
+    obs = VelocityOffsetObserver(0.2)
+    obs.correct(0.0, _state(0.0, 0.0, 0.0, 0.0, 0.1, 0.0))
+    obs.correct(0.01, _state(0.0, 0.0, 0.0, 0.0, 0.1, 0.0))
+    after = list(obs.offset)
+    obs.correct(0.01, _state(0.0, 0.0, 0.0, 0.0, 0.1, 0.0))
+    assert obs.offset == after
+    obs.correct(5.0, _state(0.0, 0.0, 7.0, 0.0, 0.1, 0.0))  # 5 s of silence, then 7 m further
+    assert obs.offset == after  # the jump is not read as a velocity
+    with pytest.raises(ValueError, match="bandwidth"):
+        VelocityOffsetObserver(0.0)
+
+
+@pytest.mark.unit
+def test_step_is_the_observer_equations():
+    """One Euler step of b' = -w^2 (p_m - p_hat), p_hat' = v_m - b + 2 w (p_m - p_hat)."""
+    p_hat, b = velocity_offset_step(0.1, 0.02, 0.15, 0.5, 2.0, 0.01)
+    r = 0.05
+    assert b == pytest.approx(0.02 - 4.0 * r * 0.01)
+    assert p_hat == pytest.approx(0.1 + (0.5 - b + 4.0 * r) * 0.01)
+
+
+def _hover_offset(velocity_offset_hz: float, offset: float) -> tuple[float, float]:
+    """Hover on the reduced model (5) for 30 s, its x velocity read ``offset`` too high.
+
+    Returns the x error [m] and eq. (7)'s injected x error e_p(t - tau) [m] at the end.
+
+    The ground loop (eq. 7 + eq. 15 at 100 Hz, bias estimated) with its commands reaching the model
+    after tau = 0.1 s; the command's angles and thrust through eqs. (4)-(5).
+    """
+    tau, dt = 0.1, 0.01
+    mission = LemniscateMission(start_s=100.0, end_s=140.0)  # take-off, then hover at 1 m
+    ctrl = GroundController(ControllerConfig(tau=tau, yaw_mode="desired", estimate_bias=True,
+                                             velocity_offset_hz=velocity_offset_hz), mission)
+    s = [0.0] * 6  # z, x, y and their rates (NED)
+    queue = [(0.0, (0.0, 0.0))] * round(tau / dt)
+    for i in range(3000):
+        step = ctrl.update(i * dt, [s[0], 0.0, s[3], 0.0, s[1], s[2], s[4] + offset, s[5]])
+        c = step.command
+        queue.append((c.thrust_accel, inputs_from_attitude(c.roll, c.pitch)))
+        nu_z, u2 = queue.pop(0)
+        ax, ay = horizontal_accel(nu_z, 0.0, u2)  # eq. (5)
+        for j, a in enumerate((nu_z, ax, ay)):
+            s[j], s[3 + j] = s[j] + s[3 + j] * dt + 0.5 * a * dt * dt, s[3 + j] + a * dt
+    return s[1], ctrl.predictor.injection[4]
+
+
+@pytest.mark.sim
+def test_the_offset_moves_the_hover_by_offset_over_k_and_the_observer_removes_it():
+    """Eq. (7)'s steady state: v_p = v_m and x_p' = v_p + k e_x = 0 leave e_x = -b / k (k = e^-1 / tau).
+
+    The law (15) then holds the prediction where its velocity row balances, so the vehicle sits at
+    least b / k from the reference; with the observer both go.
+    """
+    b = 0.015
+    k = math.exp(-1.0) / 0.1
+    error, injected = _hover_offset(0.0, b)
+    assert injected == pytest.approx(-b / k, rel=0.01)
+    assert error < -b / k
+    error, injected = _hover_offset(0.2, b)
+    assert abs(error) < 0.02 * b / k and abs(injected) < 0.02 * b / k
+
+
+@pytest.mark.unit
+def test_recorded_arducopter_velocity_is_not_its_position_rate():
+    """ArduCopter's EKF3 (ArduPilot's SITL): v is 1-2 cm/s off dp/dt all flight; the observer finds it."""
+    d = np.load(RECORDED)
+    t = d["boot_s"]
+    state = np.stack([d["z"], np.zeros_like(t), d["vz"], np.zeros_like(t), d["x"], d["y"], d["vx"], d["vy"]], 1)
+    obs = VelocityOffsetObserver(0.2)
+    corrected = np.array([obs.correct(float(ti), row.astype(float)) for ti, row in zip(t, state, strict=True)])
+    window = (t > 10.0) & (t < t[-1] - 3.0)
+    span = t[window][-1] - t[window][0]
+    for p, v in ((4, 6), (5, 7)):
+        rate = (state[window, p][-1] - state[window, p][0]) / span
+        measured = state[window, v].mean() - rate
+        assert abs(measured) > 0.01  # the recording: x -15, y +16 mm/s
+        assert abs(corrected[window, v].mean() - rate) < 0.1 * abs(measured)
