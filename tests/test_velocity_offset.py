@@ -68,11 +68,13 @@ def test_the_same_measurement_twice_does_not_advance_it_and_a_gap_reseeds():
 
 @pytest.mark.unit
 def test_step_is_the_observer_equations():
-    """One Euler step of b' = -w^2 (p_m - p_hat), p_hat' = v_m - b + 2 w (p_m - p_hat)."""
+    """b' = -w^2 r, p_hat' = v_m - b + 2 w r, r = p_m - p_hat at the step's midpoint."""
     p_hat, b = velocity_offset_step(0.1, 0.02, 0.15, 0.5, 2.0, 0.01)
-    r = 0.05
+    r = 0.15 - (0.1 + 0.005 * (0.5 - 0.02))
     assert b == pytest.approx(0.02 - 4.0 * r * 0.01)
     assert p_hat == pytest.approx(0.1 + (0.5 - b + 4.0 * r) * 0.01)
+    # moving at its own velocity: nothing to correct
+    assert velocity_offset_step(1.0, 0.0, 1.0 + 0.005 * 0.3, 0.3, 2.0, 0.01) == pytest.approx((1.003, 0.0))
 
 
 def _hover_offset(velocity_offset_hz: float, offset: float) -> tuple[float, float]:

@@ -33,16 +33,16 @@ RESEED_GAP_S = 0.5
 
 
 def velocity_offset_step(p_hat: float, b: float, p_m: float, v_m: float, omega: float, dt: float) -> tuple:
-    """One step ``dt`` [s] of the observer, the measurement held (leaf; semi-implicit Euler).
+    """One step ``dt`` [s] of the observer (leaf; the residual taken at the step's midpoint).
 
     Parameters
     ----------
     p_hat : float
-        The observer's position [m].
+        The observer's position at the start of the step [m].
     b : float
         The estimated velocity offset [m/s].
     p_m, v_m : float
-        The measured position [m] and velocity [m/s] (same frame, NED).
+        The measured position [m] and velocity [m/s] at the step's midpoint (same frame, NED).
     omega : float
         w [rad/s]; ``omega * dt`` must stay below 1.
     dt : float
@@ -51,9 +51,10 @@ def velocity_offset_step(p_hat: float, b: float, p_m: float, v_m: float, omega: 
     Returns
     -------
     tuple
-        (p_hat, b) after the step.
+        (p_hat, b) at the end of the step.  A measurement moving at its own velocity leaves the
+        residual, and so b, at zero.
     """
-    r = p_m - p_hat
+    r = p_m - (p_hat + 0.5 * dt * (v_m - b))
     b = b - omega * omega * r * dt
     p_hat = p_hat + (v_m - b + 2.0 * omega * r) * dt
     return p_hat, b
@@ -109,8 +110,11 @@ class VelocityOffsetObserver:
             h = span / n
             for i, (p, v) in enumerate(AXES):
                 p_hat, b = self._position[i], self.offset[i]
-                for _ in range(n):
-                    p_hat, b = velocity_offset_step(p_hat, b, prev[p], prev[v], omega, h)
+                for j in range(n):  # the measurement linear between the two samples
+                    w = (j + 0.5) / n
+                    p_m = prev[p] + w * (s[p] - prev[p])
+                    v_m = prev[v] + w * (s[v] - prev[v])
+                    p_hat, b = velocity_offset_step(p_hat, b, p_m, v_m, omega, h)
                 self._position[i], self.offset[i] = p_hat, b
         self._last = (measured_time, list(s))  # as measured (s is corrected below)
         for i, (_, v) in enumerate(AXES):
