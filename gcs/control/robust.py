@@ -11,12 +11,14 @@ differs in three ways that the recorded flights measure (docs/robust.md):
   feed-forward, follows after a short latency; PX4 ignores the rates next to an attitude and
   follows through a first-order lag of about 0.19 s;
 * its thrust is not exactly the hover thrust the ground believes, and the link's delay is not
-  exactly the tau it was given.
+  exactly the tau it was given;
+* its navigation filter's velocity is not exactly its position's rate (ArduCopter's EKF3: 15-18 mm/s).
 
 :func:`robust_controller` turns these into one :class:`~gcs.control.controller.ControllerConfig`:
 bias estimation, drag in the predictor and the law with an online estimate started from the
-autopilot's prior, the autopilot's attitude lag in the predictor, and a horizon of the measured
-round trip plus the vehicle's own latency (``vehicle_latency_s``, used where the delay is measured).
+autopilot's prior, the autopilot's attitude lag in the predictor, the velocity-offset observer, and a
+horizon of the measured round trip plus the vehicle's own latency (``vehicle_latency_s``, used where the
+delay is measured).
 Everything else, gains included, stays the paper's.
 """
 
