@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.process, pytest.mark.realtime]
@@ -32,3 +33,21 @@ def test_no_prediction_through_the_three_processes_is_reported_failed(tmp_path: 
     assert summary["max_tilt_deg"] > 35.0
     assert proc.returncode == 3 and summary["exit_codes"] == {"gcs": 3, "link": 0, "sitl_vehicle": 0}
     assert "NOT bounded: tilt above 35 deg" in proc.stdout + proc.stderr
+    # --on-failure land (the default): the mission ended where the criterion was met, the vehicle in LAND
+    assert summary["ended"] == "LAND mode"
+    series = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    assert series["t"][-1] < summary["diverged_at_s"] + 0.2
+
+
+def test_on_failure_continue_flies_the_mission_on(tmp_path: Path) -> None:
+    """``--on-failure continue``: the same failed flight runs its whole duration and is still reported failed."""
+    out = tmp_path / "none"
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "demo", "--scheme", "none", "--no-offline", "--duration", "12",
+         "--on-failure", "continue", "--out", str(out), "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bounded"] is False and proc.returncode == 3
+    series = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    assert series["t"][-1] > 11.5 > summary["diverged_at_s"]

@@ -324,6 +324,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--telemetry-timeout", args.telemetry_timeout),
         ("--link-loss-wait", args.link_loss_wait),
         ("--on-link-loss", args.on_link_loss),
+        ("--on-failure", getattr(args, "on_failure", None)),
         ("--landing-timeout", args.landing_timeout),
         ("--stream-rate", config.stream_rate_hz),
         ("--min-stream-rate", config.min_stream_rate_hz),

@@ -241,6 +241,14 @@ def _add_flight_options(p: argparse.ArgumentParser, add_controller_options: Call
         "the lemniscate (default land)",
     )
     p.add_argument(
+        "--on-failure",
+        choices=("land", "continue"),
+        default="land",
+        help="when the flight meets the failure criterion in flight (position error or tilt over its limit for "
+        "too long, the --fail-* options): end the mission and hand the vehicle to its LAND mode, or fly the "
+        "mission on and only report it (default land)",
+    )
+    p.add_argument(
         "--landing-timeout",
         type=positive_float,
         default=90.0,
@@ -310,6 +318,7 @@ def flight_config(args: argparse.Namespace):  # noqa: ANN201
         telemetry_timeout_s=args.telemetry_timeout,
         link_loss_wait_s=args.link_loss_wait,
         on_link_loss=args.on_link_loss,
+        on_failure=args.on_failure,
         landing_timeout_s=args.landing_timeout,
         set_failsafe=not args.no_set_failsafe,
         restore_failsafe=args.restore_failsafe,

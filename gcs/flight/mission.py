@@ -19,6 +19,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -38,13 +39,17 @@ from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, resting_on_
 from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.flight.stream_watch import FAIL, REASSERT, WATCHED_STREAMS, StreamRateWatch
-from gcs.report.metrics import COLUMNS, FailureCriterion, compute_metrics
+from gcs.report.metrics import COLUMNS, FailureCriterion, check_failure, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
 FLIGHT_COLUMNS = (*COLUMNS, "lateness_ms", "telemetry_age_ms", "thrust", "t_meas")
 #: Fast streams the controller does not read (switched off with ``stop_unused_streams``).
 UNUSED_FAST_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET)
 CRASH_TILT_DEG = 80.0
+#: How often the failure criterion is checked in flight [s] (with --on-failure land).
+FAILURE_CHECK_S = 0.1
+#: The columns of the in-flight failure check's rows (:func:`gcs.report.metrics.check_failure`).
+FAILURE_WATCH_COLUMNS = ("t", "x", "y", "z", "x_d", "y_d", "z_d", "tilt_deg")
 
 
 class FlightAborted(RuntimeError):
@@ -112,6 +117,10 @@ class FlightConfig:
         vehicle to answer again [s] (:mod:`gcs.flight.link_loss`).
     on_link_loss : str
         When it answers: ``land`` (default) it, ``hold`` position or ``resume`` the lemniscate (re-attach).
+    on_failure : str
+        When the flight meets ``failure_criterion`` in flight (checked every 0.1 s on the last seconds;
+        the geofence part only after the flight): ``land`` (default) ends the mission there and hands the
+        vehicle to LAND, ``continue`` flies on and only reports it.
     landing_timeout_s : float
         How long a landing after a link loss may take before the ground station gives up watching [s].
     set_failsafe : bool
@@ -157,6 +166,7 @@ class FlightConfig:
     stop_unused_streams: bool = False
     link_loss_wait_s: float = 120.0
     on_link_loss: str = "land"
+    on_failure: str = "land"
     landing_timeout_s: float = 90.0
     set_failsafe: bool = True
     restore_failsafe: bool = False
@@ -167,6 +177,8 @@ class FlightConfig:
 
     def __post_init__(self) -> None:
         StreamRateWatch(self.stream_rate_hz, self.min_stream_rate_hz, self.stream_rate_grace_s)  # (checks them)
+        if self.on_failure not in ("land", "continue"):
+            raise ValueError(f"unknown --on-failure {self.on_failure!r}; choose land or continue")
         if self.on_link_loss not in LINK_LOSS_ACTIONS:
             raise ValueError(f"unknown --on-link-loss {self.on_link_loss!r}; "
                              f"choose one of {', '.join(LINK_LOSS_ACTIONS)}")
@@ -758,6 +770,11 @@ class MissionFlight:
             "rate_hz": config.rate_hz,
         }
         self.failure: str | None = None
+        #: (t, x, y, z, x_d, y_d, z_d, tilt) of the last window and a half, for the in-flight failure check.
+        self._recent: deque = deque()
+        self._next_failure_check = 0.0
+        criterion = config.failure_criterion.with_tilt_limit(config.controller.limits.max_tilt_rad)
+        self._in_flight_criterion = replace(criterion, geofence_margin_m=1e9)  # the fence: after the flight
         self.diverged_at: float | None = None
         self.mission = config.mission
         self.duration = config.duration_s
@@ -897,7 +914,7 @@ class MissionFlight:
             return False
         thrust = self._send_setpoint(step.command)
         tilt, desired_meas = self._record(t, measured, step, late, age, thrust, t_meas)
-        if self._tilted_over(t, tilt):
+        if self._tilted_over(t, tilt) or self._failed_in_flight(t, measured, desired_meas, tilt):
             return False
         self._identify_in_flight(t)
         self._keep_link_alive(t)
@@ -1042,6 +1059,31 @@ class MissionFlight:
                                                    "rtt_ms": rtts[-1] * 1000 if rtts else None,
                                                    "telemetry_age_ms": age * 1000})
             self._live_next = t + 0.1
+
+    def _failed_in_flight(self, t: float, measured: list[float], desired_meas: list[float], tilt: float) -> bool:
+        """True (mission over) when the flight meets the failure criterion (``on_failure`` land).
+
+        The criterion's own check (:func:`gcs.report.metrics.check_failure`) on the last window and a
+        half of (t, position, desired position, tilt), every :data:`FAILURE_CHECK_S`; the geofence,
+        which needs the whole mission's extent, is judged after the flight only.
+        """
+        config = self.config
+        recent = self._recent
+        recent.append((t, measured[4], measured[5], measured[0], *desired_meas[:3], tilt))
+        criterion = self._in_flight_criterion
+        while recent and recent[0][0] < t - 1.5 * criterion.window_s:
+            recent.popleft()
+        if config.on_failure != "land" or t < self._next_failure_check:
+            return False
+        self._next_failure_check = t + FAILURE_CHECK_S
+        found = check_failure(np.array(recent), FAILURE_WATCH_COLUMNS, criterion)
+        if found is None:
+            return False
+        self._end(found[0], found[1])
+        if not config.quiet:
+            sys.stderr.write("\n")
+        self.say(f"failure criterion met in flight: {found[1]}: ending the mission (--on-failure land)")
+        return True
 
     def _tilted_over(self, t: float, tilt: float) -> bool:
         """True (mission over) past :data:`CRASH_TILT_DEG` of measured tilt [deg]."""
