@@ -427,9 +427,9 @@ class GroundController:
         nu_psi = control.u1[1]
         (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
          law_pitch) = shape_command(
-            control.u1[0], control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1], dt,
+            control.u1[0], control.u2[0], control.u2[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
-            last is not None, *(last or (0.0, 0.0)), False)  # the backward difference ...
+            last is not None, *(last or (0.0, 0.0)))  # the backward difference ...
         if cfg.blends_rates:  # ... and with the predictor, the analytic rate + its low-passed remainder
             roll_rate, pitch_rate, r0, r1 = blend_rates(
                 roll_rate, pitch_rate, control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1],
@@ -510,27 +510,20 @@ def blend_rates(diff_roll: float, diff_pitch: float, nu_x: float, nu_y: float, n
     return a_roll + rem_roll, a_pitch + rem_pitch, rem_roll, rem_pitch
 
 
-def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float, dt: float,
+def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
                   max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_angles: bool,
-                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float,
-                  analytic_rates: bool) -> tuple:
+                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
     Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
     lead that cancels a modelled first-order attitude lag (beyond the paper), the tilt limit, and the
-    Euler-rate feed-forward: the analytic derivative of the eq. (4) angles
-    (:func:`attitude_rates_from_inputs` of u2 and u2' from :func:`gcs.control.backstepping.law_derivative`),
-    not a difference of successive commands, so noise in the commands is not differentiated
-    (docs/noise.md).  An axis held at the tilt limit has rate 0.
-
-    The analytic rate is the derivative along eq. (7), which holds when the law is fed the eq. (7)
-    predictor (``analytic_rates``; the controller then blends it with the difference,
-    :func:`blend_rates`).  Otherwise, and with the lead (a lag-aware predictor, ``lead_s`` > 0),
-    the rate stays the backward difference of the commanded angles and the lead that of the law's
-    angles: a measured or open-loop-predicted state does not move by eq. (7)'s a_p4' = v + K4 e_p4,
-    nor does the lag-aware predictor's a_p4 (it follows the predicted lagging attitude), and a rate
-    that is not the derivative of the angle sent misleads eq. (3) and the autopilots' shaping
-    (docs/noise.md).
+    Euler-rate feed-forward as the backward difference of the commanded (led, limited) angles; the lead is
+    that of the law's angles.  Where :attr:`ControllerConfig.blends_rates` holds the controller then blends
+    that difference with the analytic derivative of the eq. (4) angles (:func:`blend_rates`), the one place
+    that decides (the compiled engine reads the same property).  The analytic rate alone is not sent: a
+    measured or open-loop-predicted state does not move by eq. (7)'s a_p4' = v + K4 e_p4, nor does the
+    lag-aware predictor's a_p4, and a rate that is not the derivative of the angle sent misleads eq. (3)
+    and the autopilots' shaping (docs/noise.md).  An axis held at the tilt limit differences to 0.
 
     Parameters
     ----------
@@ -538,8 +531,6 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         nu_z of eq. (15) [m/s^2, NED].
     nu_x, nu_y : float
         u2 of eq. (15) [-].
-    nu_x_dot, nu_y_dot : float
-        d/dt u2 [1/s].
     dt : float
         Time since the last command [s] (0 on the first).
     max_up_accel, max_tilt : float
@@ -551,8 +542,6 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
     has_angles, last_roll, last_pitch :
         The angles commanded last tick [rad] (for the backward-difference rate).
-    analytic_rates : bool
-        Send the analytic rate (the law is fed the eq. (7) predictor).
 
     Returns
     -------
@@ -567,7 +556,6 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
     cap = gravity - ASSUMPTION5_MARGIN_M_S2
     nu_z = cap if cap < nu_z else nu_z  # min(nu_z, g - margin)
     roll, pitch = attitude_from_inputs(nu_x, nu_y)  # eq. (4)
-    roll_rate, pitch_rate = attitude_rates_from_inputs(nu_x, nu_y, nu_x_dot, nu_y_dot)  # d/dt eq. (4)
     if lead_s > 0.0:
         # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
         if has_law_angles and dt > 0.0:
@@ -580,22 +568,16 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, nu_x_dot: float, nu_y_d
         roll, pitch = roll + lead_roll, pitch + lead_pitch
     tilt_limited = False
     if abs(roll) > max_tilt or abs(pitch) > max_tilt:
-        if abs(roll) > max_tilt:
-            roll_rate = 0.0
-        if abs(pitch) > max_tilt:
-            pitch_rate = 0.0
         roll = roll if roll < max_tilt else max_tilt  # max(-m, min(m, roll))
         roll = roll if roll > -max_tilt else -max_tilt
         pitch = pitch if pitch < max_tilt else max_tilt
         pitch = pitch if pitch > -max_tilt else -max_tilt
         tilt_limited = True
-    if lead_s > 0.0 or not analytic_rates:  # the backward difference of the commanded (led, limited) angles
-        if has_angles and dt > 0.0:
-            roll_rate = (roll - last_roll) / dt
-            pitch_rate = (pitch - last_pitch) / dt
-        else:
-            roll_rate = 0.0
-            pitch_rate = 0.0
+    roll_rate = 0.0  # the backward difference of the commanded (led, limited) angles
+    pitch_rate = 0.0
+    if has_angles and dt > 0.0:
+        roll_rate = (roll - last_roll) / dt
+        pitch_rate = (pitch - last_pitch) / dt
     u2x, u2y = inputs_from_attitude(roll, pitch)  # inverse of eq. (4)
     return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll, law_pitch
 

@@ -163,6 +163,7 @@ class GroundPlan(NamedTuple):
     c: tuple  # c_1..c_8 of eq. (15)
     bias_gains: tuple  # l for (z, psi, x, y) (zeros without bias estimation)
     filter_hz: float  # cut-off of the injection's low-pass [Hz] (0: the paper's predictor)
+    blends_rates: bool  # the rate feed-forward is blend_rates' (ControllerConfig.blends_rates)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -592,11 +593,10 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
                                      k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias, bias_dot, 0.0)
             (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
-             law_pitch) = shape_command(law[0], law[2], law[3], law_dot[1], law_dot[2], dtc,
+             law_pitch) = shape_command(law[0], law[2], law[3], dtc,
                                         ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
-                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch,
-                                        False)  # the backward difference ...
-            if fed_mode == FED_PREDICTOR and ground.lead_s == 0.0 and not run.has_bias:  # ... blended (blends_rates)
+                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch)
+            if ground.blends_rates:  # ... blended with the analytic rate (ControllerConfig.blends_rates)
                 roll_rate, pitch_rate, rem_roll, rem_pitch = blend_rates(
                     roll_rate, pitch_rate, law[2], law[3], law_dot[1], law_dot[2], rem_roll, rem_pitch, dtc,
                     RATE_BLEND_HZ, tilt_limited)
@@ -848,6 +848,7 @@ def pack(config: SimulationConfig) -> KernelArgs:
             c=_floats(ctrl.gains.c),
             bias_gains=_floats(bias_gains if has_bias else (0.0,) * 4),
             filter_hz=float(ctrl.measurement_filter_hz if fed_mode == FED_PREDICTOR else 0.0),
+            blends_rates=bool(ctrl.blends_rates),
         ),
         mission=MissionTimes(*_floats(mission)),
         plant=RigidBody(*_floats(rigid_body(config.vehicle.with_mass_error(config.mass_error)))),
