@@ -68,3 +68,17 @@ def test_bias_estimate_and_measured_delay_track_a_real_arducopter_as_recorded(tm
     _check(summary, recorded)
     # the additions' claim on a real autopilot: well below the paper scheme's recorded error (62.5 mm)
     assert summary["rms_position_error_m"] < 0.5 * RECORDED["gcs-paper-defaults"]["rms_position_error_m"]
+
+
+def test_robust_beats_the_recorded_additions_on_a_real_arducopter(tmp_path: Path) -> None:
+    """``--robust``: bounded, within the 10 deg the lemniscate allows, and clearly better than the recorded
+    ``--estimate-bias --measure-delay`` flight (19.2 mm); its 5 mm goal is not met yet (README)."""
+    recorded = RECORDED["gcs-estimate-bias-measure-delay"]
+    summary = _fly(tmp_path, "--tau", "0.1", "--robust")
+    assert summary["bounded"] is True, summary.get("failure")
+    assert summary["robust"]["autopilot_model"] == "ardupilot" and summary["velocity_offset_hz"] > 0.0
+    assert summary["max_tilt_deg"] < 10.0
+    assert summary["rms_position_error_m"] < 0.75 * recorded["rms_position_error_m"]
+    assert summary["max_position_error_m"] < recorded["max_position_error_m"]
+    # the EKF's velocity offset from its position's rate, as in the recorded flights (15-18 mm/s horizontally)
+    assert max(abs(v) for v in summary["velocity_offset_m_s"][1:]) > 0.005
