@@ -17,7 +17,7 @@ import pytest
 from gcs.control.controller import ControllerConfig, GroundController
 from gcs.control.reduced_model import horizontal_accel, inputs_from_attitude
 from gcs.control.trajectory import LemniscateMission
-from gcs.control.velocity_offset import VelocityOffsetObserver, velocity_offset_step
+from gcs.control.velocity_offset import MAX_OFFSET_M_S, VelocityOffsetObserver, velocity_offset_step
 
 RECORDED = Path(__file__).parent / "data" / "ardupilot_local_position.npz"
 
@@ -37,6 +37,15 @@ def test_a_constant_offset_is_found_and_removed():
     assert out[6] == pytest.approx(0.3, abs=2e-5) and out[7] == pytest.approx(-0.1, abs=2e-5)
     assert out[2] == pytest.approx(0.0, abs=2e-5)  # z: reads -0.01 while holding height
     assert out[4] == 0.3 * 30.0 and out[0] == -1.0  # positions untouched
+
+
+@pytest.mark.unit
+def test_a_broken_estimate_is_not_corrected_beyond_the_bound():
+    """A velocity 6 m/s off a still position (an estimator dead-reckoning): the removed offset stops at 0.5 m/s."""
+    obs = VelocityOffsetObserver(0.2)
+    for i in range(2001):
+        obs.correct(0.01 * i, _state(-1.0, 0.0, 2.0, 0.0, 6.0, 0.0))
+    assert obs.offset[1] == MAX_OFFSET_M_S
 
 
 @pytest.mark.unit

@@ -30,6 +30,9 @@ AXES = ((0, 2), (4, 6), (5, 7))
 MAX_STEP_S = 0.02
 #: A gap between measurements [s] after which the position estimate restarts at the measurement.
 RESEED_GAP_S = 0.5
+#: The largest offset the observer removes [m/s]: an estimator whose velocity and position part by more is
+#: broken (a PX4 SITL whose GPS had stopped showed 5-7 m/s), and is not to be "corrected".
+MAX_OFFSET_M_S = 0.5
 
 
 def velocity_offset_step(p_hat: float, b: float, p_m: float, v_m: float, omega: float, dt: float) -> tuple:
@@ -68,6 +71,8 @@ class VelocityOffsetObserver:
     ----------
     bandwidth_hz : float
         w / 2 pi [Hz]; > 0 and at most 2 Hz.
+
+    The offsets are kept within +-:data:`MAX_OFFSET_M_S`.
     """
 
     bandwidth_hz: float
@@ -115,6 +120,7 @@ class VelocityOffsetObserver:
                     p_m = prev[p] + w * (s[p] - prev[p])
                     v_m = prev[v] + w * (s[v] - prev[v])
                     p_hat, b = velocity_offset_step(p_hat, b, p_m, v_m, omega, h)
+                    b = MAX_OFFSET_M_S if b > MAX_OFFSET_M_S else (-MAX_OFFSET_M_S if b < -MAX_OFFSET_M_S else b)
                 self._position[i], self.offset[i] = p_hat, b
         self._last = (measured_time, list(s))  # as measured (s is corrected below)
         for i, (_, v) in enumerate(AXES):
