@@ -773,6 +773,7 @@ class MissionFlight:
         #: (t, x, y, z, x_d, y_d, z_d, tilt) of the last window and a half, for the in-flight failure check.
         self._recent: deque = deque()
         self._next_failure_check = 0.0
+        self._last_over = -math.inf  # the last time a sample was over the position or tilt limit [s]
         criterion = config.failure_criterion.with_tilt_limit(config.controller.limits.max_tilt_rad)
         self._in_flight_criterion = replace(criterion, geofence_margin_m=1e9)  # the fence: after the flight
         self.diverged_at: float | None = None
@@ -1064,16 +1065,23 @@ class MissionFlight:
         """True (mission over) when the flight meets the failure criterion (``on_failure`` land).
 
         The criterion's own check (:func:`gcs.report.metrics.check_failure`) on the last window and a
-        half of (t, position, desired position, tilt), every :data:`FAILURE_CHECK_S`; the geofence,
-        which needs the whole mission's extent, is judged after the flight only.
+        half of (t, position, desired position, tilt), every :data:`FAILURE_CHECK_S` while a sample
+        within the window was over a limit; the geofence, which needs the whole mission's extent, is
+        judged after the flight only.
         """
         config = self.config
         recent = self._recent
-        recent.append((t, measured[4], measured[5], measured[0], *desired_meas[:3], tilt))
+        row = (t, measured[4], measured[5], measured[0], *desired_meas[:3], tilt)
+        recent.append(row)
         criterion = self._in_flight_criterion
         while recent and recent[0][0] < t - 1.5 * criterion.window_s:
             recent.popleft()
-        if config.on_failure != "land" or t < self._next_failure_check:
+        error = math.dist(row[1:4], row[4:7])
+        if not (error <= criterion.max_position_error_m and tilt <= criterion.tilt_limit_deg):  # NaN: over
+            self._last_over = t
+        # the check only while something was over a limit within the window (a fleet's loop pays nothing else)
+        if (config.on_failure != "land" or t < self._next_failure_check
+                or t - self._last_over > criterion.window_s):
             return False
         self._next_failure_check = t + FAILURE_CHECK_S
         found = check_failure(np.array(recent), FAILURE_WATCH_COLUMNS, criterion)
