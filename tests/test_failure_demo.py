@@ -43,11 +43,11 @@ def test_on_failure_continue_flies_the_mission_on(tmp_path: Path) -> None:
     """``--on-failure continue``: the same failed flight runs its whole duration and is still reported failed."""
     out = tmp_path / "none"
     proc = subprocess.run(
-        [sys.executable, "-m", "gcs", "demo", "--scheme", "none", "--no-offline", "--duration", "12",
+        [sys.executable, "-m", "gcs", "demo", "--scheme", "none", "--no-offline", "--duration", "20",
          "--on-failure", "continue", "--out", str(out), "--quiet"],
         cwd=ROOT, capture_output=True, text=True, timeout=240,
     )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] is False and proc.returncode == 3
     series = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
-    assert series["t"][-1] > 11.5 > summary["diverged_at_s"]
+    assert series["t"][-1] > 19.5 > summary["diverged_at_s"]
