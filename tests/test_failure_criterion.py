@@ -112,3 +112,11 @@ def test_bad_limits_are_refused_in_one_line(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=f"failure criterion: {field}") as exc:
         FailureCriterion(**{field: value})
     assert "\n" not in str(exc.value)
+
+
+def test_a_flight_ended_by_the_criterion_itself_names_the_failure_once() -> None:
+    # --on-failure land ends the mission at the criterion's own verdict: the summary says it once, not "x; then x"
+    swinging = series(tilt_deg=lambda t: np.where(t > 6.0, 60.0 * np.abs(np.sin(np.pi * t)), 5.0))
+    at, text = check_failure(swinging, COLUMNS, CRITERION)
+    m = compute_metrics(swinging, COLUMNS, 0.1, at, text, criterion=CRITERION)
+    assert not m.bounded and m.failure == text and m.diverged_at_s == at

@@ -40,6 +40,8 @@ const c=document.getElementById("top"), d=c.getContext("2d").getImageData(0,0,c.
 let n=0; for(let i=0;i<d.length;i+=4){if(Math.abs(d[i]-arguments[0])<8&&Math.abs(d[i+1]-arguments[1])<8
   &&Math.abs(d[i+2]-arguments[2])<8&&d[i+3]>200)n++;} return n;
 """
+#: The "from above" canvas as a PNG data URL (to see that the drawing changed).
+TOP_CANVAS_IMAGE = 'return document.getElementById("top").toDataURL();'
 
 
 def _chromium(profile: Path):  # noqa: ANN202 - selenium's WebDriver, imported late (it may be missing)
@@ -79,17 +81,19 @@ def test_the_page_in_chromium_draws_10_updates_per_second_and_shows_the_summarys
             demo.wait_line(f"live page on {url}", 60.0)
             driver.get(url)
             assert driver.title == "gcs live"
-            mid_pixels, mid_seen = None, None
+            mid_pixels, mid_seen, mid_image = None, None, None
             end = time.monotonic() + 120.0
             while demo.alive() and time.monotonic() < end:
                 time.sleep(0.5)
                 live = driver.execute_script("return {updates: gcsLive.updates, polls: gcsLive.polls}")
                 if mid_pixels is None and live["updates"] > 20 * DURATION_S / 2:  # (20 Hz: half the mission)
                     mid_pixels, mid_seen = driver.execute_script(COUNT_MEASURED_PIXELS, *MEASURED_RGB), live
+                    mid_image = driver.execute_script(TOP_CANVAS_IMAGE)
             assert demo.wait(60.0) == 0, demo.text()
         time.sleep(0.5)  # (the page's next polls fail: the flight is over)
         live = driver.execute_script("return gcsLive")
         end_pixels = driver.execute_script(COUNT_MEASURED_PIXELS, *MEASURED_RGB)
+        end_image = driver.execute_script(TOP_CANVAS_IMAGE)
         feed_text = driver.find_element("id", "feed").text
         rms_cell = driver.find_element("css selector", "#tab tr:nth-child(2) td:nth-child(4)")
         rms_text, rms_page = rms_cell.text, float(rms_cell.get_attribute("data-rms-m"))
@@ -124,7 +128,10 @@ def test_the_page_in_chromium_draws_10_updates_per_second_and_shows_the_summarys
     assert [entry["points"] for entry in log] == [6 * min(int(n), 6000) for n in received]
     # every tick's sample reached the page (the same rows as timeseries.csv), and the canvas shows them
     assert received[-1] == len(series)
-    assert mid_pixels is not None and 0 < mid_pixels < end_pixels, (mid_seen, mid_pixels, end_pixels)
+    # the path is drawn mid-flight and at the end, and the drawing moved on in between (the pixel count itself
+    # need not grow: the view rescales as the path widens, and a 1-px antialiased line is counted by colour)
+    assert mid_pixels is not None and mid_pixels > 0 and end_pixels > 0, (mid_seen, mid_pixels, end_pixels)
+    assert mid_image != end_image, mid_seen
     assert live["failed"] > 0 and "no data" in feed_text  # the page says the flight is over
 
     # the RMS error the page shows is the summary's: same window, same samples, same definition

@@ -55,26 +55,26 @@ SET_MODE_WHOLE = ((0, ALL_MODE_BITS),)
 SET_MODE_PX4_MAIN_SUB = ((16, 0xFF), (24, 0xFF))
 
 
-def body_rate_feed_forward(roll: float, pitch: float, yaw: float,
+def body_rate_feed_forward(q: tuple[float, float, float, float], roll: float, pitch: float,
                            euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
     """All three body rates omega = H(phi, theta) rho' [rad/s] from the Euler rates rho' [rad/s]."""
     return euler_rates_to_body_rates(roll, pitch, euler_rates)
 
 
-def arducopter_rate_feed_forward(roll: float, pitch: float, yaw: float,
+def arducopter_rate_feed_forward(q: tuple[float, float, float, float], roll: float, pitch: float,
                                  euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
     """The fields that make ArduCopter fly omega = H rho': q* omega q (gcs.protocol.feed_forward) [rad/s]."""
-    return arducopter_rates_to_send(quaternion_from_euler(roll, pitch, yaw),
-                                    euler_rates_to_body_rates(roll, pitch, euler_rates))
+    return arducopter_rates_to_send(q, euler_rates_to_body_rates(roll, pitch, euler_rates))
 
 
-def yaw_rate_feed_forward(roll: float, pitch: float, yaw: float,
+def yaw_rate_feed_forward(q: tuple[float, float, float, float], roll: float, pitch: float,
                           euler_rates: tuple[float, float, float]) -> tuple[float, ...]:
     """Zero roll and pitch rates and psi_d' as the body yaw rate [rad/s] (PX4's yaw_sp_move_rate)."""
     return 0.0, 0.0, float(euler_rates[2])
 
 
-#: Rate feed-forward rules by name: how the Euler-rate feed-forward fills the body-rate fields.
+#: Rate feed-forward rules by name: how the Euler-rate feed-forward fills the body-rate fields; each takes the
+#: commanded attitude as its quaternion q (w, x, y, z) and its roll and pitch [rad], and the Euler rates [rad/s].
 RATE_FEED_FORWARD = {"body_rates": body_rate_feed_forward, "arducopter_body_rates": arducopter_rate_feed_forward,
                      "yaw_rate": yaw_rate_feed_forward}
 
@@ -297,7 +297,8 @@ class AutopilotProfile:
         return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), *fields)
 
     def setpoint_fields(
-        self, roll: float, pitch: float, yaw: float, euler_rates: tuple[float, float, float]
+        self, roll: float, pitch: float, yaw: float, euler_rates: tuple[float, float, float],
+        q: tuple[float, float, float, float] | None = None,
     ) -> tuple[int, tuple[float, float, float]]:
         """(type_mask, body-rate fields [rad/s]) of SET_ATTITUDE_TARGET for the Euler-rate feed-forward.
 
@@ -308,8 +309,12 @@ class AutopilotProfile:
             reading of the rates on the whole attitude).
         euler_rates : tuple of float
             Feed-forward (phi', theta', psi') [rad/s].
+        q : tuple of float, optional
+            The same attitude as a quaternion (w, x, y, z), body to NED, when the caller has built it already.
         """
-        return self.typemask, RATE_FEED_FORWARD[self.rate_feed_forward](roll, pitch, yaw, euler_rates)
+        if q is None:
+            q = quaternion_from_euler(roll, pitch, yaw)
+        return self.typemask, RATE_FEED_FORWARD[self.rate_feed_forward](q, roll, pitch, euler_rates)
 
     def normalised_thrust(
         self, thrust_accel: float, roll: float, pitch: float, hover_thrust: float, gravity: float = GRAVITY_M_S2

@@ -998,7 +998,7 @@ class MissionFlight:
         # ArduPilot: body-rate feed-forward H rho' (turned so that its input_quaternion turns it back);
         # PX4: yaw rate only (it ignores roll/pitch rates)
         type_mask, rates = profile.setpoint_fields(cmd.roll, cmd.pitch, cmd.yaw,
-                                                   (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate))
+                                                   (cmd.roll_rate, cmd.pitch_rate, cmd.yaw_rate), q)
         thrust = profile.normalised_thrust(cmd.thrust_accel, cmd.roll, cmd.pitch, self.hover)
         self.client.send_attitude_target(q, rates, thrust, type_mask)
         return thrust
@@ -1070,6 +1070,8 @@ class MissionFlight:
         judged after the flight only.
         """
         config = self.config
+        if config.on_failure != "land":
+            return False  # (continue: nothing is kept for a check that never runs)
         recent = self._recent
         row = (t, measured[4], measured[5], measured[0], *desired_meas[:3], tilt)
         recent.append(row)
@@ -1080,8 +1082,7 @@ class MissionFlight:
         if not (error <= criterion.max_position_error_m and tilt <= criterion.tilt_limit_deg):  # NaN: over
             self._last_over = t
         # the check only while something was over a limit within the window (a fleet's loop pays nothing else)
-        if (config.on_failure != "land" or t < self._next_failure_check
-                or t - self._last_over > criterion.window_s):
+        if t < self._next_failure_check or t - self._last_over > criterion.window_s:
             return False
         self._next_failure_check = t + FAILURE_CHECK_S
         found = check_failure(np.array(recent), FAILURE_WATCH_COLUMNS, criterion)

@@ -280,8 +280,10 @@ def compute_metrics(
     verdict = check_failure(series, columns, criterion)
     if verdict is not None and (diverged_at is None or verdict[0] <= diverged_at):
         failed_at = verdict[0]
-        if diverged_at is not None:  # then stopped: say both
+        if diverged_at is not None and failure != verdict[1]:  # then stopped: say both
             failure = f"{verdict[1]}; then {failure or 'stopped'} at {diverged_at:.2f} s"
+        elif diverged_at is not None:  # stopped by the criterion itself, in flight (--on-failure land)
+            failure = verdict[1]
         else:
             failure = verdict[1]
     else:
