@@ -434,8 +434,7 @@ def test_the_compiled_leaves_give_the_python_numbers():
                 0.15, 9.81, 1e-3, True, (1.0, 2.0, 3.0, 4.0))
         assert cpred(*args) == predictor_step(*args)
         for lead in (0.15, 0.0):
-            args = (float(rng.standard_normal() * 3), *tup(2), 1e-3, 7.8, 0.6, 9.81, lead, True, *tup(2), True,
-                    *tup(2))
+            args = (float(rng.standard_normal() * 3), *tup(2), 1e-3, 7.8, 0.6, 9.81, lead, *tup(2), True, *tup(2))
             assert cshape(*args) == shape_command(*args)
         args = (tup(8), tup(8), tup(8), 5.0, 1e-3)
         assert cfilter(*args) == innovation_filter_step(*args)

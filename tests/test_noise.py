@@ -15,8 +15,8 @@ import pytest
 
 from gcs.control.backstepping import BacksteppingGains, law_derivative, smooth_backstepping
 from gcs.control.controller import attitude_rates_from_inputs
-from gcs.control.predictor import predictor_step
-from gcs.control.reduced_model import attitude_from_inputs
+from gcs.control.predictor import drag_compensated_bias, predicted_horizontal_accel, predictor_step
+from gcs.control.reduced_model import attitude_from_inputs, inputs_from_attitude
 from gcs.control.stability import paper_predictor_gain
 from gcs.control.trajectory import LemniscateMission
 from gcs.sim.offline import SimulationConfig, simulate
@@ -186,6 +186,53 @@ def test_law_derivative_is_the_derivative_of_the_law_along_eq7(t0):
     for j in range(2):
         fd = (attitude_from_inputs(plus[2], plus[3])[j] - attitude_from_inputs(minus[2], minus[3])[j]) / (2.0 * h)
         assert rates[j] == pytest.approx(fd, rel=1e-5, abs=1e-8)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("t0", [9.0, 23.7])
+def test_with_a_modelled_attitude_lag_the_law_derivative_follows_the_lagging_prediction(t0):
+    """With the attitude lag of B4 (and the bias state of B2) eq. (7)'s a_p4 accelerates as the predicted
+    attitude does, not as the law asks: law_derivative given that acceleration (the predictor's own,
+    predicted_horizontal_accel) is the central difference of the law along the lag-aware prediction; without
+    it, it is not (the lead of docs/robust.md multiplies this rate by T).  (With B6's drag the law's z is
+    exact only to c v_z / g, see drag_compensated_bias, so the drag is left out here.)"""
+    mission = LemniscateMission()
+    tau, lag, drag, g = 0.13, 0.19, 0.0, 9.81
+    k = (paper_predictor_gain(tau),) * 8
+    gains = BacksteppingGains()
+    b, c = gains.b, gains.c
+    d = mission.derivatives(t0 + tau, order=3)
+    ap0 = (d[0][2] + 0.03, d[0][3] + 0.2, d[1][2] - 0.05, 0.1, d[0][0] - 0.04, d[0][1] + 0.02,
+           d[1][0] + 0.03, d[1][1] - 0.06)
+    inj = (0.002, -0.01, 0.003, 0.004, -0.001, 0.002, -0.005, 0.004)
+    bias = (0.05, 0.0, -0.03, 0.02)  # the bias state, held
+    attitude = (0.08, -0.05)  # the predicted (lagging) roll, pitch: not the law's
+    k1e_z, k1e_psi, k3e_x, k3e_y = k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5]
+
+    def law(t, ap):
+        dd = mission.derivatives(t + tau, order=2)
+        return smooth_backstepping(dd[0], dd[1], dd[2], ap, k1e_z, k1e_psi, k3e_x, k3e_y, b, c, g, True,
+                                   drag_compensated_bias(bias, ap, drag))
+
+    out = law(t0, ap0)
+
+    def along(h):  # a_p(t0 + h) by the lag-aware eq. (7), the law's command and the injection held
+        new, _, _ = predictor_step(ap0, inj, bias, out[0], out[1], out[2], out[3], *attitude, k, lag, g, h,
+                                   False, (0.0,) * 4, drag)
+        return new
+
+    h = 1e-5
+    plus, minus = law(t0 + h, along(h)), law(t0 - h, along(-h))
+    fd = [(plus[i] - minus[i]) / (2.0 * h) for i in (0, 2, 3)]
+    lagged = inputs_from_attitude(*attitude)
+    acc = predicted_horizontal_accel(ap0, inj, bias, out[0], lagged[0], lagged[1], k, g, drag)
+    args = (d[0], d[1], d[2], d[3], ap0, k1e_z, k1e_psi, k3e_x, k3e_y, k[2] * inj[2], k[6] * inj[6],
+            k[7] * inj[7], b, c, g, True, drag_compensated_bias(bias, ap0, drag), (0.0,) * 4, drag)
+    with_accel = law_derivative(*args, True, *acc)
+    for j in range(3):  # nu_z', u2x', u2y'
+        assert with_accel[j] == pytest.approx(fd[j], rel=1e-5, abs=1e-7), j
+    without = law_derivative(*args)  # a_p4' = v + K4 e_p4: the law's own acceleration, not the prediction's
+    assert max(abs(without[j] - fd[j]) for j in (1, 2)) > 100 * max(abs(with_accel[j] - fd[j]) for j in (1, 2))
 
 
 @pytest.mark.sim

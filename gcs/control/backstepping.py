@@ -154,7 +154,8 @@ def smooth_backstepping(d0, d1, d2, ap, k1e_z: float, k1e_psi: float, k3e_x: flo
 
 def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: float, k3e_y: float,
                    k2e_z: float, k4e_x: float, k4e_y: float, b, c, gravity: float, has_bias: bool, bias,
-                   bias_dot, drag_per_s: float) -> tuple:
+                   bias_dot, drag_per_s: float, has_accel: bool = False, accel_x: float = 0.0,
+                   accel_y: float = 0.0) -> tuple:
     """d/dt of the law (15)'s nu_z and u2 along eq. (7), injection held (leaf function: numba-compilable).
 
     The chain rule through eq. (15), one order beyond u_a', u_b' (per channel, th = tanh(c e),
@@ -192,6 +193,10 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
     drag_per_s : float
         c of the drag model (0: none); the offsets' derivative is then bias_dot - c a_p' on the
         velocity rows, with a_p' = w + K2 e_p2 on z and v + K4 e_p4 on (x, y).
+    has_accel, accel_x, accel_y :
+        The predictor's own a_p4' [m/s^2] where it is not v + K4 e_p4: with a modelled attitude lag it is
+        the acceleration of the predicted attitude (:meth:`gcs.control.predictor.StatePredictor.
+        lagged_horizontal_accel`); without it the lead's rate missed a fifth of the law's (docs/robust.md).
 
     Returns
     -------
@@ -222,12 +227,14 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
         nu_z_dot = 0.0
     # --- x, y: the same one order further, eq. (7) third and fourth rows
     v0, v0_dot = _horizontal_derivative(d0[0], d1[0], d2[0], d3[0], ap[4], ap[6], k3e_x, k4e_x, b[4], c[4], b[6],
-                                        c[6])
+                                        c[6], has_accel, accel_x)
     v1, v1_dot = _horizontal_derivative(d0[1], d1[1], d2[1], d3[1], ap[5], ap[7], k3e_y, k4e_y, b[5], c[5], b[7],
-                                        c[7])
+                                        c[7], has_accel, accel_y)
     if has_bias:
-        v0_dot = v0_dot - (bias_dot[2] - drag_per_s * (v0 + k4e_x))  # a_p4' = v + K4 e_p4 before the offset
-        v1_dot = v1_dot - (bias_dot[3] - drag_per_s * (v1 + k4e_y))
+        acc_x = accel_x if has_accel else v0 + k4e_x  # a_p4' (v + K4 e_p4 before the offset, eq. 7)
+        acc_y = accel_y if has_accel else v1 + k4e_y
+        v0_dot = v0_dot - (bias_dot[2] - drag_per_s * acc_x)
+        v1_dot = v1_dot - (bias_dot[3] - drag_per_s * acc_y)
         v0 = v0 - bias[2]
         v1 = v1 - bias[3]
     # --- u2 = (nu_z - g)^-1 G(psi_p1) v, eq. (15) last row
@@ -247,8 +254,12 @@ def law_derivative(d0, d1, d2, d3, ap, k1e_z: float, k1e_psi: float, k3e_x: floa
 
 
 def _horizontal_derivative(xd0: float, xd1: float, xd2: float, xd3: float, pos: float, vel: float, k3e: float,
-                           k4e: float, b3: float, c3: float, b4: float, c4: float) -> tuple:
-    """(v, v') of one horizontal axis of eq. (15): v = u_b' + B4 tanh(C4 e_s4) and its derivative (leaf)."""
+                           k4e: float, b3: float, c3: float, b4: float, c4: float, has_accel: bool,
+                           accel: float) -> tuple:
+    """(v, v') of one horizontal axis of eq. (15): v = u_b' + B4 tanh(C4 e_s4) and its derivative (leaf).
+
+    a_p4' is v + K4 e_p4 (eq. 7), or ``accel`` when ``has_accel`` (the predictor's own, :func:`law_derivative`).
+    """
     th3 = math.tanh(c3 * (xd0 - pos))
     s3 = 1.0 - th3 * th3
     de3 = xd1 - (vel + k3e)  # e_s3'
@@ -256,7 +267,7 @@ def _horizontal_derivative(xd0: float, xd1: float, xd2: float, xd3: float, pos: 
     u_b_dot = xd2 + b3 * c3 * s3 * de3
     th4 = math.tanh(c4 * (u_b - vel))
     v = u_b_dot + b4 * th4
-    vel_dot = v + k4e  # a_p4' by eq. (7): the law's acceleration plus the correction
+    vel_dot = accel if has_accel else v + k4e  # a_p4' by eq. (7): the law's acceleration plus the correction
     u_b_ddot = xd3 + b3 * c3 * (s3 * (xd2 - vel_dot) - 2.0 * c3 * th3 * s3 * de3 * de3)
     return v, u_b_ddot + b4 * c4 * (1.0 - th4 * th4) * (u_b_dot - vel_dot)
 
@@ -275,6 +286,7 @@ def backstepping_control(
     accel_corrections: Sequence[float] | None = None,
     bias_dot: Sequence[float] | None = None,
     drag_per_s: float = 0.0,
+    predicted_accel: Sequence[float] | None = None,
 ) -> ControlOutput:
     """Evaluate the control law (15) (:func:`smooth_backstepping` with dataclasses).
 
@@ -305,6 +317,8 @@ def backstepping_control(
         d/dt of the estimated bias (for ``u2_dot``; zeros: constant).
     drag_per_s : float
         c of the drag model whose drag at a_p is in ``bias`` (docs/paper-notes.md B6; for ``u2_dot``).
+    predicted_accel : 2 floats, optional
+        The predictor's a_p4' [m/s^2] where it is not the law's (a modelled attitude lag; for ``u2_dot``).
 
     Returns
     -------
@@ -318,7 +332,8 @@ def backstepping_control(
         dot = law_derivative(desired[0], desired[1], desired[2], desired[3], predicted_state, k1e_z, k1e_psi,
                              k3e_x, k3e_y, acc[0], acc[1], acc[2], gains.b, gains.c, gravity, bias is not None,
                              _NO_BIAS if bias is None else bias, _NO_BIAS if bias_dot is None else bias_dot,
-                             drag_per_s)
+                             drag_per_s, predicted_accel is not None,
+                             *((0.0, 0.0) if predicted_accel is None else predicted_accel))
     else:
         dot = (0.0, 0.0, 0.0, 0.0)
     return ControlOutput(

@@ -279,7 +279,6 @@ class GroundController:
     _last_t: float | None = field(default=None, init=False)
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
-    _last_law_angles: tuple[float, float] | None = field(default=None, init=False)
     _rate_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
     velocity_offset: VelocityOffsetObserver | None = field(default=None, init=False)
 
@@ -329,7 +328,6 @@ class GroundController:
             self.predictor.attitude_lag_s = lag_s
             if self._last_angles is not None:
                 self.predictor.attitude = list(self._last_angles)
-        self._last_law_angles = None
 
     def reset(self, t: float, measured_state: Sequence[float], hover_u1: float = 0.0) -> None:
         """Seed the prediction from a measured state (start, or re-attach mid-flight)."""
@@ -340,7 +338,6 @@ class GroundController:
         self._last_t = t
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
-        self._last_law_angles = None
         self._rate_remainder = (0.0, 0.0)
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
@@ -384,8 +381,10 @@ class GroundController:
         if self.predictor is not None and cfg.models_drag:  # beyond the paper (B6): cancel the drag too
             drag = self.predictor.drag_per_s
             bias = drag_compensated_bias(bias or (0.0,) * 4, fed, drag)
+        # with a modelled attitude lag the prediction accelerates as its attitude does (the law's derivative)
+        lagged = self.predictor.lagged_horizontal_accel(self._last_u[0][0]) if self.predictor is not None else None
         control = backstepping_control(desired, fed, corrections, cfg.gains, cfg.gravity, bias,
-                                       self._accel_corrections(), bias_dot, drag)
+                                       self._accel_corrections(), bias_dot, drag, lagged)
         if control.assumption5_violated:
             self.assumption5_count += 1
         command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)
@@ -423,20 +422,20 @@ class GroundController:
     def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         cfg, lim = self.config, self.config.limits
         lead_s = cfg.attitude_lag_s if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor else 0.0
-        law, last = self._last_law_angles, self._last_angles
+        last = self._last_angles
         nu_psi = control.u1[1]
-        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
-         law_pitch) = shape_command(
+        # the lead's rate: the law's analytic derivative along the (lag-aware) prediction, not a difference
+        lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(
+            control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1])
+        (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], dt,
-            lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, law is not None, *(law or (0.0, 0.0)),
+            lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, lead_roll_rate, lead_pitch_rate,
             last is not None, *(last or (0.0, 0.0)))  # the backward difference ...
         if cfg.blends_rates:  # ... and with the predictor, the analytic rate + its low-passed remainder
             roll_rate, pitch_rate, r0, r1 = blend_rates(
                 roll_rate, pitch_rate, control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1],
                 *self._rate_remainder, dt, RATE_BLEND_HZ, tilt_limited)
             self._rate_remainder = (r0, r1)
-        if lead_s > 0.0:
-            self._last_law_angles = (law_roll, law_pitch)
         if tilt_limited:
             self.tilt_limit_count += 1
         if thrust_limited:
@@ -511,14 +510,15 @@ def blend_rates(diff_roll: float, diff_pitch: float, nu_x: float, nu_y: float, n
 
 
 def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
-                  max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, has_law_angles: bool,
-                  law_roll: float, law_pitch: float, has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
+                  max_up_accel: float, max_tilt: float, gravity: float, lead_s: float, lead_roll_rate: float,
+                  lead_pitch_rate: float, has_angles: bool, last_roll: float, last_pitch: float) -> tuple:
     """The law's output turned into the command the vehicle gets (leaf function: plain Python, numba-compilable).
 
     Thrust limits (the explicit safety limits, docs/paper-notes.md C6, and Assumption 5), eq. (4) angles, the
-    lead that cancels a modelled first-order attitude lag (beyond the paper), the tilt limit, and the
-    Euler-rate feed-forward as the backward difference of the commanded (led, limited) angles; the lead is
-    that of the law's angles.  Where :attr:`ControllerConfig.blends_rates` holds the controller then blends
+    lead that cancels a modelled first-order attitude lag (beyond the paper; the rate of the law's angles it
+    leads with is given by the caller: :func:`attitude_rates_from_inputs` of u2 and the law's derivative), the
+    tilt limit, and the Euler-rate feed-forward as the backward difference of the commanded (led, limited)
+    angles.  Where :attr:`ControllerConfig.blends_rates` holds the controller then blends
     that difference with the analytic derivative of the eq. (4) angles (:func:`blend_rates`), the one place
     that decides (the compiled engine reads the same property).  The analytic rate alone is not sent: a
     measured or open-loop-predicted state does not move by eq. (7)'s a_p4' = v + K4 e_p4, nor does the
@@ -538,8 +538,8 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
     gravity : float
     lead_s : float
         Lead time T [s] (0: none): the commanded angle is theta_d + T theta_d'.
-    has_law_angles, law_roll, law_pitch :
-        The law's eq. (4) angles of the last tick [rad] (for the lead's derivative).
+    lead_roll_rate, lead_pitch_rate : float
+        theta_d' of the law's eq. (4) angles for the lead [rad/s] (unused without a lead).
     has_angles, last_roll, last_pitch :
         The angles commanded last tick [rad] (for the backward-difference rate).
 
@@ -547,7 +547,7 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
     -------
     tuple
         (nu_z, roll, pitch, roll_rate, pitch_rate, nu_x, nu_y of the commanded angles, tilt_limited,
-        thrust_limited, law_roll, law_pitch) [m/s^2, rad, rad/s, -].
+        thrust_limited) [m/s^2, rad, rad/s, -].
     """
     thrust_limited = False
     if nu_z < -max_up_accel:
@@ -556,16 +556,8 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
     cap = gravity - ASSUMPTION5_MARGIN_M_S2
     nu_z = cap if cap < nu_z else nu_z  # min(nu_z, g - margin)
     roll, pitch = attitude_from_inputs(nu_x, nu_y)  # eq. (4)
-    if lead_s > 0.0:
-        # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
-        if has_law_angles and dt > 0.0:
-            lead_roll = lead_s * (roll - law_roll) / dt
-            lead_pitch = lead_s * (pitch - law_pitch) / dt
-        else:
-            lead_roll = 0.0
-            lead_pitch = 0.0
-        law_roll, law_pitch = roll, pitch
-        roll, pitch = roll + lead_roll, pitch + lead_pitch
+    if lead_s > 0.0:  # lead: the vehicle's first-order lag T turns theta_d + T theta_d' back into theta_d
+        roll, pitch = roll + lead_s * lead_roll_rate, pitch + lead_s * lead_pitch_rate
     tilt_limited = False
     if abs(roll) > max_tilt or abs(pitch) > max_tilt:
         roll = roll if roll < max_tilt else max_tilt  # max(-m, min(m, roll))
@@ -579,7 +571,7 @@ def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,
         roll_rate = (roll - last_roll) / dt
         pitch_rate = (pitch - last_pitch) / dt
     u2x, u2y = inputs_from_attitude(roll, pitch)  # inverse of eq. (4)
-    return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll, law_pitch
+    return nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).

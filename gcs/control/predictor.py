@@ -103,7 +103,6 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
     g = gravity
     # eq. (7), blocks 1-2: a_p1' = a_p2 + K1 e_p1(t-tau), a_p2' = u1 + K2 e_p2(t-tau)
     # (+ the bias: on z it is a thrust-scale error, d_z at hover, scaling with g - nu_z)
-    thrust_scale = 1.0 - d[0] / g
     acc_z = u1_z + k[2] * e[2] + d[0] * (g - u1_z) / g
     acc_psi = u1_psi + k[3] * e[3] + d[1]
     u2 = (u2_x, u2_y)
@@ -113,14 +112,9 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
         roll_cmd, pitch_cmd = attitude_from_inputs(u2_x, u2_y)  # eq. (4) of the command
         decay = math.exp(-dt / attitude_lag_s)
         attitude = (roll_cmd + (attitude_roll - roll_cmd) * decay, pitch_cmd + (attitude_pitch - pitch_cmd) * decay)
-    # eq. (7), block 4: a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t-tau) (thrust scaled as on z)
-    hx, hy = horizontal_accel(g + (u1_z - g) * thrust_scale, a[1], u2, g)
-    acc_x = hx + k[6] * e[6] + d[2]
-    acc_y = hy + k[7] * e[7] + d[3]
+    acc_x, acc_y = predicted_horizontal_accel(a, e, d, u1_z, u2[0], u2[1], k, g, drag_per_s)  # eq. (7), block 4
     if drag_per_s > 0.0:  # linear air drag on the predicted velocity (beyond the paper, B6)
         acc_z -= drag_per_s * a[2]
-        acc_x -= drag_per_s * a[6]
-        acc_y -= drag_per_s * a[7]
     bias = (d[0], d[1], d[2], d[3])
     if has_bias:
         bias = (d[0] + bias_gains[0] * e[2] * dt, d[1] + bias_gains[1] * e[3] * dt,
@@ -136,6 +130,43 @@ def predictor_step(a, e, d, u1_z: float, u1_psi: float, u2_x: float, u2_y: float
         a[7] + acc_y * dt,
     )
     return new, bias, attitude
+
+
+def predicted_horizontal_accel(a, e, d, u1_z: float, u2_x: float, u2_y: float, k, gravity: float,
+                               drag_per_s: float) -> tuple:
+    """a_p4' of eq. (7), block 4, at a_p with inputs u2 (leaf function, shared by :func:`predictor_step`).
+
+    a_p4' = (nu_z - g) G(psi_p1) u2 + K4 e_p4(t - tau), with the bias and drag beyond the paper: the thrust
+    scaled by (1 - d_z / g) as on z, + d_(x, y), - c v_p (B2, B6).  With a modelled attitude lag u2 is that of
+    the predicted attitude, not of the command.
+
+    Parameters
+    ----------
+    a, e : indexable of 8 floats
+        a_p and the injected error e_p(t - tau) (as in :func:`predictor_step`).
+    d : indexable of 4 floats
+        Estimated bias (z, psi, x, y).
+    u1_z : float
+        nu_z [m/s^2] held.
+    u2_x, u2_y : float
+        u2 [-].
+    k : indexable of 8 floats
+    gravity : float
+    drag_per_s : float
+
+    Returns
+    -------
+    tuple
+        (x_p'', y_p'') [m/s^2, NED].
+    """
+    g = gravity
+    hx, hy = horizontal_accel(g + (u1_z - g) * (1.0 - d[0] / g), a[1], (u2_x, u2_y), g)
+    acc_x = hx + k[6] * e[6] + d[2]
+    acc_y = hy + k[7] * e[7] + d[3]
+    if drag_per_s > 0.0:
+        acc_x -= drag_per_s * a[6]
+        acc_y -= drag_per_s * a[7]
+    return acc_x, acc_y
 
 
 def drag_compensated_bias(bias, ap, drag_per_s: float) -> tuple:
@@ -225,8 +256,8 @@ def innovation_filter_step(y, v, u, cutoff_hz: float, dt: float) -> tuple:
 
 
 #: The leaf functions of this module, for the compiled engine (gcs.sim.fastsim compiles them).
-LEAVES = (history_position, predictor_step, drag_compensated_bias, drag_estimate_step, _low_pass,
-          innovation_filter_step)
+LEAVES = (history_position, predicted_horizontal_accel, predictor_step, drag_compensated_bias, drag_estimate_step,
+          _low_pass, innovation_filter_step)
 _NO_BIAS = (0.0, 0.0, 0.0, 0.0)
 
 
@@ -369,6 +400,18 @@ class StatePredictor:
         """K_1 e_p1(t - tau) and K_3 e_p3(t - tau): the extra terms of da_p1/dt and da_p3/dt."""
         k, e = self.gains, self.injection
         return (k[0] * e[0], k[1] * e[1]), (k[4] * e[4], k[5] * e[5])
+
+    def lagged_horizontal_accel(self, u1_z: float) -> tuple[float, float] | None:
+        """a_p4' now, of the predicted attitude (with a modelled attitude lag; None without one) [m/s^2].
+
+        With a lag the prediction's acceleration is that of the attitude the vehicle is predicted to
+        have, not the law's: the law's derivative (:func:`gcs.control.backstepping.law_derivative`) needs it.
+        """
+        if not self.attitude_lag_s > 0.0:
+            return None
+        u2 = inputs_from_attitude(self.attitude[0], self.attitude[1])
+        return predicted_horizontal_accel(self.predicted_state, self.injection, self.bias, u1_z, u2[0], u2[1],
+                                          self.gains, self.gravity, self.drag_per_s)
 
     def step(self, dt: float, u1: Sequence[float], u2: Sequence[float]) -> list[float]:
         """Advance eq. (7) by dt [s] with inputs u1, u2 held; return a_p(t + dt) (see :func:`predictor_step`)."""

@@ -86,8 +86,15 @@ from numba.extending import register_jitable
 
 from gcs.control import backstepping, controller, predictor, reduced_model, trajectory
 from gcs.control.backstepping import law_derivative, smooth_backstepping
-from gcs.control.controller import RATE_BLEND_HZ, blend_rates, shape_command
-from gcs.control.predictor import MAX_MEASUREMENT_AGE_S, history_position, innovation_filter_step, predictor_step
+from gcs.control.controller import RATE_BLEND_HZ, attitude_rates_from_inputs, blend_rates, shape_command
+from gcs.control.predictor import (
+    MAX_MEASUREMENT_AGE_S,
+    history_position,
+    innovation_filter_step,
+    predicted_horizontal_accel,
+    predictor_step,
+)
+from gcs.control.reduced_model import inputs_from_attitude
 from gcs.control.trajectory import MissionTimes, lemniscate_setpoint
 from gcs.report.metrics import COLUMNS
 from gcs.sim import offline
@@ -476,8 +483,6 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
     has_angles = False
     last_roll, last_pitch = 0.0, 0.0
     rem_roll, rem_pitch = 0.0, 0.0  # blend_rates' low-passed remainder
-    has_law_angles = False
-    law_roll, law_pitch = 0.0, 0.0
     tilt_count, thrust_count, a5_count = 0, 0, 0
     # predictor (7): state, injection e_p(t - tau), and its history
     ap = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -545,7 +550,6 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                     hist_s[0, j] = ci_s[j]
                 bias = (0.0, 0.0, 0.0, 0.0)
                 p_att = (0.0, 0.0)
-                has_law_angles = False
                 has_angles = False
                 rem_roll, rem_pitch = 0.0, 0.0
                 hist_t[0] = t
@@ -590,18 +594,24 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
                 a5_count += 1
             bl = ground.bias_gains  # d/dt of the bias state, l e_p(t - tau) (as GroundController._bias_rate)
             bias_dot = (bl[0] * inj[2], bl[1] * inj[3], bl[2] * inj[6], bl[3] * inj[7])
+            has_acc, acc_x, acc_y = False, 0.0, 0.0
+            if fed_mode == FED_PREDICTOR and ground.predictor_lag_s > 0.0:  # (StatePredictor.lagged_horizontal_accel)
+                lag_u2 = inputs_from_attitude(p_att[0], p_att[1])
+                acc_x, acc_y = predicted_horizontal_accel(ap, inj, bias, lu0, lag_u2[0], lag_u2[1], ground.k, g_c, 0.0)
+                has_acc = True
             law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
-                                     k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias, bias_dot, 0.0)
-            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited, law_roll,
-             law_pitch) = shape_command(law[0], law[2], law[3], dtc,
-                                        ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
-                                        has_law_angles, law_roll, law_pitch, has_angles, last_roll, last_pitch)
+                                     k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias, bias_dot, 0.0,
+                                     has_acc, acc_x, acc_y)
+            # the lead's rate: the law's analytic derivative (as GroundController._shape)
+            lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(law[2], law[3], law_dot[1], law_dot[2])
+            (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited,
+             thrust_limited) = shape_command(law[0], law[2], law[3], dtc,
+                                             ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
+                                             lead_roll_rate, lead_pitch_rate, has_angles, last_roll, last_pitch)
             if ground.blends_rates:  # ... blended with the analytic rate (ControllerConfig.blends_rates)
                 roll_rate, pitch_rate, rem_roll, rem_pitch = blend_rates(
                     roll_rate, pitch_rate, law[2], law[3], law_dot[1], law_dot[2], rem_roll, rem_pitch, dtc,
                     RATE_BLEND_HZ, tilt_limited)
-            if ground.lead_s > 0.0:
-                has_law_angles = True
             if tilt_limited:
                 tilt_count += 1
             if thrust_limited:
