@@ -73,6 +73,23 @@ def test_bias_channel_roots_are_roots_and_default_gain_is_stable(tau: float) -> 
 
 
 @pytest.mark.unit
+def test_bias_channel_roots_survive_seeds_that_newton_sends_far_left() -> None:
+    # measured horizons about a real PX4 flight's, k below the default: Newton from some seeds ran to Re(lambda)
+    # where exp(-tau lambda) overflows, and gcs fly died of the OverflowError before take-off
+    for tau, k in ((0.252, 1.4), (0.2635, 1.63)):
+        _check_roots(tau, k)
+
+
+def _check_roots(tau: float, k: float) -> None:
+    l = default_bias_gain(k)
+    roots = bias_channel_roots(tau, k, l)
+    assert roots and roots[0].real < 0
+    for r in roots:
+        assert abs(_characteristic(tau, k, l, r)) < 1e-8 * (1 + abs(r) ** 2)
+    check_bias_gains(tau, (k,) * 4, (l,) * 4)  # accepted, no exception
+
+
+@pytest.mark.unit
 def test_bias_gain_above_the_limit_is_refused_with_a_clear_message() -> None:
     l = 3.0 * K * K
     roots = bias_channel_roots(TAU, K, l)

@@ -331,6 +331,8 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--stream-rate-grace", config.stream_rate_grace_s),
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
+        ("--attitude-cascade", None if getattr(args, "attitude_cascade", None) is None
+         else ",".join(f"{v:g}" for v in args.attitude_cascade)),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),
         ("--drag", getattr(args, "drag", None)),
         ("--fail-position-error", config.failure_criterion.max_position_error_m),

@@ -57,6 +57,18 @@ def _gain_list(value: float | Sequence[float] | None, name: str) -> tuple[float,
     return values
 
 
+def _cascade(text: str) -> tuple[float, float]:
+    """``P,D`` of --attitude-cascade: P > 0 [1/s], 0 <= D < 0.5 [s]."""
+    parts = text.split(",")
+    try:
+        p_gain, delay = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected P,D (e.g. 6.5,0.094), got {text!r}") from None
+    if not (p_gain > 0.0 and math.isfinite(p_gain) and 0.0 <= delay < 0.5):
+        raise argparse.ArgumentTypeError(f"needs P > 0 1/s and 0 <= D < 0.5 s, got {text!r}")
+    return p_gain, delay
+
+
 def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> None:
     """Options shared by simulate, fly and demo."""
     p.add_argument(
@@ -84,6 +96,10 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
     p.add_argument("--attitude-lag", type=nonnegative_float, default=None,
                    help="beyond the paper: the autopilot's first-order roll/pitch lag T [s] to predict and lead "
                    "(ArduCopter ATC_INPUT_TC: 0.15; default 0 = the paper's theta = theta_d)")
+    p.add_argument("--attitude-cascade", type=_cascade, default=None, metavar="P,D",
+                   help="beyond the paper: the autopilot's roll/pitch as a P loop (P [1/s], PX4's MC_ROLL_P) around a "
+                   "rate loop acting D [s] late; the ground sends theta_d(t - D) + theta_d'/P and predicts D further "
+                   "(with --robust in place of its first-order lag; docs/robust.md; default none)")
     p.add_argument("--estimate-bias", action="store_true", default=None,
                    help="beyond the paper: estimate and cancel a constant acceleration bias (mass/hover-thrust error)")
     p.add_argument("--measurement-filter", type=nonnegative_float, default=None, metavar="HZ",
@@ -256,9 +272,17 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     estimate_drag = bool(pick(getattr(args, "estimate_drag", None), table, "estimate_drag", False))
     drag_gain = table.get("drag_gain")
     velocity_offset = float(pick(getattr(args, "velocity_offset", None), table, "velocity_offset", 0.0))
+    cascade = pick(getattr(args, "attitude_cascade", None), table, "attitude_cascade", (0.0, 0.0))
+    if isinstance(cascade, str):
+        try:
+            cascade = _cascade(cascade)
+        except argparse.ArgumentTypeError as exc:
+            raise ConfigError(f"attitude_cascade: {exc}") from None
+    if len(cascade) != 2:
+        raise ConfigError(f"attitude_cascade needs [P, D], got {cascade!r}")
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
                             "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust",
-                            "velocity_offset"}
+                            "velocity_offset", "attitude_cascade"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -275,6 +299,8 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         estimate_drag=estimate_drag,
         drag_gain=None if drag_gain is None else float(drag_gain),
         velocity_offset_hz=velocity_offset,
+        cascade_p_per_s=float(cascade[0]),
+        cascade_delay_s=float(cascade[1]),
     )
 
 

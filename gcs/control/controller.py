@@ -16,6 +16,7 @@ Schemes
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -113,6 +114,13 @@ class ControllerConfig:
         velocity's offset from the measured position's rate, removed before the predictor sees it
         (:mod:`gcs.control.velocity_offset`; ``paper`` scheme only).  0 (default): eq. (7) gets the
         velocity as measured.
+    cascade_p_per_s, cascade_delay_s : float
+        Beyond the paper (docs/paper-notes.md B8): the autopilot's roll and pitch as a P loop of gain P
+        [1/s] around a rate loop that acts d [s] late, theta'(t) = P (theta_sp(t - d) - theta(t - d))
+        (PX4's MC_ROLL_P / MC_PITCH_P around its rate controller).  The ground sends
+        theta_sp(s) = theta_d(s - d) + theta_d'(s) / P, which makes theta(t) = theta_d(t - d) exactly, and
+        the measured horizon gets d (:meth:`measured_horizon`).  Exclusive with ``attitude_lag_s``.
+        0 (default): none.
     """
 
     scheme: str = "paper"
@@ -131,6 +139,8 @@ class ControllerConfig:
     drag_gain: float | None = None
     vehicle_latency_s: float = 0.0
     velocity_offset_hz: float = 0.0
+    cascade_p_per_s: float = 0.0
+    cascade_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -149,6 +159,12 @@ class ControllerConfig:
             raise ValueError(f"drag gain must be a finite number >= 0, got {self.drag_gain}")
         if not (self.measurement_filter_hz >= 0.0 and math.isfinite(self.measurement_filter_hz)):
             raise ValueError(f"measurement filter cut-off must be >= 0 Hz, got {self.measurement_filter_hz}")
+        if not (self.cascade_p_per_s >= 0.0 and math.isfinite(self.cascade_p_per_s)
+                and 0.0 <= self.cascade_delay_s < 0.5):
+            raise ValueError(f"attitude cascade needs P >= 0 1/s and 0 <= d < 0.5 s, got "
+                             f"{self.cascade_p_per_s}, {self.cascade_delay_s}")
+        if self.cascade_p_per_s > 0.0 and self.attitude_lag_s > 0.0:
+            raise ValueError("an attitude cascade and a first-order attitude lag exclude each other")
         if not (0.0 <= self.velocity_offset_hz <= 2.0):
             raise ValueError(f"velocity offset bandwidth must be in [0, 2] Hz, got {self.velocity_offset_hz}")
         if self.uses_predictor:
@@ -172,8 +188,8 @@ class ControllerConfig:
         return tuple(default_bias_gain(v) for v in (k[2], k[3], k[6], k[7]))
 
     def measured_horizon(self, round_trip_s: float) -> float:
-        """The horizon for a measured round trip [s]: it plus the vehicle's own latency."""
-        return round_trip_s + self.vehicle_latency_s
+        """The horizon for a measured round trip [s]: it plus the vehicle's own latency and its cascade's delay."""
+        return round_trip_s + self.vehicle_latency_s + self.cascade_delay_s
 
     @property
     def blends_rates(self) -> bool:
@@ -187,7 +203,8 @@ class ControllerConfig:
         difference), so it keeps the difference, as do ``fsa``, ``none``, ``ideal`` and the lead
         (docs/noise.md).
         """
-        return self.uses_predictor and not (self.attitude_lag_s > 0.0) and (self.models_drag or not self.estimate_bias)
+        return (self.uses_predictor and not (self.attitude_lag_s > 0.0) and not (self.cascade_p_per_s > 0.0)
+                and (self.models_drag or not self.estimate_bias))
 
     @property
     def resolved_drag_gain(self) -> float:
@@ -280,6 +297,7 @@ class GroundController:
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
     _rate_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
+    _law_history: deque = field(default_factory=deque, init=False)  # (t, nu_x, nu_y) for the cascade's delay
     velocity_offset: VelocityOffsetObserver | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
@@ -339,6 +357,7 @@ class GroundController:
         self._last_u = ((hover_u1, 0.0), (0.0, 0.0))
         self._last_angles = None
         self._rate_remainder = (0.0, 0.0)
+        self._law_history.clear()
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -422,6 +441,8 @@ class GroundController:
     def _shape(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         cfg, lim = self.config, self.config.limits
         lead_s = cfg.attitude_lag_s if cfg.attitude_lag_s > 0.0 and cfg.uses_predictor else 0.0
+        if cfg.cascade_p_per_s > 0.0 and cfg.uses_predictor:
+            return self._shape_cascade(t, dt, control, desired, fed)
         last = self._last_angles
         nu_psi = control.u1[1]
         # the lead's rate: the law's analytic derivative along the (lag-aware) prediction, not a difference
@@ -448,6 +469,36 @@ class GroundController:
         command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
         return command, (nu_z, nu_psi), (u2x, u2y), tilt_limited, thrust_limited
 
+
+    def _shape_cascade(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
+        """The command for a cascade autopilot (B8): theta_d(t - d) + theta_d'(t) / P sent, theta_d(t) predicted."""
+        cfg, lim = self.config, self.config.limits
+        history = self._law_history
+        history.append((t, control.u2[0], control.u2[1]))
+        old_x, old_y = delayed_inputs(history, t, cfg.cascade_delay_s)
+        # the lead's rate: the law's analytic derivative now (eq. 7 with the injection held; no lag modelled)
+        rate_roll, rate_pitch = attitude_rates_from_inputs(control.u2[0], control.u2[1], control.u2_dot[0],
+                                                           control.u2_dot[1])
+        last = self._last_angles
+        (nu_z, roll, pitch, roll_rate, pitch_rate, _, _, tilt_limited, thrust_limited) = shape_command(
+            control.u1[0], old_x, old_y, dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
+            1.0 / cfg.cascade_p_per_s, rate_roll, rate_pitch, last is not None, *(last or (0.0, 0.0)))
+        # what the prediction gets: the law's angles now (the vehicle flies them d later), within the tilt limit
+        law_roll, law_pitch = attitude_from_inputs(control.u2[0], control.u2[1])
+        u2 = inputs_from_attitude(max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_roll)),
+                                  max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_pitch)))
+        if tilt_limited:
+            self.tilt_limit_count += 1
+        if thrust_limited:
+            self.thrust_limit_count += 1
+        self._last_angles = (roll, pitch)
+        nu_psi = control.u1[1]
+        if cfg.yaw_mode == "paper":
+            yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
+        else:
+            yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
+        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
+        return command, (nu_z, nu_psi), u2, tilt_limited, thrust_limited
 
 def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float) -> tuple:
     """d/dt of the eq. (4) angles from the inputs and their derivatives (leaf function: numba-compilable).
@@ -507,6 +558,20 @@ def blend_rates(diff_roll: float, diff_pitch: float, nu_x: float, nu_y: float, n
     rem_roll += a * ((diff_roll - a_roll) - rem_roll)
     rem_pitch += a * ((diff_pitch - a_pitch) - rem_pitch)
     return a_roll + rem_roll, a_pitch + rem_pitch, rem_roll, rem_pitch
+
+
+def delayed_inputs(history: deque, t: float, delay_s: float) -> tuple[float, float]:
+    """u2 of the law at t - delay [-] from its (t, nu_x, nu_y) history, linearly interpolated (the oldest kept
+    before the history starts); drops what is no longer needed."""
+    target = t - delay_s
+    while len(history) > 2 and history[1][0] <= target:
+        history.popleft()
+    t0, x0, y0 = history[0]
+    if len(history) > 1 and t0 < target:
+        t1, x1, y1 = history[1]
+        w = min((target - t0) / (t1 - t0), 1.0) if t1 > t0 else 1.0
+        return x0 + w * (x1 - x0), y0 + w * (y1 - y0)
+    return x0, y0
 
 
 def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,

@@ -89,7 +89,8 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
         estimate_bias=True,
         estimate_drag=True,
         drag_per_s=config.drag_per_s if config.drag_per_s > 0.0 else model.drag_prior_per_s,
-        attitude_lag_s=config.attitude_lag_s if config.attitude_lag_s > 0.0 else model.attitude_lag_s,
+        attitude_lag_s=(config.attitude_lag_s if config.attitude_lag_s > 0.0
+                    else 0.0 if config.cascade_p_per_s > 0.0 else model.attitude_lag_s),
         vehicle_latency_s=model.latency_s,
         velocity_offset_hz=config.velocity_offset_hz if config.velocity_offset_hz > 0.0 else ROBUST_VELOCITY_OFFSET_HZ,
     )

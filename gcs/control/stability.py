@@ -201,8 +201,12 @@ def bias_channel_roots(tau: float, k: float, l: float, n_seeds: int = 24) -> lis
     roots: list[complex] = []
     for i in range(n_seeds):
         for j in range(6):
-            lam = _newton(f_df, complex(-6.0 / tau + j * 1.6 / tau, i * 40.0 / (tau * n_seeds)), 60)
-            if abs(f_df(lam)[0]) < 1e-8 * (1 + abs(lam) ** 2):
+            try:
+                lam = _newton(f_df, complex(-6.0 / tau + j * 1.6 / tau, i * 40.0 / (tau * n_seeds)), 60)
+                residual = abs(f_df(lam)[0])
+            except OverflowError:  # Newton wandered far into the left half-plane: no root of interest
+                continue
+            if residual < 1e-8 * (1 + abs(lam) ** 2):
                 if all(abs(lam - r) > 1e-6 for r in roots):
                     roots.append(lam)
     return sorted(roots, key=lambda r: -r.real)

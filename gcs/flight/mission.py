@@ -842,11 +842,15 @@ class MissionFlight:
             ctrl_config = robust_controller(ctrl_config, vehicle_model_for(profile.name))
             self.config = config = replace(config, controller=ctrl_config, measure_delay=True)
             model = vehicle_model_for(profile.name)
-            self.say(f"--robust: {profile.name} model: attitude lag {model.attitude_lag_s * 1000:.0f} ms, latency "
+            attitude = (f"attitude cascade P {ctrl_config.cascade_p_per_s:g} 1/s, d "
+                        f"{ctrl_config.cascade_delay_s * 1000:.0f} ms" if ctrl_config.cascade_p_per_s > 0.0
+                        else f"attitude lag {ctrl_config.attitude_lag_s * 1000:.0f} ms")
+            self.say(f"--robust: {profile.name} model: {attitude}, latency "
                      f"{model.latency_s * 1000:.0f} ms, drag estimate from {ctrl_config.drag_per_s:.2f} 1/s, "
                      f"bias estimated, velocity offset observed at {ctrl_config.velocity_offset_hz:g} Hz, "
                      "horizon = measured round trip + latency")
             self.summary["robust"] = {"autopilot_model": profile.name, "attitude_lag_s": ctrl_config.attitude_lag_s,
+                                      "attitude_cascade": [ctrl_config.cascade_p_per_s, ctrl_config.cascade_delay_s],
                                       "vehicle_latency_s": ctrl_config.vehicle_latency_s,
                                       "drag_prior_per_s": ctrl_config.drag_per_s}
         controller = GroundController(ctrl_config, self.mission)
@@ -1108,7 +1112,8 @@ class MissionFlight:
             identified = _identify(self.rows, config.identify_window_s,
                                    self.client.measured_rtt() or config.controller.tau)
             self.summary["identified_attitude_lag_in_flight"] = identified
-            if identified and config.identify_attitude_lag and config.controller.uses_predictor:
+            if (identified and config.identify_attitude_lag and config.controller.uses_predictor
+                    and not config.controller.cascade_p_per_s > 0.0):  # (a cascade model stays: B8)
                 controller.set_attitude_lag(identified["time_constant_s"])
                 self.say(f"\nidentified attitude lag {identified['time_constant_s'] * 1000:.0f} ms "
                          f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
