@@ -287,7 +287,7 @@ class Autopilot:
         self.kvel = cfg.vel_z_kp
         self.shape_accel = cfg.accel_z_m_s2
         response = (cfg.attitude_tc_s, cfg.attitude_accel_max_rad_s2, cfg.attitude_angle_p, cfg.attitude_rate_tc_s,
-                    cfg.attitude_latency_s, cfg.attitude_rate_ff)
+                    cfg.attitude_latency_s, cfg.attitude_rate_ff, cfg.attitude_rate_delay_s)
         if getattr(self, "response_key", None) != response:
             self.response_key = response
             self.shaping = roll_pitch_shaping(*response)

@@ -140,6 +140,9 @@ class FlavourSettings:
         ``attitude_tc_s``.
     attitude_rate_ff : bool
         Whether the setpoint's body rates feed that model forward (PX4 flavour SIM_ATT_RATE_FF).
+    attitude_rate_delay_s : float
+        > 0: the cascade model instead, a P loop of 1 / ``attitude_tc_s`` around a rate loop acting this
+        late [s] (PX4 flavour SIM_ATT_RATE_DLY; :class:`sitl_vehicle.response.CascadeShaping`).
     gcs_loss_action : int
         The ground-station (data-link) loss failsafe: ArduPilot FS_GCS_ENABLE,
         PX4 NAV_DLL_ACT; 0 = off.
@@ -182,6 +185,7 @@ class FlavourSettings:
     attitude_rate_tc_s: float = 0.0
     attitude_latency_s: float = 0.0
     attitude_rate_ff: bool = True
+    attitude_rate_delay_s: float = 0.0
     gcs_loss_action: int = 0
     gcs_loss_timeout_s: float = math.inf
     gcs_sysid: int = 255
@@ -281,6 +285,11 @@ class Flavour:
         """
         out = [(self.attitude_tc_param, model.input_tc_s)]
         names = {s.name for s in self.param_specs}
+        if model.rate_delay_s > 0.0:  # the cascade (B8): its P as the time constant, the rate loop's delay
+            if "SIM_ATT_RATE_DLY" not in names:
+                raise ValueError(f"{self.name} flavour has no attitude cascade parameter")
+            return out + [("SIM_ATT_RATE_DLY", model.rate_delay_s), ("SIM_ATT_LATENCY", model.latency_s),
+                          ("SIM_ATT_RATE_FF", int(model.rate_feedforward))]
         if {"ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX", "ATC_ANG_RLL_P", "ATC_ANG_PIT_P"} <= names:
             accel_cd = math.degrees(model.accel_max_rad_s2) * 100.0
             out += [("ATC_ACCEL_R_MAX", accel_cd), ("ATC_ACCEL_P_MAX", accel_cd),
@@ -604,6 +613,7 @@ class Px4Flavour(Flavour):
             attitude_rate_tc_s=_get(p, "SIM_ATT_RATE_TC", 0.0),
             attitude_latency_s=_get(p, "SIM_ATT_LATENCY", 0.0),
             attitude_rate_ff=bool(_get(p, "SIM_ATT_RATE_FF", 1)),
+            attitude_rate_delay_s=_get(p, "SIM_ATT_RATE_DLY", 0.0),
             gcs_loss_action=int(p.get("NAV_DLL_ACT")),
             # Commander: COM_DL_LOSS_T after the last telemetry_status that still counted a GCS HEARTBEAT,
             # which mavlink_receiver keeps for HEARTBEAT_TIMEOUT_US (2.5 s) after the HEARTBEAT itself

@@ -257,6 +257,9 @@ PX4_SPECS: tuple[ParamSpec, ...] = tuple(sorted((
     ParamSpec("SIM_ATT_ACCEL", 0.0, REAL32, 0.0, 1000.0,
               "roll and pitch acceleration limit of the square-root attitude response model [rad/s^2]; "
               "0 = none (docs/identification.md)"),
+    ParamSpec("SIM_ATT_RATE_DLY", 0.0, REAL32, 0.0, 0.5,
+              "> 0: the attitude response is a P loop (1/SIM_ATT_TC) around a rate loop acting this late [s] "
+              "(--attitude-response px4-cascade, docs/paper-notes.md B8); 0 = the other models"),
     ParamSpec("SIM_ATT_RATE_FF", 1, INT32, 0, 1,
               "1: the setpoint's body rates feed the attitude response model forward; 0: ignored (PX4)"),
     ParamSpec("SIM_ATT_TC", 0.0, REAL32, 0.0, 1.0,

@@ -62,6 +62,10 @@ class ResponseParams(NamedTuple):
     rate_feedforward : bool
         Whether the setpoint's body rates feed the shaping forward (ArduCopter: yes; PX4 takes
         the attitude and ignores the rates when both are given).
+    rate_delay_s : float
+        > 0: the cascade instead (:class:`CascadeShaping`): a P loop of gain 1 / ``input_tc_s`` around a
+        rate loop that acts this late [s], theta'(t) = P (theta_sp(t - d) - theta(t - d)), after
+        ``latency_s``; the acceleration limit, ``angle_p`` and ``rate_tc_s`` are unused.
     """
 
     input_tc_s: float
@@ -70,11 +74,13 @@ class ResponseParams(NamedTuple):
     rate_tc_s: float = 0.0
     latency_s: float = 0.0
     rate_feedforward: bool = True
+    rate_delay_s: float = 0.0
 
     @property
     def first_order(self) -> bool:
         """True when the model is a plain first-order lag (no acceleration limit, rate loop or latency)."""
-        return self.accel_max_rad_s2 <= 0.0 and self.rate_tc_s <= 0.0 and self.latency_s <= 0.0
+        return (self.accel_max_rad_s2 <= 0.0 and self.rate_tc_s <= 0.0 and self.latency_s <= 0.0
+                and self.rate_delay_s <= 0.0)
 
 
 # Fitted on the recorded ArduCopter V4.7.0-dev SITL identification flight (doublets 5 and 10 deg,
@@ -119,6 +125,17 @@ PX4_RESPONSE = ResponseParams(PX4_INPUT_TC_S, PX4_ACCEL_MAX_RAD_S2, 0.0, 0.0, PX
 #: Where ``gcs identify`` starts the fit without feed-forward (a PX4-like guess: T 0.2 s, MC_ROLL_P 4).
 PX4_GUESS = ResponseParams(0.2, 10.0, 4.0, 0.03, 0.0, rate_feedforward=False)
 
+# PX4's attitude as its P loop around a delayed rate loop (docs/paper-notes.md B8), fitted on the received
+# setpoints and ATTITUDE of two flights of PX4's own SITL (main of 2025-06-10, SIH, stock MC_ROLL_P 6.5) through
+# link --uplink-delay 0.1: P 5.5-6.5 1/s, d 0.08-0.10 s, 0.19-0.21 s from the ground's send to the attitude it
+# sees; the roll and pitch left 0.13-0.26 deg RMS of 4.5-7 deg (docs/robust.md).  The latency here is that
+# total less the link's 0.1 s and the ATTITUDE stream's 13 ms.
+PX4_CASCADE_P_PER_S = 6.0
+PX4_CASCADE_RATE_DELAY_S = 0.09
+PX4_CASCADE_LATENCY_S = 0.087
+PX4_CASCADE_RESPONSE = ResponseParams(1.0 / PX4_CASCADE_P_PER_S, latency_s=PX4_CASCADE_LATENCY_S,
+                                      rate_feedforward=False, rate_delay_s=PX4_CASCADE_RATE_DELAY_S)
+
 #: ``--attitude-response NAME`` -> the model.  ``paper``: none; ``ardupilot`` and ``px4``: the
 #: models fitted above; ``ardupilot-first-order`` and ``px4-first-order``: the former presets,
 #: first-order lags of ArduCopter's default ATC_INPUT_TC = 0.15 s and of 1/MC_ROLL_P = 1/6.5 s
@@ -129,6 +146,7 @@ ATTITUDE_RESPONSE_MODELS = {
     "ardupilot-first-order": ResponseParams(0.15),
     "px4": PX4_RESPONSE,
     "px4-first-order": ResponseParams(1.0 / 6.5),
+    "px4-cascade": PX4_CASCADE_RESPONSE,
 }
 
 
@@ -270,21 +288,84 @@ class SqrtShaping:
         )
 
 
-def make_shaping(params: ResponseParams) -> FirstOrderShaping | SqrtShaping:
-    """The attitude-response stage of ``params``: the first-order lag when it is one, else :class:`SqrtShaping`."""
+@dataclass
+class CascadeShaping:
+    """PX4's attitude as a P loop around a delayed rate loop, ahead of the eq. (3) loop (docs/paper-notes.md B8).
+
+    Per axis theta'(t) = P (theta_sp(t - d) - theta(t - d)): the rate the P loop asks at t - d is the rate
+    flown at t.  The setpoints reach the loop ``latency_s`` late (a delay line of whole steps, as in
+    :class:`SqrtShaping`); the body-rate feed-forward is not used (PX4 ignores it next to an attitude).  Yaw
+    passes through.  Explicit Euler at the vehicle's step; ``d`` and the latency are rounded to whole steps.
+
+    Attributes
+    ----------
+    p_per_s : float
+        P [1/s] (MC_ROLL_P = MC_PITCH_P).
+    rate_delay_s : float
+        d [s].
+    latency_s : float
+    """
+
+    p_per_s: float
+    rate_delay_s: float
+    latency_s: float = 0.0
+    angles: tuple[float, float] = (0.0, 0.0)
+    rates: tuple[float, float] = (0.0, 0.0)
+    _line: deque = field(default_factory=deque)  # setpoints (roll, pitch) on their way to the P loop
+    _asked: deque = field(default_factory=deque)  # the rates the P loop asked, on their way to the rate loop
+
+    def reset(self, roll: float = 0.0, pitch: float = 0.0) -> None:
+        """Start from a level (or given) attitude at rest, nothing in the delay lines."""
+        self.angles = (roll, pitch)
+        self.rates = (0.0, 0.0)
+        self._line.clear()
+        self._asked.clear()
+
+    def apply(self, dt: float, reference: AttitudeReference) -> AttitudeReference:
+        """Advance the cascade by ``dt`` [s] toward ``reference`` and return the reference for eq. (3)."""
+        if reference.target is None or dt <= 0.0:
+            return reference
+        setpoint = (reference.angles[0], reference.angles[1])
+        steps = int(round(self.latency_s / dt))
+        if steps > 0:
+            self._line.append(setpoint)
+            setpoint = self._line.popleft() if len(self._line) > steps else self._line[0]
+        p = self.p_per_s
+        self._asked.append((p * (setpoint[0] - self.angles[0]), p * (setpoint[1] - self.angles[1])))
+        n = int(round(self.rate_delay_s / dt))
+        rates = self._asked.popleft() if len(self._asked) > n else (0.0, 0.0)
+        accels = ((rates[0] - self.rates[0]) / dt, (rates[1] - self.rates[1]) / dt)
+        self.angles = (self.angles[0] + rates[0] * dt, self.angles[1] + rates[1] * dt)
+        self.rates = rates
+        return AttitudeReference(
+            gap_s=reference.gap_s, target=reference.target, received_at=reference.received_at,
+            angles=(self.angles[0], self.angles[1], reference.angles[2]),
+            rates=(rates[0], rates[1], reference.rates[2]),
+            accels=(accels[0], accels[1], reference.accels[2]),
+        )
+
+
+def make_shaping(params: ResponseParams) -> FirstOrderShaping | SqrtShaping | CascadeShaping:
+    """The attitude-response stage of ``params``: the first-order lag when it is one, the cascade when it has a
+    rate delay, else :class:`SqrtShaping`."""
+    if params.rate_delay_s > 0.0 and params.input_tc_s > 0.0:
+        return CascadeShaping(1.0 / params.input_tc_s, params.rate_delay_s, params.latency_s)
     if params.input_tc_s <= 0.0 or params.first_order:
         return FirstOrderShaping(params.input_tc_s)
     return SqrtShaping(params)
 
 
 def roll_pitch_shaping(input_tc_s: float, accel_max_rad_s2: tuple[float, float], angle_p: tuple[float, float],
-                       rate_tc_s: float, latency_s: float = 0.0,
-                       rate_feedforward: bool = True) -> FirstOrderShaping | SqrtShaping:
+                       rate_tc_s: float, latency_s: float = 0.0, rate_feedforward: bool = True,
+                       rate_delay_s: float = 0.0) -> FirstOrderShaping | SqrtShaping | CascadeShaping:
     """The stage of the SITL's parameters (ATC_INPUT_TC, ATC_ACCEL_R/P_MAX, ATC_ANG_RLL/PIT_P, SIM_ATT_RATE_TC,
-    SIM_ATT_LATENCY).
+    SIM_ATT_LATENCY, SIM_ATT_RATE_DLY).
 
-    Zero acceleration limits, rate time constant and latency: the first-order lag of ``input_tc_s`` (0: none).
+    Zero acceleration limits, rate time constant and latency: the first-order lag of ``input_tc_s`` (0: none);
+    a rate delay: :class:`CascadeShaping` with P = 1 / ``input_tc_s``.
     """
+    if rate_delay_s > 0.0 and input_tc_s > 0.0:
+        return CascadeShaping(1.0 / input_tc_s, rate_delay_s, latency_s)
     roll = ResponseParams(input_tc_s, accel_max_rad_s2[0], angle_p[0], rate_tc_s, latency_s, rate_feedforward)
     pitch = ResponseParams(input_tc_s, accel_max_rad_s2[1], angle_p[1], rate_tc_s, latency_s, rate_feedforward)
     if input_tc_s <= 0.0 or (roll.first_order and pitch.first_order):
@@ -366,5 +447,6 @@ class Airframe(NamedTuple):
 #: through time_boot_ms against the arrival times: slope 1.0173 of arrival per stamp, tests/data/drag_flights.npz);
 #: ArduCopter's kept the ground's rate (1.0001).
 AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008, 1.0 / 1.0173 - 1.0)}
+AIRFRAMES["px4-cascade"] = AIRFRAMES["px4"]  # the same SIH airframe, the cascade's attitude
 #: The presets' drag alone (what the ground's --robust prior must equal; tests/test_robust.py).
 AIRFRAME_DRAG_PER_S = {name: a.drag_per_s for name, a in AIRFRAMES.items()}

@@ -71,14 +71,21 @@ def test_the_ground_sends_the_delayed_law_angle_plus_the_lead_and_predicts_the_l
         step = controller.update(t, state)
         laws.append((t, *step.control.u2, *step.control.u2_dot))
         sent.append((step.command.roll, step.command.pitch))
-    t_now, ux, uy, uxd, uyd = laws[-1]
-    # the law's u2 at t - d, interpolated between ticks, then its eq. (4) angles, plus the analytic rate / P
+    t_now = laws[-1][0]
+    # the law's u2 at t - d, interpolated between ticks, then its eq. (4) angles ...
     ts = np.array([r[0] for r in laws])
     old = attitude_from_inputs(np.interp(t_now - DELAY_S, ts, [r[1] for r in laws]),
                                np.interp(t_now - DELAY_S, ts, [r[2] for r in laws]))
-    q = 1.0 + ux * ux
-    r = uy / math.sqrt(q)
-    rate = ((uyd - uy * ux * uxd / q) / math.sqrt(q) / (1.0 + r * r), uxd / q)
+    # ... plus the rate of the law's angles / P: the analytic one, its difference's remainder low-passed at 2 Hz
+    rem, rate = (0.0, 0.0), (0.0, 0.0)
+    for (t0, x0, y0, _, _), (t1, x1, y1, xd, yd) in zip(laws, laws[1:]):
+        a0, a1 = attitude_from_inputs(x0, y0), attitude_from_inputs(x1, y1)
+        q = 1.0 + x1 * x1
+        r = y1 / math.sqrt(q)
+        analytic = ((yd - y1 * x1 * xd / q) / math.sqrt(q) / (1.0 + r * r), xd / q)
+        w = 1.0 - math.exp(-2.0 * math.pi * 2.0 * (t1 - t0))
+        rem = tuple(rem[j] + w * ((a1[j] - a0[j]) / (t1 - t0) - analytic[j] - rem[j]) for j in range(2))
+        rate = (analytic[0] + rem[0], analytic[1] + rem[1])
     assert sent[-1][0] == pytest.approx(old[0] + rate[0] / P_PER_S, abs=1e-9)
     assert sent[-1][1] == pytest.approx(old[1] + rate[1] / P_PER_S, abs=1e-9)
 
@@ -112,3 +119,36 @@ def test_the_cli_takes_the_cascade_from_a_flag_or_a_config_file_and_refuses_a_ba
     assert main(["simulate", "--config", str(bad), "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "attitude_cascade" in err[0]
+
+
+@pytest.mark.sim
+def test_on_a_cascade_vehicle_the_cascade_lead_tracks_and_the_plain_command_does_not() -> None:
+    """The emulator's cascade stage (sitl_vehicle.response.CascadeShaping: P 6 1/s, d 90 ms), the paper's
+    mission through 0.1 s of uplink, the horizon 0.1 s + d: --attitude-cascade 6,0.09 tracks to a few
+    millimetres (true state), the paper's command (no lead, the same horizon) is an order of magnitude worse."""
+    from gcs.sim.offline import SimulationConfig, simulate
+    from sitl_vehicle.response import ResponseParams
+
+    model = ResponseParams(1.0 / 6.0, rate_feedforward=False, rate_delay_s=0.09)
+    results = {}
+    for cascade in (True, False):
+        ctrl = ControllerConfig(tau=0.19, yaw_mode="desired", cascade_p_per_s=6.0 if cascade else 0.0,
+                                cascade_delay_s=0.09 if cascade else 0.0)
+        results[cascade] = simulate(SimulationConfig(controller=ctrl, uplink_delay_s=0.1, attitude_model=model,
+                                                     control_rate_hz=100.0)).metrics
+    assert results[True].bounded and results[True].rms_position_error_m < 3e-3, results[True]
+    assert results[True].max_tilt_deg < 10.0
+    assert results[False].rms_position_error_m > 10 * results[True].rms_position_error_m, results[False]
+
+
+@pytest.mark.unit
+def test_robust_keeps_a_given_cascade_and_latency() -> None:
+    from gcs.control.robust import robust_controller, vehicle_model_for
+
+    px4 = vehicle_model_for("px4")
+    given = robust_controller(ControllerConfig(cascade_p_per_s=6.0, cascade_delay_s=0.09, vehicle_latency_s=0.087),
+                              px4)
+    assert given.attitude_lag_s == 0.0 and given.cascade_p_per_s == 6.0
+    assert given.measured_horizon(0.1) == pytest.approx(0.1 + 0.087 + 0.09)
+    default = robust_controller(ControllerConfig(), px4)
+    assert default.attitude_lag_s == px4.attitude_lag_s and default.vehicle_latency_s == px4.latency_s

@@ -52,13 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--jitter", type=nonnegative_float, default=None,
                      help="uplink delay jitter, uniform +-S, FIFO kept [s] (default 0)")
     sim.add_argument("--attitude-response", choices=("paper", "ardupilot", "ardupilot-first-order", "px4",
-                                                           "px4-first-order"),
+                                                           "px4-first-order", "px4-cascade"),
                      default=None,
                      help="the plant's attitude response ahead of eq. (3): paper (none), ardupilot (ArduCopter's "
                      "square-root input shaping and attitude loop fitted on a recorded flight, "
                      "docs/identification.md; reference engine only), ardupilot-first-order (first-order 0.15 s, "
                      "ArduCopter's default ATC_INPUT_TC), px4 (the same structure fitted on a recorded PX4 flight), "
-                     "px4-first-order (first-order 1/6.5 s) (default paper)")
+                     "px4-first-order (first-order 1/6.5 s), px4-cascade (P 6 1/s around a rate loop acting 90 ms "
+                     "late, fitted on PX4's own SITL, docs/paper-notes.md B8) (default paper)")
     sim.add_argument("--measure-delay", action="store_true", default=None,
                      help="beyond the paper: horizon = measured round trip (uplink + downlink)")
     sim.add_argument("--no-figures", action="store_true", help="skip fig3-5")

@@ -331,6 +331,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--stream-rate-grace", config.stream_rate_grace_s),
         ("--signing-key-file", key_file),
         ("--attitude-lag", args.attitude_lag),
+        ("--vehicle-latency", getattr(args, "vehicle_latency", None)),
         ("--attitude-cascade", None if getattr(args, "attitude_cascade", None) is None
          else ",".join(f"{v:g}" for v in args.attitude_cascade)),
         ("--measurement-filter", getattr(args, "measurement_filter", None)),

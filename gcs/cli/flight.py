@@ -95,11 +95,12 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
     add_onboard_reference_options(demo)  # the SITL's eq. (3) references (docs/noise.md)
     demo.add_argument(
         "--attitude-response",
-        choices=("paper", "ardupilot", "ardupilot-first-order", "px4", "px4-first-order"),
+        choices=("paper", "ardupilot", "ardupilot-first-order", "px4", "px4-first-order", "px4-cascade"),
         default="paper",
         help="the SITL's attitude response ahead of eq. (3): paper (none), ardupilot (fitted square-root "
         "shaping, docs/identification.md), ardupilot-first-order (first-order 0.15 s), px4 (fitted on PX4), "
-        "px4-first-order (first-order 1/6.5 s) (default paper)",
+        "px4-first-order (first-order 1/6.5 s), px4-cascade (P around a delayed rate loop, fitted on PX4's own "
+        "SITL, B8) (default paper)",
     )
     demo.add_argument("--plant-drag", type=nonnegative_float, default=None, metavar="C",
                       help="the SITL airframe's linear air drag c [1/s] (beyond eq. 1; default: the "

@@ -100,6 +100,10 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    help="beyond the paper: the autopilot's roll/pitch as a P loop (P [1/s], PX4's MC_ROLL_P) around a "
                    "rate loop acting D [s] late; the ground sends theta_d(t - D) + theta_d'/P and predicts D further "
                    "(with --robust in place of its first-order lag; docs/robust.md; default none)")
+    p.add_argument("--vehicle-latency", type=nonnegative_float, default=None, metavar="S",
+                   help="beyond the paper: the vehicle's own delay from a setpoint's arrival to its effect [s], added "
+                   "to the measured round trip (--measure-delay); --robust otherwise takes its autopilot model's "
+                   "(ArduCopter 25 ms, PX4 31 ms; default 0)")
     p.add_argument("--estimate-bias", action="store_true", default=None,
                    help="beyond the paper: estimate and cancel a constant acceleration bias (mass/hover-thrust error)")
     p.add_argument("--measurement-filter", type=nonnegative_float, default=None, metavar="HZ",
@@ -272,6 +276,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     estimate_drag = bool(pick(getattr(args, "estimate_drag", None), table, "estimate_drag", False))
     drag_gain = table.get("drag_gain")
     velocity_offset = float(pick(getattr(args, "velocity_offset", None), table, "velocity_offset", 0.0))
+    vehicle_latency = float(pick(getattr(args, "vehicle_latency", None), table, "vehicle_latency", 0.0))
     cascade = pick(getattr(args, "attitude_cascade", None), table, "attitude_cascade", (0.0, 0.0))
     if isinstance(cascade, str):
         try:
@@ -282,7 +287,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         raise ConfigError(f"attitude_cascade needs [P, D], got {cascade!r}")
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
                             "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust",
-                            "velocity_offset", "attitude_cascade"}
+                            "velocity_offset", "attitude_cascade", "vehicle_latency"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -299,6 +304,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         estimate_drag=estimate_drag,
         drag_gain=None if drag_gain is None else float(drag_gain),
         velocity_offset_hz=velocity_offset,
+        vehicle_latency_s=vehicle_latency,
         cascade_p_per_s=float(cascade[0]),
         cascade_delay_s=float(cascade[1]),
     )

@@ -297,7 +297,9 @@ class GroundController:
     _last_u: tuple[tuple[float, float], tuple[float, float]] = field(default=((0.0, 0.0), (0.0, 0.0)), init=False)
     _last_angles: tuple[float, float] | None = field(default=None, init=False)
     _rate_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
-    _law_history: deque = field(default_factory=deque, init=False)  # (t, nu_x, nu_y) for the cascade's delay
+    _law_history: deque = field(default_factory=deque, init=False)  # (t, nu_x, nu_y, nu_z) for the cascade's delay
+    _last_law_angles: tuple[float, float] | None = field(default=None, init=False)  # the cascade lead's difference
+    _lead_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
     velocity_offset: VelocityOffsetObserver | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
@@ -358,6 +360,8 @@ class GroundController:
         self._last_angles = None
         self._rate_remainder = (0.0, 0.0)
         self._law_history.clear()
+        self._last_law_angles = None
+        self._lead_remainder = (0.0, 0.0)
 
     def update(self, t: float, measured_state: Sequence[float], measured_time: float | None = None) -> ControllerStep:
         """Run one tick at ground time t with the latest measurement.
@@ -471,20 +475,35 @@ class GroundController:
 
 
     def _shape_cascade(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
-        """The command for a cascade autopilot (B8): theta_d(t - d) + theta_d'(t) / P sent, theta_d(t) predicted."""
+        """The command for a cascade autopilot (B8): theta_d(t - d) + theta_d'(t) / P sent, theta_d(t) predicted.
+
+        The thrust goes out d late too: it reaches the vehicle without the rate loop's delay, and the prediction
+        has every input act one horizon (round trip + latency + d) after the law computed it.
+        """
         cfg, lim = self.config, self.config.limits
         history = self._law_history
-        history.append((t, control.u2[0], control.u2[1]))
-        old_x, old_y = delayed_inputs(history, t, cfg.cascade_delay_s)
-        # the lead's rate: the law's analytic derivative now (eq. 7 with the injection held; no lag modelled)
+        history.append((t, control.u2[0], control.u2[1], control.u1[0]))
+        old_x, old_y, old_z = delayed_inputs(history, t, cfg.cascade_delay_s)
+        # the lead's rate: the law's analytic derivative (eq. 7, the injection held) plus the low-passed remainder
+        # of the law angles' difference (blend_rates): the analytic rate alone misses the injection's motion, a
+        # third of the rate when the vehicle is not exactly the cascade, and its lead then diverged (docs/robust.md)
+        law_roll, law_pitch = attitude_from_inputs(control.u2[0], control.u2[1])
+        before = self._last_law_angles
         rate_roll, rate_pitch = attitude_rates_from_inputs(control.u2[0], control.u2[1], control.u2_dot[0],
                                                            control.u2_dot[1])
+        if before is not None and dt > 0.0:
+            rate_roll, rate_pitch, r0, r1 = blend_rates(
+                (law_roll - before[0]) / dt, (law_pitch - before[1]) / dt, control.u2[0], control.u2[1],
+                control.u2_dot[0], control.u2_dot[1], *self._lead_remainder, dt, RATE_BLEND_HZ, False)
+            self._lead_remainder = (r0, r1)
+        self._last_law_angles = (law_roll, law_pitch)
         last = self._last_angles
-        (nu_z, roll, pitch, roll_rate, pitch_rate, _, _, tilt_limited, thrust_limited) = shape_command(
-            control.u1[0], old_x, old_y, dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
+        (sent_z, roll, pitch, roll_rate, pitch_rate, _, _, tilt_limited, thrust_limited) = shape_command(
+            old_z, old_x, old_y, dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
             1.0 / cfg.cascade_p_per_s, rate_roll, rate_pitch, last is not None, *(last or (0.0, 0.0)))
+        nu_z = shape_command(control.u1[0], 0.0, 0.0, dt, lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity,
+                             0.0, 0.0, 0.0, False, 0.0, 0.0)[0]  # the law's thrust now, limited, for the prediction
         # what the prediction gets: the law's angles now (the vehicle flies them d later), within the tilt limit
-        law_roll, law_pitch = attitude_from_inputs(control.u2[0], control.u2[1])
         u2 = inputs_from_attitude(max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_roll)),
                                   max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_pitch)))
         if tilt_limited:
@@ -497,7 +516,7 @@ class GroundController:
             yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
         else:
             yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
-        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
+        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, sent_z, yaw_accel)
         return command, (nu_z, nu_psi), u2, tilt_limited, thrust_limited
 
 def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float) -> tuple:
@@ -560,18 +579,18 @@ def blend_rates(diff_roll: float, diff_pitch: float, nu_x: float, nu_y: float, n
     return a_roll + rem_roll, a_pitch + rem_pitch, rem_roll, rem_pitch
 
 
-def delayed_inputs(history: deque, t: float, delay_s: float) -> tuple[float, float]:
-    """u2 of the law at t - delay [-] from its (t, nu_x, nu_y) history, linearly interpolated (the oldest kept
+def delayed_inputs(history: deque, t: float, delay_s: float) -> tuple[float, ...]:
+    """The law's inputs at t - delay from its (t, input, ...) history, linearly interpolated (the oldest kept
     before the history starts); drops what is no longer needed."""
     target = t - delay_s
     while len(history) > 2 and history[1][0] <= target:
         history.popleft()
-    t0, x0, y0 = history[0]
-    if len(history) > 1 and t0 < target:
-        t1, x1, y1 = history[1]
-        w = min((target - t0) / (t1 - t0), 1.0) if t1 > t0 else 1.0
-        return x0 + w * (x1 - x0), y0 + w * (y1 - y0)
-    return x0, y0
+    first = history[0]
+    if len(history) > 1 and first[0] < target:
+        second = history[1]
+        w = min((target - first[0]) / (second[0] - first[0]), 1.0) if second[0] > first[0] else 1.0
+        return tuple(a + w * (b - a) for a, b in zip(first[1:], second[1:]))
+    return tuple(first[1:])
 
 
 def shape_command(nu_z: float, nu_x: float, nu_y: float, dt: float,

@@ -78,8 +78,9 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
     """The ``--robust`` version of ``config`` for a vehicle described by ``model``.
 
     Bias and drag estimation on, the drag estimate starting at the model's prior unless ``config``
-    already gives a drag, the attitude lag unless ``config`` gives one, and the vehicle's latency
-    for the measured horizon.  Only the ``paper`` scheme has a predictor to extend; the others are
+    already gives a drag, the attitude lag unless ``config`` gives one or models a cascade
+    (``--attitude-cascade``), and the vehicle's latency for the measured horizon unless ``config``
+    gives one (``--vehicle-latency``).  Only the ``paper`` scheme has a predictor to extend; the others are
     returned unchanged.
     """
     if config.scheme != "paper":
@@ -91,6 +92,6 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
         drag_per_s=config.drag_per_s if config.drag_per_s > 0.0 else model.drag_prior_per_s,
         attitude_lag_s=(config.attitude_lag_s if config.attitude_lag_s > 0.0
                     else 0.0 if config.cascade_p_per_s > 0.0 else model.attitude_lag_s),
-        vehicle_latency_s=model.latency_s,
+        vehicle_latency_s=config.vehicle_latency_s if config.vehicle_latency_s > 0.0 else model.latency_s,
         velocity_offset_hz=config.velocity_offset_hz if config.velocity_offset_hz > 0.0 else ROBUST_VELOCITY_OFFSET_HZ,
     )

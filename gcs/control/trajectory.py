@@ -137,6 +137,7 @@ def lemniscate_setpoint(t: float, order: int, m, out) -> None:
                 out[k][i] = out[k][i] + acc
     out[0][0] = out[0][0] + m.origin_x_m
     out[0][1] = out[0][1] + m.origin_y_m
+    out[0][2] = out[0][2] + m.ground_z_m
     out[0][3] = out[0][3] + m.origin_psi_rad
 
 
@@ -167,6 +168,7 @@ class MissionTimes(NamedTuple):
     origin_x_m: float
     origin_y_m: float
     origin_psi_rad: float
+    ground_z_m: float
 
 
 @dataclass(frozen=True)
@@ -190,6 +192,10 @@ class LemniscateMission:
         settles on it with thrust below its weight.
     origin : tuple of float
         (x, y, psi) offset of the whole mission [m, m, rad].
+    ground_z_m : float
+        The local z of the ground the vehicle takes off from [m, NED]; ``hover_z_m`` and ``landing_z_m`` are
+        heights above it (a real autopilot's estimate need not put the ground at z = 0: PX4's EKF2 on its
+        GPS height had the grounded vehicle at z = -0.55 m, and the mission's first second then failed).
     """
 
     start_s: float = 5.0
@@ -202,6 +208,7 @@ class LemniscateMission:
     hover_z_m: float = -1.0
     landing_z_m: float = 0.1
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ground_z_m: float = 0.0
 
     @property
     def duration_s(self) -> float:
@@ -229,7 +236,7 @@ class LemniscateMission:
         ox, oy, opsi = self.origin
         return MissionTimes(self.start_s, self.end_s, self.blend_s, self.takeoff_start_s, self.takeoff_s,
                             self.end_s + self.landing_delay_s, self.landing_s, self.hover_z_m, self.landing_z_m,
-                            ox, oy, opsi)
+                            ox, oy, opsi, self.ground_z_m)
 
     def future_desired(self, t: float, tau: float) -> list[list[float]]:
         """The future desired trajectory a_d(t) = s_d(t + tau) (Section 4), orders 0..2."""

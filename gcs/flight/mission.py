@@ -834,7 +834,9 @@ class MissionFlight:
                 f"{config.on_attach}",
             )
         else:
-            self.mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]))
+            # the mission starts where the vehicle stands, the ground's height included (an EKF's need not be 0)
+            self.mission = replace(config.mission, origin=(start_state[4], start_state[5], start_state[1]),
+                                   ground_z_m=start_state[0])
         self.summary.update(attached=bool(attached), on_attach=config.on_attach if attached else None,
                             laps=config.laps)
         ctrl_config = config.controller
