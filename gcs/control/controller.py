@@ -449,9 +449,10 @@ class GroundController:
             return self._shape_cascade(t, dt, control, desired, fed)
         last = self._last_angles
         nu_psi = control.u1[1]
-        # the lead's rate: the law's analytic derivative along the (lag-aware) prediction, not a difference
-        lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(
-            control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1])
+        lead_roll_rate = lead_pitch_rate = 0.0
+        if lead_s > 0.0:  # the lead's rate: the law's analytic derivative along the lag-aware prediction
+            lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(
+                control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1])
         (nu_z, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited, thrust_limited) = shape_command(
             control.u1[0], control.u2[0], control.u2[1], dt,
             lim.max_up_accel_m_s2, lim.max_tilt_rad, cfg.gravity, lead_s, lead_roll_rate, lead_pitch_rate,
