@@ -149,21 +149,25 @@ def _law_along_eq7(h: float, ap0, inj, k, u):
     return new
 
 
+def _off_trajectory(t0: float, tau: float):
+    """(mission, k, b, c, a_d(t0) to order 3, a predicted state off the trajectory, a nonzero injected error)."""
+    mission = LemniscateMission()
+    k = (paper_predictor_gain(tau),) * 8
+    gains = BacksteppingGains()
+    d = mission.derivatives(t0 + tau, order=3)
+    ap0 = (d[0][2] + 0.03, d[0][3] + 0.2, d[1][2] - 0.05, 0.1, d[0][0] - 0.04, d[0][1] + 0.02,
+           d[1][0] + 0.03, d[1][1] - 0.06)
+    inj = (0.002, -0.01, 0.003, 0.004, -0.001, 0.002, -0.005, 0.004)
+    return mission, k, gains.b, gains.c, d, ap0, inj
+
+
 @pytest.mark.unit
 @pytest.mark.parametrize("t0", [9.0, 17.3, 31.0])
 def test_law_derivative_is_the_derivative_of_the_law_along_eq7(t0):
     """law_derivative (nu_z', u2') against a central difference (h = 1e-5 s) of eq. (15) evaluated on a_p(t)
     moving by eq. (7) (inputs and injected error held) and on a_d(t) = s_d(t + tau)."""
-    mission = LemniscateMission()
     tau = 0.1
-    k = (paper_predictor_gain(tau),) * 8
-    gains = BacksteppingGains()
-    b, c = gains.b, gains.c
-    d = mission.derivatives(t0 + tau, order=3)
-    # a predicted state off the trajectory, and a nonzero injected error
-    ap0 = (d[0][2] + 0.03, d[0][3] + 0.2, d[1][2] - 0.05, 0.1, d[0][0] - 0.04, d[0][1] + 0.02,
-           d[1][0] + 0.03, d[1][1] - 0.06)
-    inj = (0.002, -0.01, 0.003, 0.004, -0.001, 0.002, -0.005, 0.004)
+    mission, k, b, c, d, ap0, inj = _off_trajectory(t0, tau)
     k1e_z, k1e_psi, k3e_x, k3e_y = k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5]
 
     def law(t, ap):
@@ -196,15 +200,8 @@ def test_with_a_modelled_attitude_lag_the_law_derivative_follows_the_lagging_pre
     predicted_horizontal_accel) is the central difference of the law along the lag-aware prediction; without
     it, it is not (the lead of docs/robust.md multiplies this rate by T).  (With B6's drag the law's z is
     exact only to c v_z / g, see drag_compensated_bias, so the drag is left out here.)"""
-    mission = LemniscateMission()
     tau, lag, drag, g = 0.13, 0.19, 0.0, 9.81
-    k = (paper_predictor_gain(tau),) * 8
-    gains = BacksteppingGains()
-    b, c = gains.b, gains.c
-    d = mission.derivatives(t0 + tau, order=3)
-    ap0 = (d[0][2] + 0.03, d[0][3] + 0.2, d[1][2] - 0.05, 0.1, d[0][0] - 0.04, d[0][1] + 0.02,
-           d[1][0] + 0.03, d[1][1] - 0.06)
-    inj = (0.002, -0.01, 0.003, 0.004, -0.001, 0.002, -0.005, 0.004)
+    mission, k, b, c, d, ap0, inj = _off_trajectory(t0, tau)
     bias = (0.05, 0.0, -0.03, 0.02)  # the bias state, held
     attitude = (0.08, -0.05)  # the predicted (lagging) roll, pitch: not the law's
     k1e_z, k1e_psi, k3e_x, k3e_y = k[0] * inj[0], k[1] * inj[1], k[4] * inj[4], k[5] * inj[5]

@@ -462,18 +462,24 @@ class GroundController:
                 roll_rate, pitch_rate, control.u2[0], control.u2[1], control.u2_dot[0], control.u2_dot[1],
                 *self._rate_remainder, dt, RATE_BLEND_HZ, tilt_limited)
             self._rate_remainder = (r0, r1)
+        command = self._command(roll, pitch, roll_rate, pitch_rate, nu_z, nu_psi, tilt_limited, thrust_limited,
+                                desired, fed)
+        return command, (nu_z, nu_psi), (u2x, u2y), tilt_limited, thrust_limited
+
+    def _command(self, roll: float, pitch: float, roll_rate: float, pitch_rate: float, nu_z: float, nu_psi: float,
+                 tilt_limited: bool, thrust_limited: bool, desired: list[list[float]],
+                 fed: list[float]) -> AttitudeCommand:
+        """The tick's AttitudeCommand (yaw by ``yaw_mode``); counts the limits, remembers the angles sent."""
         if tilt_limited:
             self.tilt_limit_count += 1
         if thrust_limited:
             self.thrust_limit_count += 1
         self._last_angles = (roll, pitch)
-        if cfg.yaw_mode == "paper":
+        if self.config.yaw_mode == "paper":
             yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
         else:
             yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
-        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
-        return command, (nu_z, nu_psi), (u2x, u2y), tilt_limited, thrust_limited
-
+        return AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, nu_z, yaw_accel)
 
     def _shape_cascade(self, t: float, dt: float, control: ControlOutput, desired: list[list[float]], fed: list[float]):
         """The command for a cascade autopilot (B8): theta_d(t - d) + theta_d'(t) / P sent, theta_d(t) predicted.
@@ -507,18 +513,11 @@ class GroundController:
         # what the prediction gets: the law's angles now (the vehicle flies them d later), within the tilt limit
         u2 = inputs_from_attitude(max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_roll)),
                                   max(-lim.max_tilt_rad, min(lim.max_tilt_rad, law_pitch)))
-        if tilt_limited:
-            self.tilt_limit_count += 1
-        if thrust_limited:
-            self.thrust_limit_count += 1
-        self._last_angles = (roll, pitch)
         nu_psi = control.u1[1]
-        if cfg.yaw_mode == "paper":
-            yaw, yaw_rate, yaw_accel = fed[1], fed[3], nu_psi
-        else:
-            yaw, yaw_rate, yaw_accel = desired[0][3], desired[1][3], None
-        command = AttitudeCommand(roll, pitch, yaw, roll_rate, pitch_rate, yaw_rate, sent_z, yaw_accel)
+        command = self._command(roll, pitch, roll_rate, pitch_rate, sent_z, nu_psi, tilt_limited, thrust_limited,
+                                desired, fed)
         return command, (nu_z, nu_psi), u2, tilt_limited, thrust_limited
+
 
 def attitude_rates_from_inputs(nu_x: float, nu_y: float, nu_x_dot: float, nu_y_dot: float) -> tuple:
     """d/dt of the eq. (4) angles from the inputs and their derivatives (leaf function: numba-compilable).

@@ -843,12 +843,12 @@ class MissionFlight:
         if config.robust:  # the detected autopilot's model (docs/robust.md)
             ctrl_config = robust_controller(ctrl_config, vehicle_model_for(profile.name))
             self.config = config = replace(config, controller=ctrl_config, measure_delay=True)
-            model = vehicle_model_for(profile.name)
             attitude = (f"attitude cascade P {ctrl_config.cascade_p_per_s:g} 1/s, d "
                         f"{ctrl_config.cascade_delay_s * 1000:.0f} ms" if ctrl_config.cascade_p_per_s > 0.0
                         else f"attitude lag {ctrl_config.attitude_lag_s * 1000:.0f} ms")
             self.say(f"--robust: {profile.name} model: {attitude}, latency "
-                     f"{model.latency_s * 1000:.0f} ms, drag estimate from {ctrl_config.drag_per_s:.2f} 1/s, "
+                     f"{ctrl_config.vehicle_latency_s * 1000:.0f} ms, drag estimate from "
+                     f"{ctrl_config.drag_per_s:.2f} 1/s, "
                      f"bias estimated, velocity offset observed at {ctrl_config.velocity_offset_hz:g} Hz, "
                      "horizon = measured round trip + latency")
             self.summary["robust"] = {"autopilot_model": profile.name, "attitude_lag_s": ctrl_config.attitude_lag_s,

@@ -602,8 +602,9 @@ def _kernel(run: RunPlan, link: LinkPlan, ground: GroundPlan, mission: MissionTi
             law_dot = law_derivative(des[0], des[1], des[2], des[3], fed, k1e_z, k1e_psi, k3e_x, k3e_y, k2e_z,
                                      k4e_x, k4e_y, ground.b, ground.c, g_c, run.has_bias, bias, bias_dot, 0.0,
                                      has_acc, acc_x, acc_y)
-            # the lead's rate: the law's analytic derivative (as GroundController._shape)
-            lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(law[2], law[3], law_dot[1], law_dot[2])
+            lead_roll_rate, lead_pitch_rate = 0.0, 0.0
+            if ground.lead_s > 0.0:  # the lead's rate: the law's analytic derivative (as GroundController._shape)
+                lead_roll_rate, lead_pitch_rate = attitude_rates_from_inputs(law[2], law[3], law_dot[1], law_dot[2])
             (nu_z_cmd, roll, pitch, roll_rate, pitch_rate, u2x, u2y, tilt_limited,
              thrust_limited) = shape_command(law[0], law[2], law[3], dtc,
                                              ground.max_up_accel_m_s2, ground.max_tilt_rad, g_c, ground.lead_s,
