@@ -246,8 +246,11 @@ class LinkGroup:
             ready = sel(rlist, [], [], timeout)[0]
             if timeout > 0.0 and not ready:
                 margin.adapt(mono() - t_sel - timeout)
-            for s in ready:
-                handlers[s]()
+            if ready:
+                for lk in links:  # a drain stops reading when the next release falls due
+                    lk.drain_until = nxt
+                for s in ready:
+                    handlers[s]()
 
     def _run_one_task(self, now: float, idle: bool) -> bool:
         """Run one queued idle task of the first link that has one due; return whether one ran."""

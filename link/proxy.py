@@ -211,6 +211,8 @@ class LinkProxy:
         self.realtime: Any = None
         #: set by :meth:`stop` (a group created afterwards does not start forwarding)
         self.stop_requested = False
+        #: the loop's next release (monotonic s): a drain stops reading once it is due (set by the group)
+        self.drain_until = INF
         self._offset = 0.0
         self._counters = {"stamp_fallbacks": 0, "tasks": 0, "forced_tasks": 0}
         self._task_max = 0.0
@@ -475,7 +477,8 @@ class LinkProxy:
         return any(start <= now < end for start, end in self._blackout_windows)
 
     def _drain(self, sock: socket.socket, lane: Lane, learner: Lane | None) -> None:
-        """Read up to :data:`RECV_BATCH` datagrams from *sock* into *lane*.
+        """Read up to :data:`RECV_BATCH` datagrams from *sock* into *lane*, stopping early once the
+        loop's next release is due (:attr:`drain_until`), so that a release never waits for a whole batch.
 
         Parameters
         ----------
@@ -514,6 +517,8 @@ class LinkProxy:
             if learner is not None:
                 learner.dest = addr
             lane.ingest(data, stamp)
+            if now >= self.drain_until:
+                return
 
     def _drain_monitor(self, sock: socket.socket) -> None:
         """Read up to :data:`RECV_BATCH` datagrams from the monitor: forward them up the uplink

@@ -229,3 +229,27 @@ def test_link_k_uses_seed_plus_k() -> None:
                 s.close()
     assert 0.2 < 1 - len(got_single) / 300 < 0.4
     assert got_multi == got_single
+
+
+@pytest.mark.unit
+def test_a_drain_stops_reading_once_the_next_release_is_due() -> None:
+    """A receive batch is cut short when a release falls due, so the release does not wait for the batch."""
+    cfg = LinkConfig(ground=parse_endpoint(f"udpin:127.0.0.1:{free_udp_port()}", "ground"),
+                     vehicle=parse_endpoint(f"udpout:127.0.0.1:{free_udp_port()}", "vehicle"))
+    lk = LinkProxy(cfg, log=lambda _line: None)
+    lk.bind()
+    try:
+        gsock, drain_ground = lk.readers()[0]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for k in range(6):
+                tx.sendto(bytes([k]), gsock.getsockname())
+            time.sleep(0.05)
+            assert lk.up is not None
+            lk.drain_until = time.monotonic() - 1.0  # a release is already due
+            drain_ground()
+            assert lk.up.stats.packets_in == 1
+            lk.drain_until = float("inf")  # nothing due: the batch goes on
+            drain_ground()
+            assert lk.up.stats.packets_in == 6
+    finally:
+        lk.close()
