@@ -401,6 +401,8 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
     import numpy as np  # offline use only: the 1 kHz loop does without numpy
 
     delay_s = delay_s + params.latency_s
+    if params.rate_delay_s > 0.0 and params.input_tc_s > 0.0:
+        return cascade_axis(1.0 / params.input_tc_s, params.rate_delay_s, t_cmd, cmd, t_out, delay_s, dt)
     if not params.rate_feedforward:
         ff = np.zeros(len(cmd))
     grid = np.arange(t_cmd[0] + delay_s, max(t_out[-1], t_cmd[0] + delay_s) + 2.0 * dt, dt)
@@ -414,6 +416,36 @@ def simulate_axis(params: ResponseParams, t_cmd, cmd, ff, t_out, delay_s: float,
         last = i
         out[k] = state[which]
     return np.interp(t_out, grid, out)
+
+
+def cascade_axis(p_per_s: float, rate_delay_s: float, t_cmd, cmd, t_out, delay_s: float,
+                 dt: float = ARDUCOPTER_LOOP_DT_S):
+    """:class:`CascadeShaping` on one axis for a recorded setpoint sequence (the fit's fast path).
+
+    theta[k+1] = theta[k] + dt * P (sp[k - n] - theta[k - n]) with n = ``rate_delay_s / dt``: the same
+    recurrence as :meth:`CascadeShaping.apply`, the delay interpolated between whole steps so that a fit
+    sees a smooth cost.  Setpoints take effect ``delay_s`` after their send time ``t_cmd`` [s]; the model
+    starts at rest at ``cmd[0]`` [rad]; returned at ``t_out`` [s], linearly interpolated [rad].
+    """
+    import numpy as np
+
+    grid = np.arange(t_cmd[0] + delay_s, max(t_out[-1], t_cmd[0] + delay_s) + 2.0 * dt, dt)
+    sp = np.asarray(cmd, dtype=float)[np.clip(np.searchsorted(t_cmd + delay_s, grid, side="right") - 1, 0,
+                                              len(t_cmd) - 1)].tolist()
+    steps = rate_delay_s / dt
+    n = int(steps)
+    w = steps - n  # weight of the older of the two asked rates
+    th = sp[0]
+    out = [0.0] * len(grid)
+    asked = [0.0] * len(grid)
+    step = dt * p_per_s
+    for k in range(len(grid)):
+        asked[k] = sp[k] - th
+        j = k - n
+        rate = ((1.0 - w) * asked[j] + (w * asked[j - 1] if j >= 1 else 0.0)) if j >= 0 else 0.0
+        th += step * rate
+        out[k] = th
+    return np.interp(t_out, grid, np.asarray(out))
 
 
 class Airframe(NamedTuple):

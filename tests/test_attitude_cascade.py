@@ -152,3 +152,30 @@ def test_robust_keeps_a_given_cascade_and_latency() -> None:
     assert given.measured_horizon(0.1) == pytest.approx(0.1 + 0.087 + 0.09)
     default = robust_controller(ControllerConfig(), px4)
     assert default.attitude_lag_s == px4.attitude_lag_s and default.vehicle_latency_s == px4.latency_s
+
+
+@pytest.mark.unit
+def test_the_fits_cascade_is_the_emulators_recurrence() -> None:
+    """``cascade_axis`` (what ``gcs identify --models cascade`` fits) is CascadeShaping's recurrence on one axis
+    for a whole-step delay, and with no rate delay it is the first-order lag of T = 1/P (B8)."""
+    from sitl_vehicle.onboard import AttitudeReference
+    from sitl_vehicle.response import CascadeShaping, cascade_axis
+
+    dt, p_gain, d = 0.0025, 6.0, 0.09
+    t_cmd = np.arange(0.0, 3.0, 0.01)
+    cmd = np.where(t_cmd >= 0.5, math.radians(5.0), 0.0) + math.radians(2.0) * np.sin(3.0 * t_cmd) * (t_cmd > 1.5)
+    t_out = np.arange(0.1, 2.9, 0.01)
+    fast = cascade_axis(p_gain, d, t_cmd, cmd, t_out, 0.0, dt)
+    stage = CascadeShaping(p_gain, d)
+    stage.reset(float(cmd[0]), 0.0)
+    grid = np.arange(0.0, 3.0, dt)
+    roll = []
+    for tk in grid:
+        sp = float(cmd[np.searchsorted(t_cmd, tk, side="right") - 1])
+        ref = AttitudeReference(gap_s=0.01, target=object(), angles=(sp, 0.0, 0.0))
+        roll.append(stage.apply(dt, ref).angles[0])
+    assert np.max(np.abs(fast - np.interp(t_out, grid, roll))) < 1e-9
+    lag = cascade_axis(p_gain, 0.0, t_cmd, cmd, t_out, 0.0, 1e-4)
+    step = math.radians(5.0) * (1.0 - np.exp(-p_gain * (t_out - 0.5)))
+    m = (t_out > 0.5) & (t_out < 1.5)
+    assert np.max(np.abs(lag[m] - step[m])) < math.radians(0.01)

@@ -80,3 +80,32 @@ def test_in_progress_is_not_final_and_mavlink1_acks_still_count() -> None:
     answers = [(mavlink.MAV_RESULT_IN_PROGRESS, 0), (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0)]
     result, _ = _command_with_answers(answers)
     assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_the_autopilots_landed_state_is_read_and_a_bad_one_refused() -> None:
+    """EXTENDED_SYS_STATE's landed state (the autopilot's land detector) is what touchdown is judged by
+    (gcs.flight.link_loss.autopilot_on_ground); a value outside MAV_LANDED_STATE is counted and dropped."""
+    from gcs.flight.link_loss import autopilot_on_ground
+
+    port = free_udp_port()
+    client = VehicleClient(f"udpout:127.0.0.1:{port}")
+    vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    try:
+        with deadline(20):
+            client.send_heartbeat()
+            assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None  # peer learned
+            before = time.monotonic()
+            for state in (mavlink.MAV_LANDED_STATE_IN_AIR, 7, mavlink.MAV_LANDED_STATE_ON_GROUND, 9):
+                vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3)
+                vehicle.mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, state)
+                client.pump(0.1)
+                if state == mavlink.MAV_LANDED_STATE_IN_AIR:
+                    assert not autopilot_on_ground(client.telemetry)
+            tel = client.telemetry
+            assert tel.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND  # the bad 9 did not overwrite it
+            assert tel.counts.get("rejected_landed_state") == 2
+            assert autopilot_on_ground(tel, since=before)
+            assert not autopilot_on_ground(tel, since=time.monotonic() + 1.0)  # a report from before "since"
+    finally:
+        vehicle.close()
+        client.close()

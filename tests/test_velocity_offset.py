@@ -142,3 +142,60 @@ def test_recorded_arducopter_velocity_is_not_its_position_rate():
         measured = state[window, v].mean() - rate
         assert abs(measured) > 0.01  # the recording: x -15, y +16 mm/s
         assert abs(corrected[window, v].mean() - rate) < 0.1 * abs(measured)
+
+
+def _similarity_fit(t: np.ndarray, state: np.ndarray, window: np.ndarray) -> tuple[float, float]:
+    """Batch least squares of the position's increments over 1 s on the velocity's integral over the same
+    second: dp = (1 + s) R(r) int v dt + b dt, the scale s and rotation r [rad] (independent of the observer)."""
+    from scipy.integrate import cumulative_trapezoid
+
+    ix = cumulative_trapezoid(state[:, 6], t, initial=0.0)
+    iy = cumulative_trapezoid(state[:, 7], t, initial=0.0)
+    idx = np.flatnonzero(window)
+    ends = np.searchsorted(t, t[idx] + 1.0)
+    keep = ends < len(t)
+    a, b = idx[keep], ends[keep]
+    dx, dy = state[b, 4] - state[a, 4], state[b, 5] - state[a, 5]
+    jx, jy, dt = ix[b] - ix[a], iy[b] - iy[a], t[b] - t[a]
+    n = len(a)
+    rows = np.concatenate([np.c_[jx, -jy, dt, np.zeros(n)], np.c_[jy, jx, np.zeros(n), dt]])
+    sol = np.linalg.lstsq(rows, np.concatenate([dx, dy]), rcond=None)[0]
+    return float(math.hypot(sol[0], sol[1]) - 1.0), float(math.atan2(sol[1], sol[0]))
+
+
+@pytest.mark.unit
+def test_the_velocity_map_finds_a_scale_and_rotation_it_is_given():
+    """A position that moves as 0.985 R(-1.1 deg) v_m - b on the paper's lemniscate: the map and offset found."""
+    s_true, r_true, b_true = -0.015, math.radians(-1.1), (0.012, -0.015)
+    obs = VelocityOffsetObserver(0.2, velocity_map=True)
+    c, s = math.cos(r_true), math.sin(r_true)
+    for k in range(5001):  # 50 s at 100 Hz
+        t = 0.01 * k
+        vx, vy = 0.5 * math.pi / 5 * math.cos(math.pi * t / 5), 0.5 * 2 * math.pi / 5 * math.cos(2 * math.pi * t / 5)
+        x, y = 0.5 * math.sin(math.pi * t / 5), 0.5 * math.sin(2 * math.pi * t / 5)
+        # v_m such that (1 + s) R v_m - b = (vx, vy)
+        ux, uy = (vx + b_true[0]) / (1 + s_true), (vy + b_true[1]) / (1 + s_true)
+        vmx, vmy = c * ux + s * uy, -s * ux + c * uy
+        out = obs.correct(t, _state(-1.0, 0.0, x, y, vmx, vmy))
+    assert obs.scale == pytest.approx(s_true, abs=0.002)
+    assert math.degrees(obs.rotation_rad) == pytest.approx(math.degrees(r_true), abs=0.1)
+    assert obs.offset[1:] == pytest.approx(list(b_true), abs=2e-3)
+    assert out[6] == pytest.approx(vx, abs=3e-3) and out[7] == pytest.approx(vy, abs=3e-3)  # the position's rate
+
+
+@pytest.mark.unit
+def test_recorded_arducopter_position_moves_a_degree_off_its_velocity():
+    """ArduCopter's EKF3 (ArduPilot's SITL, the recorded flight): its position moves as its velocity turned by
+    about -1 deg and shrunk by about 1.5 % (a batch fit says so); the velocity map finds the same."""
+    d = np.load(RECORDED)
+    t = d["boot_s"]
+    state = np.stack([d["z"], np.zeros_like(t), d["vz"], np.zeros_like(t), d["x"], d["y"], d["vx"], d["vy"]],
+                     1).astype(float)
+    window = (t > t[0] + 8.0) & (t < t[0] + 46.0)
+    s_fit, r_fit = _similarity_fit(t, state, window)
+    assert -1.6 < math.degrees(r_fit) < -0.6 and -0.03 < s_fit < -0.005  # the recording, not a model of it
+    obs = VelocityOffsetObserver(0.2, velocity_map=True)
+    for ti, row in zip(t, state, strict=True):
+        obs.correct(float(ti), row)
+    assert math.degrees(obs.rotation_rad) == pytest.approx(math.degrees(r_fit), abs=0.25)
+    assert obs.scale == pytest.approx(s_fit, abs=0.006)

@@ -350,6 +350,7 @@ def _ground_child(args: argparse.Namespace, config: FlightConfig, ground_ports: 
         ("--quiet", args.quiet),
         ("--estimate-bias", args.estimate_bias),
         ("--estimate-drag", getattr(args, "estimate_drag", None)),
+        ("--velocity-map", getattr(args, "velocity_map", None)),
         ("--robust", getattr(args, "robust", None)),
         ("--measure-delay", args.measure_delay),
         ("--identify-attitude-lag", args.identify_attitude_lag),

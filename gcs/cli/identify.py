@@ -34,7 +34,8 @@ def add_parser(sub) -> None:
                    help="also write a [controller] table with the fitted first-order attitude lag")
     p.add_argument("--models", default="first-order,second-order,ardupilot",
                    help="comma-separated models to fit: first-order, second-order, ardupilot (square-root "
-                   "shaping with the rate feed-forward), sqrt-no-ff (without it, as PX4) "
+                   "shaping with the rate feed-forward), sqrt-no-ff (without it, as PX4), cascade (a P loop around a "
+                   "delayed rate loop, as PX4) "
                    "(default first-order,second-order,ardupilot)")
     p.add_argument("--export-npz", metavar="FILE.npz", default=None,
                    help="also write the identification's columns over the schedule's span, compact "
@@ -58,6 +59,19 @@ def _shaping_model(rate_feedforward: bool = True):
     start = ARDUCOPTER_DEFAULTS if rate_feedforward else PX4_GUESS
     name = "ardupilot sqrt shaping" if rate_feedforward else "sqrt shaping, no rate feed-forward"
     return ResponseModel(name, ("input_tc_s", "accel_max_rad_s2", "angle_p", "rate_tc_s"), tuple(start[:4]), simulate)
+
+
+def _cascade_model():
+    """PX4's attitude as a P loop around a delayed rate loop (:func:`sitl_vehicle.response.cascade_axis`) as a
+    fit target: P [1/s] and the rate loop's delay d [s]; the fitted delay is the setpoints' way to the P loop."""
+    from gcs.control.identification import ResponseModel
+    from sitl_vehicle.response import cascade_axis
+
+    def simulate(params, t_cmd, cmd, ff, t_out, delay_s):
+        return cascade_axis(params[0], params[1], t_cmd, cmd, t_out, delay_s)
+
+    return ResponseModel("cascade (P loop around a delayed rate loop)", ("p_per_s", "rate_delay_s"), (5.0, 0.08),
+                         simulate)
 
 
 def _whole_flight(setpoints: dict) -> list[tuple[str, float]]:
@@ -117,13 +131,14 @@ def run_identify(args: argparse.Namespace) -> dict:
         raise ConfigError("no roll or pitch block with setpoints and ATTITUDE in it")
     models = {"first-order": FIRST_ORDER, "second-order": SECOND_ORDER}
     wanted = [m.strip() for m in args.models.split(",") if m.strip()]
-    unknown = set(wanted) - set(models) - {"ardupilot", "sqrt-no-ff"}
+    unknown = set(wanted) - set(models) - {"ardupilot", "sqrt-no-ff", "cascade"}
     if unknown:
         raise ConfigError(f"unknown models {sorted(unknown)} (known: first-order, second-order, ardupilot, "
-                          "sqrt-no-ff)")
+                          "sqrt-no-ff, cascade)")
     fits = {}
     for name in wanted:
-        model = _shaping_model(name != "sqrt-no-ff") if name in ("ardupilot", "sqrt-no-ff") else models[name]
+        model = (_shaping_model(name != "sqrt-no-ff") if name in ("ardupilot", "sqrt-no-ff")
+                 else _cascade_model() if name == "cascade" else models[name])
         print(f"fitting {model.name} on {len(blocks)} blocks ...", file=sys.stderr, flush=True)
         fits[name] = fit_model(model, blocks, max_evals=int(args.max_evals))
     per_block_fo = {}

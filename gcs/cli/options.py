@@ -120,6 +120,10 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    help="beyond the paper: estimate the measured velocity's offset from the measured position's "
                    "rate (an observer of bandwidth HZ, e.g. 0.2) and remove it before the predictor (an EKF's "
                    "velocity need not match its position; default 0 = off)")
+    p.add_argument("--velocity-map", action="store_true", default=None,
+                   help="beyond the paper: with the velocity-offset observer, also estimate the scale and rotation "
+                   "between the measured horizontal velocity and the measured position's rate (ArduCopter's EKF3: "
+                   "1.5 %%, 1.1 deg) and map the velocity by them (with --velocity-offset or --robust; default off)")
     p.add_argument("--robust", action="store_true", default=None,
                    help="everything a real vehicle needs (docs/robust.md): --estimate-bias --estimate-drag "
                    "--velocity-offset 0.2 --measure-delay (default off: the paper's scheme as published)")
@@ -277,6 +281,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     drag_gain = table.get("drag_gain")
     velocity_offset = float(pick(getattr(args, "velocity_offset", None), table, "velocity_offset", 0.0))
     vehicle_latency = float(pick(getattr(args, "vehicle_latency", None), table, "vehicle_latency", 0.0))
+    velocity_map = bool(pick(getattr(args, "velocity_map", None), table, "velocity_map", False))
     cascade = pick(getattr(args, "attitude_cascade", None), table, "attitude_cascade", (0.0, 0.0))
     if isinstance(cascade, str):
         try:
@@ -287,7 +292,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         raise ConfigError(f"attitude_cascade needs [P, D], got {cascade!r}")
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
                             "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust",
-                            "velocity_offset", "attitude_cascade", "vehicle_latency"}
+                            "velocity_offset", "attitude_cascade", "vehicle_latency", "velocity_map"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -304,6 +309,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         estimate_drag=estimate_drag,
         drag_gain=None if drag_gain is None else float(drag_gain),
         velocity_offset_hz=velocity_offset,
+        velocity_map=velocity_map,
         vehicle_latency_s=vehicle_latency,
         cascade_p_per_s=float(cascade[0]),
         cascade_delay_s=float(cascade[1]),

@@ -114,6 +114,10 @@ class ControllerConfig:
         velocity's offset from the measured position's rate, removed before the predictor sees it
         (:mod:`gcs.control.velocity_offset`; ``paper`` scheme only).  0 (default): eq. (7) gets the
         velocity as measured.
+    velocity_map : bool
+        Beyond the paper (B7): the observer also estimates how the measured position moves against the measured
+        horizontal velocity, a scale and a rotation (:func:`gcs.control.velocity_offset.velocity_map_step`), and
+        the predictor gets the velocity so mapped.  Without the observer (``velocity_offset_hz`` 0) it does nothing.
     cascade_p_per_s, cascade_delay_s : float
         Beyond the paper (docs/paper-notes.md B8): the autopilot's roll and pitch as a P loop of gain P
         [1/s] around a rate loop that acts d [s] late, theta'(t) = P (theta_sp(t - d) - theta(t - d))
@@ -139,6 +143,7 @@ class ControllerConfig:
     drag_gain: float | None = None
     vehicle_latency_s: float = 0.0
     velocity_offset_hz: float = 0.0
+    velocity_map: bool = False
     cascade_p_per_s: float = 0.0
     cascade_delay_s: float = 0.0
 
@@ -305,7 +310,7 @@ class GroundController:
     def __post_init__(self) -> None:
         cfg = self.config
         if cfg.uses_predictor and cfg.velocity_offset_hz > 0.0:
-            self.velocity_offset = VelocityOffsetObserver(cfg.velocity_offset_hz)
+            self.velocity_offset = VelocityOffsetObserver(cfg.velocity_offset_hz, velocity_map=cfg.velocity_map)
         if cfg.uses_predictor:
             self.predictor = StatePredictor(
                 cfg.tau,

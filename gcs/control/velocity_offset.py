@@ -63,6 +63,69 @@ def velocity_offset_step(p_hat: float, b: float, p_m: float, v_m: float, omega: 
     return p_hat, b
 
 
+#: The velocity map's adaptation time [s] at the reference speed (``map`` on): slow next to the observer.
+MAP_ADAPT_S = 10.0
+#: The reference speed [m/s] of the map's gain (the scale of the paper's lemniscate, 0.3-0.6 m/s).
+MAP_REFERENCE_SPEED_M_S = 0.5
+#: Bounds of the map: |scale| and |rotation| [-, rad].
+MAX_MAP_SCALE = 0.5
+MAX_MAP_ROTATION_RAD = math.radians(10.0)
+
+
+def map_gain(omega: float) -> float:
+    """gamma of the velocity map's adaptation [1/m^2]: the residual of a velocity error at w is 1/(2 w) of it,
+    so gamma = 2 w / (MAP_ADAPT_S v_ref^2) gives MAP_ADAPT_S at the reference speed."""
+    return 2.0 * omega / (MAP_ADAPT_S * MAP_REFERENCE_SPEED_M_S ** 2)
+
+
+def velocity_map_step(p_hat, b, scale: float, rotation: float, p_m, v_m, omega: float, gain: float,
+                      dt: float) -> tuple:
+    """One step ``dt`` [s] of the horizontal observer with the velocity map (leaf; beyond the paper, B7).
+
+    The measured position's rate is modelled as ``(1 + scale) R(rotation) v_m - b``: a navigation filter
+    whose position does not move with its own velocity's direction and size (ArduCopter's EKF3: 1.1 deg and
+    1.5 %, docs/paper-notes.md B7) besides an offset.  The residual r = p_m - p_hat drives the offset as on one
+    axis and the map by the gradient: scale' = gamma r . R v, rotation' = gamma (1 + scale) r . J R v.
+
+    Parameters
+    ----------
+    p_hat, b : 2-sequences
+        The observer's (x, y) position [m] and offset [m/s] at the start of the step.
+    scale, rotation : float
+        The map [-, rad].
+    p_m, v_m : 2-sequences
+        Measured (x, y) position [m] and velocity [m/s] at the step's midpoint (NED).
+    omega, gain : float
+        w [rad/s] and gamma [1/m^2] (:func:`map_gain`).
+    dt : float
+        [s].
+
+    Returns
+    -------
+    tuple
+        (p_hat, b, scale, rotation) at the end of the step, the map within its bounds.
+    """
+    c, s = math.cos(rotation), math.sin(rotation)
+    rvx, rvy = c * v_m[0] - s * v_m[1], s * v_m[0] + c * v_m[1]  # R v
+    mvx, mvy = (1.0 + scale) * rvx, (1.0 + scale) * rvy
+    rx = p_m[0] - (p_hat[0] + 0.5 * dt * (mvx - b[0]))
+    ry = p_m[1] - (p_hat[1] + 0.5 * dt * (mvy - b[1]))
+    bx, by = b[0] - omega * omega * rx * dt, b[1] - omega * omega * ry * dt
+    scale = scale + gain * (rx * rvx + ry * rvy) * dt
+    rotation = rotation + gain * (1.0 + scale) * (-rx * rvy + ry * rvx) * dt
+    scale = MAX_MAP_SCALE if scale > MAX_MAP_SCALE else (-MAX_MAP_SCALE if scale < -MAX_MAP_SCALE else scale)
+    rotation = (MAX_MAP_ROTATION_RAD if rotation > MAX_MAP_ROTATION_RAD
+                else (-MAX_MAP_ROTATION_RAD if rotation < -MAX_MAP_ROTATION_RAD else rotation))
+    p_hat = (p_hat[0] + (mvx - bx + 2.0 * omega * rx) * dt, p_hat[1] + (mvy - by + 2.0 * omega * ry) * dt)
+    return p_hat, (bx, by), scale, rotation
+
+
+def mapped_velocity(v_x: float, v_y: float, scale: float, rotation: float) -> tuple:
+    """(1 + scale) R(rotation) (v_x, v_y) [m/s] (leaf)."""
+    c, s = math.cos(rotation), math.sin(rotation)
+    return (1.0 + scale) * (c * v_x - s * v_y), (1.0 + scale) * (s * v_x + c * v_y)
+
+
 @dataclass
 class VelocityOffsetObserver:
     """The observer of the module docstring on the z, x and y channels of the reduced state.
@@ -76,8 +139,13 @@ class VelocityOffsetObserver:
     """
 
     bandwidth_hz: float
+    #: Also estimate the horizontal velocity map (scale and rotation, :func:`velocity_map_step`).
+    velocity_map: bool = False
     #: Estimated offsets (z, x, y) of the measured velocity from the measured position's rate [m/s].
     offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    #: The horizontal velocity map: the position moves as (1 + scale) R(rotation) v [-, rad].
+    scale: float = 0.0
+    rotation_rad: float = 0.0
     _position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0], repr=False)
     _last: tuple[float, list[float]] | None = field(default=None, repr=False)
 
@@ -88,6 +156,8 @@ class VelocityOffsetObserver:
     def reset(self) -> None:
         """Forget everything (a new flight)."""
         self.offset = [0.0, 0.0, 0.0]
+        self.scale = 0.0
+        self.rotation_rad = 0.0
         self._last = None
 
     def correct(self, measured_time: float, measured_state: Sequence[float]) -> list[float]:
@@ -113,7 +183,9 @@ class VelocityOffsetObserver:
             span = measured_time - last[0]
             n = max(1, math.ceil(span / MAX_STEP_S))
             h = span / n
-            for i, (p, v) in enumerate(AXES):
+            if self.velocity_map:
+                self._advance_map(prev, s, omega, n, h)
+            for i, (p, v) in enumerate(AXES[:1] if self.velocity_map else AXES):
                 p_hat, b = self._position[i], self.offset[i]
                 for j in range(n):  # the measurement linear between the two samples
                     w = (j + 0.5) / n
@@ -123,6 +195,25 @@ class VelocityOffsetObserver:
                     b = MAX_OFFSET_M_S if b > MAX_OFFSET_M_S else (-MAX_OFFSET_M_S if b < -MAX_OFFSET_M_S else b)
                 self._position[i], self.offset[i] = p_hat, b
         self._last = (measured_time, list(s))  # as measured (s is corrected below)
+        if self.velocity_map:
+            s[6], s[7] = mapped_velocity(s[6], s[7], self.scale, self.rotation_rad)
         for i, (_, v) in enumerate(AXES):
             s[v] -= self.offset[i]
         return s
+
+    def _advance_map(self, prev: Sequence[float], s: Sequence[float], omega: float, n: int, h: float) -> None:
+        """The x, y observer with the velocity map over ``n`` steps of ``h`` [s], the measurement linear."""
+        gain = map_gain(omega)
+        p_hat = (self._position[1], self._position[2])
+        b = (self.offset[1], self.offset[2])
+        scale, rotation = self.scale, self.rotation_rad
+        for j in range(n):
+            w = (j + 0.5) / n
+            p_m = (prev[4] + w * (s[4] - prev[4]), prev[5] + w * (s[5] - prev[5]))
+            v_m = (prev[6] + w * (s[6] - prev[6]), prev[7] + w * (s[7] - prev[7]))
+            p_hat, b, scale, rotation = velocity_map_step(p_hat, b, scale, rotation, p_m, v_m, omega, gain, h)
+            b = tuple(MAX_OFFSET_M_S if v > MAX_OFFSET_M_S else (-MAX_OFFSET_M_S if v < -MAX_OFFSET_M_S else v)
+                      for v in b)
+        self._position[1], self._position[2] = p_hat
+        self.offset[1], self.offset[2] = b
+        self.scale, self.rotation_rad = scale, rotation

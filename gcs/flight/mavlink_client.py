@@ -161,6 +161,9 @@ class Telemetry:
     autopilot: int | None = None
     statustexts: deque = field(default_factory=lambda: deque(maxlen=50))
     crash_reported: str | None = None
+    #: MAV_LANDED_STATE of the latest EXTENDED_SYS_STATE (the autopilot's own land detector), None before one
+    landed_state: int | None = None
+    landed_state_time: float = -math.inf
     counts: dict[str, int] = field(default_factory=dict)
 
     def reduced_state(self) -> list[float] | None:
@@ -488,6 +491,13 @@ class VehicleClient:
             ptype = int(getattr(msg, "param_type", MAV_PARAM_TYPE_REAL32) or MAV_PARAM_TYPE_REAL32)
             self.param_types[name] = ptype
             self.params[name] = decode_param_value(msg.param_value, ptype, self.param_bytewise)
+        elif mtype == "EXTENDED_SYS_STATE":
+            state = int(msg.landed_state)
+            if not 0 <= state <= mavlink.MAV_LANDED_STATE_LANDING:
+                self._count("rejected_landed_state")
+                return False
+            tel.landed_state = state
+            tel.landed_state_time = now
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             tel.statustexts.append((now, msg.severity, text))

@@ -35,7 +35,7 @@ from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
 from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
-from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, resting_on_ground
+from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, autopilot_on_ground, resting_on_ground
 from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.flight.stream_watch import FAIL, REASSERT, WATCHED_STREAMS, StreamRateWatch
@@ -262,6 +262,8 @@ def identify_autopilot(client: VehicleClient, config: FlightConfig) -> Autopilot
     return profile
 
 
+#: EXTENDED_SYS_STATE's rate asked for [Hz] (touchdown is read from its landed state).
+LANDED_STATE_RATE_HZ = 4.0
 #: Message ids of the watched streams.
 STREAM_IDS = {"ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
               "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
@@ -276,6 +278,10 @@ def request_streams(client: VehicleClient, config: FlightConfig) -> None:
         result = client.set_message_interval(msg_id, config.stream_rate_hz)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             _say(config, f"warning: SET_MESSAGE_INTERVAL({msg_id}) answered {result}")
+    # the autopilot's land detector (landed state), for touchdown: its height estimate alone may not show it
+    result = client.set_message_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, LANDED_STATE_RATE_HZ)
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        _say(config, f"warning: SET_MESSAGE_INTERVAL(EXTENDED_SYS_STATE) answered {result}")
     if config.stop_unused_streams:  # a fleet: every decoded message costs the one ground loop time
         for msg_id in UNUSED_FAST_STREAMS:
             result = client.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
@@ -588,7 +594,7 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
     """After the mission: idle on the ground, or hand over to the autopilot's LAND mode if airborne."""
     tel = client.telemetry
     client.poll()
-    on_ground = resting_on_ground(tel.position)
+    on_ground = resting_on_ground(tel.position) or autopilot_on_ground(tel, time.monotonic() - 3.0)
     if on_ground:  # (idle thrust in the air would drop the vehicle, whatever the HEARTBEAT says)
         for _ in range(5):
             client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
@@ -973,9 +979,18 @@ class MissionFlight:
         if tel.crash_reported or (tel.system_status == mavlink.MAV_STATE_CRITICAL):
             self._end(t, f"vehicle reports a crash: {tel.crash_reported or 'system status CRITICAL'}")
             return True
-        if not tel.armed and t > 1.0 and t >= self.mission.end_s and tel.position is not None \
-                and tel.position[2] > -0.05:
+        landing = t >= self.mission.end_s
+        if not tel.armed and t > 1.0 and landing and (
+                (tel.position is not None and tel.position[2] > -0.05) or autopilot_on_ground(tel, self.t0 + t - 3.0)):
             self.summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
+            return True
+        if landing and tel.armed and autopilot_on_ground(tel, self.t0 + self.mission.end_s):
+            # touchdown by the autopilot's land detector: its height estimate may still say otherwise
+            height = (self.mission.derivatives(t, order=0)[0][2] - tel.position[2]) if tel.position else math.nan
+            self.summary["ended"] = "landed: the autopilot reports its vehicle on the ground (EXTENDED_SYS_STATE)"
+            self.summary["touchdown"] = {"t_s": round(t, 3), "estimate_above_desired_m": round(height, 3)}
+            self.say(f"touchdown at {t:.2f} s: the autopilot reports its vehicle on the ground (its estimate "
+                     f"{height:+.2f} m above the mission's height); the mission ends")
             return True
         if not tel.armed and t > 1.0:
             self._end(t, "vehicle disarmed during the mission")
@@ -1271,6 +1286,8 @@ class MissionFlight:
         observer = self.controller.velocity_offset if self.controller is not None else None
         # the measured velocity's last estimated offset from the measured position's rate (z, x, y) [m/s]
         summary["velocity_offset_m_s"] = None if observer is None else list(observer.offset)
+        if observer is not None and observer.velocity_map:
+            summary["velocity_map"] = {"scale": observer.scale, "rotation_deg": math.degrees(observer.rotation_rad)}
         write_series(out / "timeseries.csv", series, FLIGHT_COLUMNS)
         written = write_figures(out, series, FLIGHT_COLUMNS, horizon) if figures and len(series) > 10 else []
         summary["files"] = ["summary.json", "timeseries.csv", "flight.tlog", *written]

@@ -356,6 +356,9 @@ class _ReferenceLoop:
                 estimates["drag_estimate_per_s"] = ctrl.predictor.drag_per_s
         if ctrl.velocity_offset is not None:
             estimates["velocity_offset_m_s"] = list(ctrl.velocity_offset.offset)
+            if ctrl.velocity_offset.velocity_map:
+                estimates["velocity_map"] = {"scale": ctrl.velocity_offset.scale,
+                                             "rotation_deg": math.degrees(ctrl.velocity_offset.rotation_rad)}
         return SimulationResult(self.config, series, metrics, sim_wall, counters, estimates)
 
 
@@ -446,6 +449,7 @@ def config_summary(config: SimulationConfig) -> dict:
         "vehicle_latency_s": ctrl.vehicle_latency_s,
         "measurement_filter_hz": ctrl.measurement_filter_hz,
         "velocity_offset_hz": ctrl.velocity_offset_hz,
+        "velocity_map": ctrl.velocity_map,
         "horizon_s": ctrl.tau if not config.measure_delay
         else ctrl.measured_horizon(config.plant_delay_s + config.downlink_delay_s),
         "seed": config.seed,
