@@ -199,3 +199,21 @@ def test_recorded_arducopter_position_moves_a_degree_off_its_velocity():
         obs.correct(float(ti), row)
     assert math.degrees(obs.rotation_rad) == pytest.approx(math.degrees(r_fit), abs=0.25)
     assert obs.scale == pytest.approx(s_fit, abs=0.006)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("psi", [0.0, 0.7, -2.5])
+def test_the_trimmed_attitude_makes_the_mapped_acceleration_the_laws(psi: float) -> None:
+    """Eqs. (4)-(6): the sent attitude's acceleration, mapped by (1 + s) R(r), is the law's own."""
+    from gcs.control.velocity_offset import trimmed_attitude
+
+    scale, rot = -0.015, math.radians(-1.1)
+    roll, pitch = math.radians(6.0), math.radians(-4.0)
+    r2, p2, rr, pr = trimmed_attitude(roll, pitch, 0.3, -0.2, scale, rot)
+    law = horizontal_accel(7.0, psi, inputs_from_attitude(roll, pitch))
+    sent = horizontal_accel(7.0, psi, inputs_from_attitude(r2, p2))
+    c, s = math.cos(rot), math.sin(rot)
+    mapped = ((1 + scale) * (c * sent[0] - s * sent[1]), (1 + scale) * (s * sent[0] + c * sent[1]))
+    assert mapped == pytest.approx(law, abs=1e-9)
+    assert trimmed_attitude(roll, pitch, 0.3, -0.2, 0.0, 0.0) == pytest.approx((roll, pitch, 0.3, -0.2))
+    assert math.hypot(rr, pr) == pytest.approx(math.hypot(0.3, -0.2) / (1 + scale))

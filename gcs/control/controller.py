@@ -37,7 +37,7 @@ from gcs.control.stability import (
     paper_predictor_gain,
 )
 from gcs.control.trajectory import LemniscateMission
-from gcs.control.velocity_offset import VelocityOffsetObserver
+from gcs.control.velocity_offset import VelocityOffsetObserver, trimmed_attitude
 
 SCHEMES = ("paper", "fsa", "none", "ideal")
 #: Cut-off of the low-pass on the backward difference's remainder over the analytic rate (blend_rates) [Hz].
@@ -416,6 +416,12 @@ class GroundController:
         if control.assumption5_violated:
             self.assumption5_count += 1
         command, u1, u2, tilt_lim, thrust_lim = self._shape(t, dt, control, desired, fed)
+        observer = self.velocity_offset
+        if observer is not None and observer.velocity_map:  # beyond the paper (B7): the measured position's
+            roll, pitch, roll_rate, pitch_rate = trimmed_attitude(  # acceleration as the law's (u2 predicted)
+                command.roll, command.pitch, command.roll_rate, command.pitch_rate, observer.scale,
+                observer.rotation_rad)
+            command = replace(command, roll=roll, pitch=pitch, roll_rate=roll_rate, pitch_rate=pitch_rate)
         if self.open_loop is not None:
             self.open_loop.record(t, u1, u2)
         self._last_u = (u1, u2)

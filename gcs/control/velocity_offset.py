@@ -126,6 +126,37 @@ def mapped_velocity(v_x: float, v_y: float, scale: float, rotation: float) -> tu
     return (1.0 + scale) * (c * v_x - s * v_y), (1.0 + scale) * (s * v_x + c * v_y)
 
 
+def trimmed_attitude(roll: float, pitch: float, roll_rate: float, pitch_rate: float, scale: float,
+                     rotation: float) -> tuple:
+    """The law's roll and pitch turned so that the measured position accelerates as the law asked (leaf; B7).
+
+    With the velocity map the measured position's acceleration is (1 + scale) R(rotation) times the
+    vehicle's, so the ground sends the inputs u2' = R(rotation) u2 / (1 + scale) of eq. (4) (R(rotation), not
+    R(-rotation): G(psi) is a reflection, G R(-r) G = R(r)); the horizontal acceleration of eqs. (5)-(6) is
+    linear in u2, so this is exact at a given thrust.  The rates are turned by the same matrix (small angles).
+
+    Parameters
+    ----------
+    roll, pitch : float
+        phi_d, theta_d of eq. (4) [rad].
+    roll_rate, pitch_rate : float
+        Their rates [rad/s].
+    scale, rotation : float
+        The map [-, rad].
+
+    Returns
+    -------
+    tuple
+        (roll, pitch, roll_rate, pitch_rate) to send [rad, rad/s].
+    """
+    c, s = math.cos(rotation), math.sin(rotation)
+    k = 1.0 / (1.0 + scale)
+    ux, uy = math.tan(pitch), math.tan(roll) / math.cos(pitch)  # inverse of eq. (4)
+    vx, vy = k * (c * ux - s * uy), k * (s * ux + c * uy)
+    new_roll, new_pitch = math.atan(vy / math.sqrt(1.0 + vx * vx)), math.atan(vx)  # eq. (4)
+    return (new_roll, new_pitch, k * (s * pitch_rate + c * roll_rate), k * (c * pitch_rate - s * roll_rate))
+
+
 @dataclass
 class VelocityOffsetObserver:
     """The observer of the module docstring on the z, x and y channels of the reduced state.
