@@ -98,6 +98,11 @@ def test_robust_controller_keeps_the_paper_gains_and_explicit_settings():
     assert robust_controller(ControllerConfig(scheme="none"), VEHICLE_MODELS["px4"]) == ControllerConfig(scheme="none")
     ctl = GroundController(rob)
     assert ctl.predictor.drag_per_s == VEHICLE_MODELS["px4"].drag_prior_per_s
+    # the velocity map where the autopilot's filter has a steady one (EKF3), not on PX4; the flag wins
+    assert robust_controller(base, VEHICLE_MODELS["ardupilot"]).velocity_map and not rob.velocity_map
+    assert robust_controller(ControllerConfig(tau=0.1, velocity_map=True), VEHICLE_MODELS["px4"]).velocity_map
+    observer = GroundController(robust_controller(base, VEHICLE_MODELS["ardupilot"])).velocity_offset
+    assert observer is not None and observer.velocity_map and (observer.scale, observer.rotation_rad) == (0.0, 0.0)
     assert ctl.predictor.drag_gain > 0.0
 
 

@@ -16,7 +16,8 @@ differs in three ways that the recorded flights measure (docs/robust.md):
 
 :func:`robust_controller` turns these into one :class:`~gcs.control.controller.ControllerConfig`:
 bias estimation, drag in the predictor and the law with an online estimate started from the
-autopilot's prior, the autopilot's attitude lag in the predictor, the velocity-offset observer, and a
+autopilot's prior, the autopilot's attitude lag in the predictor, the velocity-offset observer (with the
+velocity map where the autopilot's filter has a steady one), and a
 horizon of the measured round trip plus the vehicle's own latency (``vehicle_latency_s``, used where the
 delay is measured).
 Everything else, gains included, stays the paper's.
@@ -48,11 +49,17 @@ class VehicleModel:
     drag_prior_per_s : float
         Where the online drag estimate starts [1/s] (the autopilot simulator's airframe; a real
         airframe differs, and the estimate moves to it in flight).
+    velocity_map : bool
+        Whether the navigation filter has a steady velocity map, so that ``--velocity-map`` is on (ArduCopter's
+        EKF3: -1.5 %, -1.1 deg in both recorded flights; PX4's EKF2 gave -17 % to +4 % and -3 to +1.5 deg over
+        parts of its two, no steady map).  The estimate starts at zero in flight (a prior would be wrong for
+        the emulator, whose position is its velocity's integral).
     """
 
     attitude_lag_s: float
     latency_s: float
     drag_prior_per_s: float
+    velocity_map: bool = False
 
 
 #: Fitted on the recorded identification flights (``gcs identify``, docs/identification.md) and the
@@ -61,7 +68,7 @@ class VehicleModel:
 #: checks that the two agree.
 VEHICLE_MODELS = {
     "paper": VehicleModel(0.0, 0.0, 0.0),
-    "ardupilot": VehicleModel(0.0, 0.0248, 0.255),
+    "ardupilot": VehicleModel(0.0, 0.0248, 0.255, velocity_map=True),  # EKF3's map: paper-notes B7
     "px4": VehicleModel(0.1868, 0.0309, 0.957),
 }
 
@@ -94,4 +101,5 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
                     else 0.0 if config.cascade_p_per_s > 0.0 else model.attitude_lag_s),
         vehicle_latency_s=config.vehicle_latency_s if config.vehicle_latency_s > 0.0 else model.latency_s,
         velocity_offset_hz=config.velocity_offset_hz if config.velocity_offset_hz > 0.0 else ROBUST_VELOCITY_OFFSET_HZ,
+        velocity_map=config.velocity_map or model.velocity_map,
     )

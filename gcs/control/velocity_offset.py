@@ -64,7 +64,7 @@ def velocity_offset_step(p_hat: float, b: float, p_m: float, v_m: float, omega: 
 
 
 #: The velocity map's adaptation time [s] at the reference speed (``map`` on): slow next to the observer.
-MAP_ADAPT_S = 10.0
+MAP_ADAPT_S = 5.0
 #: The reference speed [m/s] of the map's gain (the scale of the paper's lemniscate, 0.3-0.6 m/s).
 MAP_REFERENCE_SPEED_M_S = 0.5
 #: Bounds of the map: |scale| and |rotation| [-, rad].
