@@ -65,7 +65,8 @@ def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
           f"(worst 10 s window {max(windows) * 100:.1f} %), skipped {summary['skipped_ticks']}, lateness "
           f"{summary['lateness_ms']}, RSS [kB] {growth}")
     assert rc == 0 and summary["bounded"] is True and summary["ended"] == "landed"
-    assert t[-1] > mission_s - 1.0
+    # to the mission's end, or into its landing where the autopilot's land detector ended it (touchdown)
+    assert t[-1] > mission_s - 1.0 or (summary.get("touchdown") is not None and t[-1] > mission_s - 5.0)
     assert len(laps) == LAPS
     # no drift: the last laps track as well as the first ones
     first, last = np.mean(laps[:3]), np.mean(laps[-3:])
