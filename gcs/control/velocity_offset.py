@@ -24,6 +24,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from gcs.control.reduced_model import attitude_from_inputs, inputs_from_attitude
+
 #: (position, velocity) indices of the reduced state (z, psi, dz, dpsi, x, y, dx, dy) the observer corrects.
 AXES = ((0, 2), (4, 6), (5, 7))
 #: The longest step integrated in one go [s]; longer gaps between measurements are split.
@@ -105,19 +107,21 @@ def velocity_map_step(p_hat, b, scale: float, rotation: float, p_m, v_m, omega: 
     tuple
         (p_hat, b, scale, rotation) at the end of the step, the map within its bounds.
     """
-    c, s = math.cos(rotation), math.sin(rotation)
-    rvx, rvy = c * v_m[0] - s * v_m[1], s * v_m[0] + c * v_m[1]  # R v
+    rvx, rvy = mapped_velocity(v_m[0], v_m[1], 0.0, rotation)  # R v
     mvx, mvy = (1.0 + scale) * rvx, (1.0 + scale) * rvy
     rx = p_m[0] - (p_hat[0] + 0.5 * dt * (mvx - b[0]))
     ry = p_m[1] - (p_hat[1] + 0.5 * dt * (mvy - b[1]))
     bx, by = b[0] - omega * omega * rx * dt, b[1] - omega * omega * ry * dt
     scale = scale + gain * (rx * rvx + ry * rvy) * dt
     rotation = rotation + gain * (1.0 + scale) * (-rx * rvy + ry * rvx) * dt
-    scale = MAX_MAP_SCALE if scale > MAX_MAP_SCALE else (-MAX_MAP_SCALE if scale < -MAX_MAP_SCALE else scale)
-    rotation = (MAX_MAP_ROTATION_RAD if rotation > MAX_MAP_ROTATION_RAD
-                else (-MAX_MAP_ROTATION_RAD if rotation < -MAX_MAP_ROTATION_RAD else rotation))
+    scale, rotation = _clamp(scale, MAX_MAP_SCALE), _clamp(rotation, MAX_MAP_ROTATION_RAD)
     p_hat = (p_hat[0] + (mvx - bx + 2.0 * omega * rx) * dt, p_hat[1] + (mvy - by + 2.0 * omega * ry) * dt)
     return p_hat, (bx, by), scale, rotation
+
+
+def _clamp(value: float, limit: float) -> float:
+    """``value`` kept within +-``limit`` (leaf)."""
+    return limit if value > limit else (-limit if value < -limit else value)
 
 
 def mapped_velocity(v_x: float, v_y: float, scale: float, rotation: float) -> tuple:
@@ -149,12 +153,10 @@ def trimmed_attitude(roll: float, pitch: float, roll_rate: float, pitch_rate: fl
     tuple
         (roll, pitch, roll_rate, pitch_rate) to send [rad, rad/s].
     """
-    c, s = math.cos(rotation), math.sin(rotation)
-    k = 1.0 / (1.0 + scale)
-    ux, uy = math.tan(pitch), math.tan(roll) / math.cos(pitch)  # inverse of eq. (4)
-    vx, vy = k * (c * ux - s * uy), k * (s * ux + c * uy)
-    new_roll, new_pitch = math.atan(vy / math.sqrt(1.0 + vx * vx)), math.atan(vx)  # eq. (4)
-    return (new_roll, new_pitch, k * (s * pitch_rate + c * roll_rate), k * (c * pitch_rate - s * roll_rate))
+    k = 1.0 / (1.0 + scale) - 1.0  # the inverse scale, as a map's "scale"
+    new_roll, new_pitch = attitude_from_inputs(*mapped_velocity(*inputs_from_attitude(roll, pitch), k, rotation))
+    new_pitch_rate, new_roll_rate = mapped_velocity(pitch_rate, roll_rate, k, rotation)  # (theta', phi') ~ u2'
+    return new_roll, new_pitch, new_roll_rate, new_pitch_rate
 
 
 @dataclass
@@ -243,8 +245,7 @@ class VelocityOffsetObserver:
             p_m = (prev[4] + w * (s[4] - prev[4]), prev[5] + w * (s[5] - prev[5]))
             v_m = (prev[6] + w * (s[6] - prev[6]), prev[7] + w * (s[7] - prev[7]))
             p_hat, b, scale, rotation = velocity_map_step(p_hat, b, scale, rotation, p_m, v_m, omega, gain, h)
-            b = tuple(MAX_OFFSET_M_S if v > MAX_OFFSET_M_S else (-MAX_OFFSET_M_S if v < -MAX_OFFSET_M_S else v)
-                      for v in b)
+            b = (_clamp(b[0], MAX_OFFSET_M_S), _clamp(b[1], MAX_OFFSET_M_S))
         self._position[1], self._position[2] = p_hat
         self.offset[1], self.offset[2] = b
         self.scale, self.rotation_rad = scale, rotation

@@ -89,21 +89,27 @@ def resting_on_ground(position: tuple[float, ...] | None) -> bool:
     return position is not None and position[2] > LANDED_Z_M and abs(position[5]) < LANDED_SPEED_M_S
 
 
-def autopilot_on_ground(telemetry, since: float = -math.inf) -> bool:  # noqa: ANN001
+#: A landed-state report older than this no longer tells where the vehicle is [s] (EXTENDED_SYS_STATE comes at 1-4 Hz).
+LANDED_STATE_MAX_AGE_S = 3.0
+
+
+def autopilot_on_ground(telemetry, since: float | None = None) -> bool:  # noqa: ANN001
     """True when the autopilot's own land detector says ON_GROUND (EXTENDED_SYS_STATE) in a report that
-    arrived at or after ``since`` [s, time.monotonic()].
+    arrived at or after ``since`` [s, time.monotonic(); None: within LANDED_STATE_MAX_AGE_S of now].
 
     Its navigation filter's height can be off by the better part of a metre near the ground (PX4's EKF2
     held a vehicle standing on the ground 0.6-1.0 m up, docs/robust.md), so the height alone does not say
     whether the vehicle has landed; the land detector works from thrust and motion and does.
     """
+    if since is None:
+        since = time.monotonic() - LANDED_STATE_MAX_AGE_S
     return telemetry.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND and telemetry.landed_state_time >= since
 
 
 def on_ground_disarmed(client: VehicleClient) -> bool:
     """True when the newest telemetry shows the vehicle disarmed and resting on the ground."""
     tel = client.telemetry
-    return not tel.armed and (resting_on_ground(tel.position) or autopilot_on_ground(tel, time.monotonic() - 3.0))
+    return not tel.armed and (resting_on_ground(tel.position) or autopilot_on_ground(tel))
 
 
 def _heard_since(client: VehicleClient, t: float) -> bool:

@@ -594,7 +594,7 @@ def finish(client: VehicleClient, profile, config: FlightConfig, summary: dict) 
     """After the mission: idle on the ground, or hand over to the autopilot's LAND mode if airborne."""
     tel = client.telemetry
     client.poll()
-    on_ground = resting_on_ground(tel.position) or autopilot_on_ground(tel, time.monotonic() - 3.0)
+    on_ground = resting_on_ground(tel.position) or autopilot_on_ground(tel)
     if on_ground:  # (idle thrust in the air would drop the vehicle, whatever the HEARTBEAT says)
         for _ in range(5):
             client.send_attitude_target(quaternion_from_euler(0.0, 0.0, tel.attitude[2]), (0.0, 0.0, 0.0), 0.0)
@@ -981,7 +981,7 @@ class MissionFlight:
             return True
         landing = t >= self.mission.end_s
         if not tel.armed and t > 1.0 and landing and (
-                (tel.position is not None and tel.position[2] > -0.05) or autopilot_on_ground(tel, self.t0 + t - 3.0)):
+                (tel.position is not None and tel.position[2] > -0.05) or autopilot_on_ground(tel)):
             self.summary["ended"] = "landed, disarmed by the vehicle"  # e.g. PX4's COM_DISARM_LAND
             return True
         if landing and tel.armed and autopilot_on_ground(tel, self.t0 + self.mission.end_s):
