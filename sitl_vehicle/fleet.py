@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from sitl_vehicle.realtime import freeze_heap
-from sitl_vehicle.server import SitlServer, wait_for_datagrams
+from sitl_vehicle.server import SitlServer, readable_servers, wait_for_datagrams
 
 
 class SitlFleet:
@@ -47,8 +47,13 @@ class SitlFleet:
         return min(server.step_clock.due_time() for server in self.servers)
 
     def step_due(self) -> int:
-        """Run every vehicle's due steps; returns the number of steps run in all."""
-        return sum(server.step_due() for server in self.servers)
+        """Run every vehicle's due steps; returns the number of steps run in all.
+
+        One ``select`` says which sockets hold datagrams; only those are read (a fleet of N would
+        otherwise make N empty reads per millisecond).
+        """
+        readable = readable_servers(self.servers)
+        return sum(server.step_due(read=readable is None or id(server) in readable) for server in self.servers)
 
     def run_once(self) -> None:
         """Run what is due, then wait (one ``select``, answering datagrams) until the next step is due."""

@@ -230,6 +230,28 @@ def open_connection(url: str, sysid: int) -> Any:
     return conn
 
 
+def readable_servers(servers: Sequence[SitlServer]) -> set[int] | None:
+    """``id()`` of the servers whose socket holds datagrams now, by one ``select`` that does not wait.
+
+    Servers that do not listen on a UDP socket of their own (TCP, serial, udpout) are always in the set;
+    None when ``select`` fails (read them all).
+    """
+    by_handle: dict[Any, SitlServer] = {}
+    always: set[int] = set()
+    for server in servers:
+        if server.udp_socket is None:
+            always.add(id(server))
+        else:
+            by_handle[server.udp_socket] = server
+    if not by_handle:
+        return always
+    try:
+        readable, _, _ = select.select(list(by_handle), [], [], 0.0)
+    except (OSError, ValueError):
+        return None
+    return always | {id(by_handle[handle]) for handle in readable}
+
+
 def wait_for_datagrams(servers: Sequence[SitlServer], timeout: float) -> None:
     """Wait up to ``timeout`` [s] with one ``select`` over the servers' sockets; poll the readable ones.
 
@@ -386,14 +408,16 @@ class SitlServer:
                 stamp = now_ns
             self._arrivals.append((stamp, data, addr))
 
-    def poll(self, until: float | None = None) -> int:
+    def poll(self, until: float | None = None, read: bool = True) -> int:
         """Handle the queued datagrams that arrived by monotonic time ``until`` [s] (all if None).
 
+        ``read=False`` handles what is queued already without reading the socket first.
         Returns how many datagrams were handled.
         """
         n = 0
         mav = self.mav
-        self._read_socket()
+        if read:
+            self._read_socket()
         limit = None if (until is None or not self._stamped_arrivals) else int(until * 1e9)
         while self._arrivals:
             if limit is not None and self._arrivals[0][0] > limit:
@@ -802,6 +826,11 @@ class SitlServer:
             return None
         return f"{self.config.label}: rejected: " + " ".join(grown)
 
+    @property
+    def udp_socket(self) -> socket.socket | None:
+        """The UDP socket this vehicle listens on (udpin), or None (TCP, serial, udpout)."""
+        return self._sock if self._udp_server else None
+
     def selectable(self) -> Any | None:
         """What ``select`` waits on for this vehicle: the UDP socket, else the TCP client or listener (or None)."""
         return self._sock if self._sock is not None else getattr(self.conn, "fd", None)
@@ -809,13 +838,14 @@ class SitlServer:
     def _wait(self, timeout: float) -> None:
         wait_for_datagrams([self], timeout)
 
-    def step_due(self, now: float | None = None) -> int:
+    def step_due(self, now: float | None = None, read: bool = True) -> int:
         """Run every physics step due at wall time ``now`` [s] (None: read the clock), back to back.
 
-        Before each step the datagrams that arrived by its scheduled time are
-        handled (catching up: each at the step of its arrival); each step's
-        lateness is recorded; after the last step the due telemetry is sent
-        (the freshest sample).
+        The socket is read once (``read=False``: not at all, the caller knows it is empty): every step due
+        was due by ``now``, so whatever arrives while they run belongs to a later step.  Before each step
+        the datagrams that arrived by its scheduled time are handled (catching up: each at the step of
+        its arrival, by its kernel receive stamp); each step's lateness is recorded; after the last step
+        the due telemetry is sent (the freshest sample).
 
         Returns
         -------
@@ -826,12 +856,16 @@ class SitlServer:
         clock = self.step_clock
         n = clock.steps_due(self.clock_fn() if now is None else now)
         ap = self.ap
+        status_lines = self.config.status_interval_s > 0
+        if n and read:
+            self._read_socket()
         for i in range(n):
-            self.poll(until=clock.due_time())  # catching up: each datagram at the step of its arrival
+            self.poll(until=clock.due_time(), read=False)  # catching up: each datagram at its arrival's step
             t = clock.sim_time()
             late = self.clock_fn() - clock.due_time()
             self.lateness.record(late)
-            self.period_lateness.record(late)
+            if status_lines:  # (a fleet has no per-period status line: 1 µs per vehicle and step saved)
+                self.period_lateness.record(late)
             prev = ap.state
             ap.step(t)
             self._sense(t + ap.dt, prev)

@@ -109,3 +109,32 @@ def test_the_autopilots_landed_state_is_read_and_a_bad_one_refused() -> None:
     finally:
         vehicle.close()
         client.close()
+
+
+def test_the_ground_keeps_its_heartbeat_while_it_waits_for_an_answer() -> None:
+    """A GCS HEARTBEAT per second whatever the ground station is doing (here: retrying an unanswered command
+    for 3.6 s), so that pre-flight over a lossy link never trips the autopilot's ground-station failsafe,
+    which counts from the ground's last HEARTBEAT (ArduPilot FS_GCS_TIMEOUT, PX4 COM_DL_LOSS_T)."""
+    port = free_udp_port()
+    client = VehicleClient(f"udpout:127.0.0.1:{port}")
+    vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    try:
+        with deadline(30):
+            client.send_heartbeat()
+            assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None  # peer learned
+            vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3)
+            client.pump(0.2)  # the vehicle is heard
+            start = time.monotonic()
+            with pytest.raises(ConnectionFailed):
+                client.command_long(ARM, (1.0,), timeout=0.6, retries=6)  # never answered
+            waited = time.monotonic() - start
+            beats = []
+            while (msg := vehicle.recv_match(blocking=False)) is not None:
+                if msg.get_type() == "HEARTBEAT":
+                    beats.append(msg)
+            assert waited >= 3.5
+            # one per second of waiting (the first may fall due at once): never a gap longer than the period
+            assert int(waited) <= len(beats) <= int(waited) + 2
+    finally:
+        vehicle.close()
+        client.close()

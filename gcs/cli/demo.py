@@ -498,7 +498,9 @@ def _finish_single(args: argparse.Namespace, config: FlightConfig, summary: dict
     off = summary.get("offline_rms_position_error_m")
     line = f"demo: real-time RMS {rms * 1000:.2f} mm" if rms is not None else "demo: real-time RMS n/a"
     if off is not None:
-        line += f", offline RMS {off * 1000:.2f} mm, ratio {summary['rms_ratio_realtime_to_offline']:.2f}"
+        line += f", offline RMS {off * 1000:.2f} mm"
+        ratio = summary.get("rms_ratio_realtime_to_offline")
+        line += f", ratio {ratio:.2f}" if ratio is not None else ", ratio n/a (no real-time RMS)"
     line += f"; exit codes {codes}; results in {out}/"
     print(line)
     return _exit_code(codes)

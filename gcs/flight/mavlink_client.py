@@ -31,6 +31,8 @@ from gcs.protocol.params import MAV_PARAM_TYPE_REAL32, decode_param_value, encod
 mavlink = mavutil.mavlink
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER, as ground stations use
+#: How often the ground station sends its HEARTBEAT [s] (1 Hz, as MAVLink ground stations do).
+GCS_HEARTBEAT_INTERVAL_S = 1.0
 #: Datagrams read by one :meth:`VehicleClient.poll` at most (a flood must not starve the control loop).
 MAX_DATAGRAMS_PER_POLL = 500
 #: Plausibility bounds of telemetry (beyond them a value is corrupt, not a state).
@@ -285,6 +287,9 @@ class VehicleClient:
         self.bad_messages = 0
         self.sent_counts: dict[str, int] = {}
         self.start = time.monotonic()
+        #: the ground's HEARTBEAT period while the vehicle is heard [s] (None: only when asked to send one)
+        self.heartbeat_interval_s: float | None = GCS_HEARTBEAT_INTERVAL_S
+        self._next_heartbeat = -math.inf
         self.signing = None
         if signing_key is not None:
             from gcs.protocol.signing import install
@@ -360,6 +365,7 @@ class VehicleClient:
         end is dropped, it never swallows the next datagram) and at most
         :data:`MAX_DATAGRAMS_PER_POLL` are read per call.
         """
+        self._keep_heartbeat()
         if self._udp:
             return self._poll_datagrams()
         n = 0
@@ -518,7 +524,20 @@ class VehicleClient:
     # ------------------------------------------------------------- protocol
     def send_heartbeat(self) -> None:
         """A GCS HEARTBEAT (lets udpin endpoints learn our address)."""
+        if self.heartbeat_interval_s is not None:
+            self._next_heartbeat = time.monotonic() + self.heartbeat_interval_s
         self.send(self.conn.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def _keep_heartbeat(self) -> None:
+        """Our HEARTBEAT once per ``heartbeat_interval_s`` once the vehicle has been heard, whatever else runs.
+
+        The autopilot's ground-station failsafe (ArduPilot's FS_GCS_TIMEOUT, PX4's COM_DL_LOSS_T) counts from
+        the ground's last HEARTBEAT: pre-flight (parameters, mode, arming, each with its retries over a
+        lossy link) can take longer than that timeout, and a vehicle armed on the ground then disarms.
+        """
+        if (self.heartbeat_interval_s is not None and self.telemetry.heartbeat_time > -math.inf
+                and time.monotonic() >= self._next_heartbeat):
+            self.send_heartbeat()
 
     def wait_vehicle(self, timeout: float) -> None:
         """Wait for a vehicle HEARTBEAT, sending ours meanwhile; raise ConnectionFailed on time-out."""
