@@ -102,12 +102,15 @@ def test_sample_times_take_the_fastest_transit() -> None:
     assert taken[1:] == pytest.approx(1000.0 + stamps[1:] + 0.02)
 
 
-#: The replayed clock may lie up to this far behind the ground station's (the tlog stamps frames after the
-#: poll that read them, docs/replay-and-monitor.md: ~17 us seen) [s] ...
-CLOCK_OFFSET_BOUND_S = 50e-6
+#: The replayed clock lies behind the ground station's by the rest of the poll loop after the newest logged
+#: message (the tlog stamps frames after the poll that read them, docs/replay-and-monitor.md: ~17 us seen,
+#: more when the VM stalls the loop there); it must stay well inside one 10 ms tick [s] ...
+CLOCK_OFFSET_BOUND_S = 2e-3
+#: ... plus the resolution of the two clocks' conversion (time.time against time.monotonic) [s] ...
+CLOCK_READ_S = 5e-6
 #: ... and the lemniscate of eq. (17) moves at most this fast (0.5 (pi/5, 2 pi/5, pi/10) m/s; faster only
 #: briefly in its 3 s envelope blends) [m/s],
-#: so the replayed tracking error may differ by up to their product, whatever the error's size.
+#: so the replayed tracking error may differ by up to the offset times the speed, whatever the error's size.
 MISSION_SPEED_BOUND_M_S = 0.72
 
 
@@ -118,7 +121,7 @@ MISSION_SPEED_BOUND_M_S = 0.72
     "paper",  # eq. (3) itself: a tenth of a millimetre, where the clock offset's 6-30 um show
 ])
 def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str) -> None:
-    rel, offset_m = 0.01, CLOCK_OFFSET_BOUND_S * MISSION_SPEED_BOUND_M_S
+    rel = 0.01
     out = tmp_path / "demo"
     proc = run_demo(out, "--duration", "20", "--no-offline", "--attitude-response", response, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -129,8 +132,16 @@ def test_replay_of_a_demo_reproduces_its_metrics(tmp_path: Path, response: str) 
     replayed = json.loads((replayed_dir / "summary.json").read_text())
     assert replayed["mission"] == "paper"  # detected
     assert replayed["horizon_from"].startswith("--tau")  # the setpoints agree with the horizon flown
+    # the replay's time zero against the one the flight wrote down: the only clock the metrics may differ by
+    clock_offset_s = abs(replayed["mission_time_zero"]["unix_s"] - flown["mission_t0_unix_s"])
+    assert clock_offset_s < CLOCK_OFFSET_BOUND_S, clock_offset_s
+    offset_m = (clock_offset_s + CLOCK_READ_S) * MISSION_SPEED_BOUND_M_S
+    print(f"\n{response}: replay's time zero {clock_offset_s * 1e6:.1f} us off the flight's; RMS "
+          f"{flown['rms_position_error_m'] * 1000:.4f} / {replayed['rms_position_error_m'] * 1000:.4f} mm, max "
+          f"{flown['max_position_error_m'] * 1000:.4f} / {replayed['max_position_error_m'] * 1000:.4f} mm")
     for key in ("rms_position_error_m", "max_position_error_m"):
-        assert replayed[key] == pytest.approx(flown[key], rel=rel, abs=offset_m), (key, flown[key], replayed[key])
+        assert replayed[key] == pytest.approx(flown[key], rel=rel, abs=offset_m), (
+            key, flown[key], replayed[key], clock_offset_s)
     assert replayed["max_tilt_deg"] == pytest.approx(flown["max_tilt_deg"], rel=1e-6)
     for name in ("fig3.png", "fig4.png", "fig5.png", "flight.png", "timeseries.csv"):
         assert (replayed_dir / name).exists(), name

@@ -886,6 +886,8 @@ class MissionFlight:
         command instead of a level one.
         """
         self.t0 = t0
+        # the mission's time zero on the wall clock the tlog's stamps use (what gcs replay estimates) [s]
+        self.summary["mission_t0_unix_s"] = round(time.time() - (time.monotonic() - t0), 6)
         if self.attached:
             tel = self.client.telemetry
             start_state = coast(tel.reduced_state(), t0 - tel.position_time)
