@@ -67,6 +67,12 @@ READY_CONDITIONS = (
 )
 #: The three messages the wait asks for (MAV_CMD_SET_MESSAGE_INTERVAL) and their ids.
 READY_MESSAGES = {"EKF_STATUS_REPORT": 193, "GPS_RAW_INT": 24, "SYS_STATUS": 1}
+#: PX4's conditions (``--px4-sitl``): PX4 sends no EKF_STATUS_REPORT; it sends LOCAL_POSITION_NED only with a
+#: valid local position (src/modules/mavlink/streams/LOCAL_POSITION_NED.hpp) and sets SYS_STATUS's
+#: pre-arm health bit when its checks let it arm in the current mode (streams/SYS_STATUS.hpp).
+PX4_READY_CONDITIONS = ("LOCAL_POSITION_NED arriving (a valid local position); GPS_RAW_INT fix_type >= 3 (3D fix); "
+                        "SYS_STATUS pre-arm check healthy")
+PX4_READY_MESSAGES = {"LOCAL_POSITION_NED": 32, "GPS_RAW_INT": 24, "SYS_STATUS": 1}
 #: Their rate while waiting [Hz].
 READY_RATE_HZ = 2.0
 
@@ -125,6 +131,34 @@ def arducopter_argv(executable: Path, defaults: Path, vehicle_port: int, rc_in_p
     return argv + ["--rc-in-port", str(rc_in_port)]
 
 
+def emulator_only_options(args: argparse.Namespace, config: FlightConfig, params_where: str) -> list[str]:
+    """The demo options given that configure ``sitl_vehicle`` only (a real autopilot's SITL has its own).
+
+    ``params_where`` says where that autopilot's parameters go instead (for ``--sitl-param``).
+    """
+    refused = []
+    if getattr(args, "vehicles", 1) != 1:
+        refused.append("--vehicles")
+    if args.mass_error:
+        refused.append("--mass-error")
+    if args.noise_pos:
+        refused.append("--noise-pos")
+    if args.attitude_response != "paper":
+        refused.append("--attitude-response")
+    if args.sitl_param:
+        refused.append(f"--sitl-param (put parameters in {params_where})")
+    if getattr(args, "measurement_model", None) is not None or getattr(args, "measurement_param", None):
+        refused.append("--measurement-model/--measurement-param (the autopilot has its own sensors and estimator)")
+    if getattr(args, "plant_drag", None) is not None:
+        refused.append("--plant-drag")
+    if getattr(args, "onboard_reference", None) is not None or getattr(args, "reference_omega", None) is not None:
+        refused.append("--onboard-reference/--reference-omega")
+    if config.signing_key is not None:
+        refused.append("signing (--signing-key-file / MAVLINK_SIGNING_KEY: the demo does not set up the "
+                       "autopilot's signing)")
+    return refused
+
+
 def check_options(args: argparse.Namespace, config: FlightConfig) -> None:
     """Refuse the demo options that configure ``sitl_vehicle`` (they do not exist on ArduCopter).
 
@@ -133,28 +167,9 @@ def check_options(args: argparse.Namespace, config: FlightConfig) -> None:
     ConfigError
         One line naming the option.
     """
-    refused = []
-    if getattr(args, "vehicles", 1) != 1:
-        refused.append("--vehicles")
+    refused = emulator_only_options(args, config, "the --ardupilot-defaults file")
     if getattr(args, "autopilot", "ardupilot") != "ardupilot":
-        refused.append("--autopilot px4")
-    if args.mass_error:
-        refused.append("--mass-error")
-    if args.noise_pos:
-        refused.append("--noise-pos")
-    if args.attitude_response != "paper":
-        refused.append("--attitude-response")
-    if args.sitl_param:
-        refused.append("--sitl-param (put parameters in the --ardupilot-defaults file)")
-    if getattr(args, "measurement_model", None) is not None or getattr(args, "measurement_param", None):
-        refused.append("--measurement-model/--measurement-param (ArduCopter has its own sensors and EKF)")
-    if getattr(args, "plant_drag", None) is not None:
-        refused.append("--plant-drag")
-    if getattr(args, "onboard_reference", None) is not None or getattr(args, "reference_omega", None) is not None:
-        refused.append("--onboard-reference/--reference-omega")
-    if config.signing_key is not None:
-        refused.append("signing (--signing-key-file / MAVLINK_SIGNING_KEY: the demo does not set up ArduCopter's "
-                       "signing)")
+        refused.insert(1 if refused[:1] == ["--vehicles"] else 0, "--autopilot px4")
     if refused:
         raise ConfigError(f"--ardupilot-sitl runs ArduCopter, which these options do not configure: "
                           f"{', '.join(refused)}")
@@ -170,11 +185,17 @@ class ReadyState:
     satellites: int | None = None
     prearm_healthy: bool | None = None
     statustexts: list[str] = field(default_factory=list)
+    #: ``ardupilot`` (EKF_STATUS_REPORT's flags) or ``px4`` (a LOCAL_POSITION_NED instead).
+    autopilot: str = "ardupilot"
+    position_seen: bool = False
 
     def missing(self) -> list[str]:
         """What is still missing, in words (empty: ready)."""
         out = []
-        if self.ekf_flags is None:
+        if self.autopilot == "px4":
+            if not self.position_seen:
+                out.append("no LOCAL_POSITION_NED yet (no local position estimate)")
+        elif self.ekf_flags is None:
             out.append("no EKF_STATUS_REPORT yet")
         else:
             lacking = [n for n in EKF_REQUIRED if not self.ekf_flags & EKF_FLAGS[n]]
@@ -196,7 +217,11 @@ class ReadyState:
     def describe(self) -> str:
         """The reports in one line."""
         flags = "none" if self.ekf_flags is None else f"0x{self.ekf_flags:04x} ({flag_names(self.ekf_flags)})"
-        return (f"EKF flags {flags}, GPS fix_type {self.gps_fix_type}, {self.satellites} satellites, "
+        if self.autopilot == "px4":
+            flags = "local position " + ("valid" if self.position_seen else "none")
+        else:
+            flags = f"EKF flags {flags}"
+        return (f"{flags}, GPS fix_type {self.gps_fix_type}, {self.satellites} satellites, "
                 f"pre-arm {'pass' if self.prearm_healthy else 'fail' if self.prearm_healthy is False else '?'}")
 
 
@@ -210,8 +235,9 @@ class NotReady(RuntimeError):
 
 
 def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None],
-                     say: Callable[[str], None], progress_every_s: float = 5.0) -> dict:
-    """Wait until the vehicle behind ``url`` navigates on GPS (:data:`READY_CONDITIONS`).
+                     say: Callable[[str], None], progress_every_s: float = 5.0, autopilot: str = "ardupilot") -> dict:
+    """Wait until the vehicle behind ``url`` navigates on GPS (:data:`READY_CONDITIONS`; PX4:
+    :data:`PX4_READY_CONDITIONS`).
 
     Sends a GCS HEARTBEAT twice a second, asks for EKF_STATUS_REPORT, GPS_RAW_INT and SYS_STATUS at
     :data:`READY_RATE_HZ` (MAV_CMD_SET_MESSAGE_INTERVAL, again every 3 s until each has come), echoes
@@ -228,6 +254,8 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
         Called every poll; raises RuntimeError when a process died (ends the wait with it).
     say : callable
         Prints one line.
+    autopilot : str
+        ``ardupilot`` (ArduCopter) or ``px4``.
 
     Returns
     -------
@@ -242,14 +270,18 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
     """
     from gcs.flight.mavlink_client import VehicleClient
 
+    px4 = autopilot == "px4"
+    name, option = ("PX4", "--px4-ready-timeout") if px4 else ("ArduCopter", "--ardupilot-ready-timeout")
+    conditions = PX4_READY_CONDITIONS if px4 else READY_CONDITIONS
+    wanted = PX4_READY_MESSAGES if px4 else READY_MESSAGES
     client = VehicleClient(url)
     start = time.monotonic()
-    state = ReadyState()
+    state = ReadyState(autopilot=autopilot)
     seen: dict[str, object] = {}
     first_heartbeat = None
     next_hb = next_request = 0.0
     next_progress = start + progress_every_s
-    say(f"demo: waiting up to {timeout_s:g} s for ArduCopter's EKF to use GPS: {READY_CONDITIONS}")
+    say(f"demo: waiting up to {timeout_s:g} s for {name}'s EKF to use GPS: {conditions}")
     try:
         while True:
             now = time.monotonic()
@@ -261,26 +293,26 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
             tel = client.telemetry
             if first_heartbeat is None and tel.heartbeat_time > float("-inf"):
                 first_heartbeat = now - start
-                say(f"demo: ArduCopter's first HEARTBEAT after {first_heartbeat:.1f} s")
+                say(f"demo: {name}'s first HEARTBEAT after {first_heartbeat:.1f} s")
             while tel.statustexts:
                 _, _, text = tel.statustexts.popleft()
                 state.statustexts.append(text)
-                say(f"demo: ArduCopter says: {text}")
+                say(f"demo: {name} says: {text}")
             messages = client.conn.messages
-            for name in READY_MESSAGES:
-                msg = messages.get(name)
-                if msg is not None and seen.get(name) is not msg:
-                    seen[name] = msg
-                    _take(state, name, msg)
-            if first_heartbeat is not None and now >= next_request and len(seen) < len(READY_MESSAGES):
-                for name, msg_id in READY_MESSAGES.items():
-                    if name not in seen:
+            for kind in wanted:
+                msg = messages.get(kind)
+                if msg is not None and seen.get(kind) is not msg:
+                    seen[kind] = msg
+                    _take(state, kind, msg)
+            if first_heartbeat is not None and now >= next_request and len(seen) < len(wanted):
+                for kind, msg_id in wanted.items():
+                    if kind not in seen:
                         client.send_command(511, (msg_id, 1e6 / READY_RATE_HZ))  # MAV_CMD_SET_MESSAGE_INTERVAL
                 next_request = now + 3.0
             missing = state.missing()
             if not missing:
                 waited = now - start
-                say(f"demo: ArduCopter ready after {waited:.1f} s: {state.describe()}")
+                say(f"demo: {name} ready after {waited:.1f} s: {state.describe()}")
                 return {
                     "waited_s": waited,
                     "first_heartbeat_s": first_heartbeat,
@@ -289,13 +321,13 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
                     "gps_fix_type": state.gps_fix_type,
                     "satellites": state.satellites,
                     "statustexts": state.statustexts,
-                    "conditions": READY_CONDITIONS,
+                    "conditions": conditions,
                 }
             if now - start > timeout_s:
                 heard = "no HEARTBEAT at all" if first_heartbeat is None else state.describe()
                 prearm = [t for t in state.statustexts if t.startswith("PreArm")]
-                raise NotReady(f"ArduCopter's EKF did not use GPS within {timeout_s:g} s "
-                               f"(--ardupilot-ready-timeout): {'; '.join(missing)}; last reports: {heard}"
+                raise NotReady(f"{name}'s EKF did not use GPS within {timeout_s:g} s "
+                               f"({option}): {'; '.join(missing)}; last reports: {heard}"
                                + (f"; last pre-arm message: {prearm[-1]}" if prearm else ""))
             if now >= next_progress:
                 flags = "" if state.ekf_flags is None else f" (EKF flags 0x{state.ekf_flags:04x})"
@@ -303,7 +335,7 @@ def wait_until_ready(url: str, timeout_s: float, check_alive: Callable[[], None]
                 next_progress = now + progress_every_s
             client.wait_readable(0.1)
     finally:
-        for msg_id in READY_MESSAGES.values():  # back to the vehicle's own rates
+        for msg_id in wanted.values():  # back to the vehicle's own rates
             try:
                 client.send_command(511, (msg_id, 0.0))
             except OSError:
@@ -318,6 +350,11 @@ def _take(state: ReadyState, name: str, msg: object) -> None:
     elif name == "GPS_RAW_INT":
         state.gps_fix_type = int(msg.fix_type)
         state.satellites = int(msg.satellites_visible)
+    elif name == "LOCAL_POSITION_NED":
+        state.position_seen = True
+    elif name == "SYS_STATUS" and state.autopilot == "px4":
+        # PX4 sets only the health bit, when its checks let it arm in the current mode
+        state.prearm_healthy = bool(msg.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
     elif name == "SYS_STATUS":
         bit = MAV_SYS_STATUS_PREARM_CHECK
         present = bool(msg.onboard_control_sensors_present & bit)

@@ -13,7 +13,8 @@ With ``--vehicles N`` it is still three processes: ``sitl_vehicle --vehicles N``
 no offline side-by-side then.
 
 With ``--ardupilot-sitl PATH`` a user's ArduCopter SITL build takes the place of ``sitl_vehicle``
-(:func:`run_ardupilot_demo`, with :mod:`gcs.cli.ardupilot_sitl`).
+(:func:`run_ardupilot_demo`, with :mod:`gcs.cli.ardupilot_sitl`); with ``--px4-sitl DIR`` a user's PX4
+SITL build with PX4's SIH quadrotor (:func:`run_px4_demo`, with :mod:`gcs.cli.px4_sitl`).
 """
 
 from __future__ import annotations
@@ -82,9 +83,13 @@ class Child:
     wall_s: float | None = None
     #: Working directory of the process (None: the demo's own).
     cwd: Path | None = None
+    #: Environment variables added to the demo's own.
+    env: dict[str, str] = field(default_factory=dict)
+    #: Called in the child between fork and exec (e.g. :func:`gcs.cli.px4_sitl.without_realtime_priority`).
+    preexec: Callable[[], None] | None = None
 
     def start(self, echo: bool) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **self.env)
         self.proc = subprocess.Popen(
             self.argv,
             stdin=subprocess.DEVNULL,
@@ -94,6 +99,7 @@ class Child:
             env=env,
             bufsize=1,
             cwd=self.cwd,
+            preexec_fn=self.preexec,  # noqa: PLW1509 - a prctl/setrlimit before exec, nothing threaded
         )
         threading.Thread(target=self._pump, args=(echo,), daemon=True).start()
         threading.Thread(target=self._watch_memory, daemon=True).start()
@@ -193,6 +199,8 @@ def run_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         130 interrupted; 4 a process died, no summary, or a child other than the ground station exited
         unclean; else the ground station's exit code.
     """
+    if getattr(args, "px4_sitl", None) is not None:  # a user's PX4 SITL build instead of sitl_vehicle
+        return run_px4_demo(args, config)
     if getattr(args, "ardupilot_sitl", None) is not None:  # a user's ArduCopter SITL build instead of sitl_vehicle
         return run_ardupilot_demo(args, config)
     from gcs.cli.options import measurement_config
@@ -606,6 +614,32 @@ def _link_child(args: argparse.Namespace, out: Path, uplink: float, ground_port:
 
 
 # ------------------------------------------------------------------ --ardupilot-sitl
+@dataclass
+class AutopilotSitl:
+    """A real autopilot's SITL in place of ``sitl_vehicle``: how to start it and what to call it."""
+
+    #: Child and exit-code name (``arducopter``, ``px4``).
+    child: str
+    #: How the demo's lines name it (``ArduCopter``, ``PX4``).
+    label: str
+    #: The ground station's profile and the readiness conditions (``ardupilot``, ``px4``).
+    autopilot: str
+    argv: list[str]
+    workdir: Path
+    #: The UDP port the link's vehicle side listens on (127.0.0.1).
+    vehicle_port: int
+    ready_timeout_s: float
+    #: What summary.json and ``<key>.json`` record of it, under this key (``ardupilot_sitl``, ``px4_sitl``).
+    key: str
+    record: dict
+    #: One-line notes printed before it starts (the sockets it binds on every interface).
+    notes: tuple[str, ...] = ()
+    env: dict[str, str] = field(default_factory=dict)
+    preexec: Callable[[], None] | None = None
+    #: Its own logs, moved from its working directory into the results (``(workdir, out) -> path``).
+    keep_logs: Callable[[Path, Path], Path | None] | None = None
+
+
 def run_ardupilot_demo(args: argparse.Namespace, config: FlightConfig) -> int:
     """The link, ArduCopter, the wait for its EKF, then the ground station; everything stopped at the end.
 
@@ -615,33 +649,96 @@ def run_ardupilot_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         2 bad options; 130 interrupted; 4 a process died, ArduCopter did not become ready, no summary, or
         the link or ArduCopter exited unclean; else the ground station's exit code.
     """
-    from gcs.cli.ardupilot_sitl import (
-        NotReady,
-        arducopter_argv,
-        check_options,
-        resolve_defaults,
-        resolve_executable,
-        wait_until_ready,
-    )
+    from gcs.cli.ardupilot_sitl import arducopter_argv, check_options, resolve_defaults, resolve_executable
 
     executable = resolve_executable(args.ardupilot_sitl)
     defaults = resolve_defaults(args.ardupilot_defaults, executable)
     check_options(args, config)
-    out = config.out
-    out.mkdir(parents=True, exist_ok=True)
-    vehicle_port, ground_ports = allocate_ports(1)
+    vehicle_port = free_udp_port()
     rc_in_port = free_udp_port()
-    uplink = config.controller.tau if args.uplink_delay is None else args.uplink_delay
     workdir = Path(tempfile.mkdtemp(prefix="gcs-demo-arducopter-"))
     argv = arducopter_argv(executable, defaults, vehicle_port, rc_in_port)
-    link = _link_child(args, out, uplink, ground_ports[0], vehicle_port, 1, vehicle_mode="udpin")
-    vehicle = Child("arducopter", argv, None, out / "arducopter.log", cwd=workdir)
-    ground = _ground_child(args, config, ground_ports, "ardupilot", None)
-    print(f"demo: ArduCopter {executable} in {workdir} (defaults {defaults}), MAVLink to "
-          f"udpclient:127.0.0.1:{vehicle_port}; link ground udpin:127.0.0.1:{ground_ports[0]} "
-          f"(uplink {uplink * 1000:.0f} ms, downlink {args.downlink_delay * 1000:.0f} ms)", file=sys.stderr)
-    print(f"demo: note: ArduPilot binds its RC-input UDP port on every interface (no option sets its address); "
-          f"moved to {rc_in_port}", file=sys.stderr)
+    sitl = AutopilotSitl(
+        "arducopter", "ArduCopter", "ardupilot", argv, workdir, vehicle_port, args.ardupilot_ready_timeout,
+        "ardupilot_sitl", {"executable": str(executable), "argv": argv, "defaults": str(defaults),
+                           "workdir": str(workdir), "rc_in_port": rc_in_port},
+        notes=(f"demo: ArduCopter {executable} in {workdir} (defaults {defaults}), MAVLink to "
+               f"udpclient:127.0.0.1:{vehicle_port}",
+               f"demo: note: ArduPilot binds its RC-input UDP port on every interface (no option sets its "
+               f"address); moved to {rc_in_port}"),
+        keep_logs=_keep_logs)
+    return _run_autopilot_sitl(args, config, sitl)
+
+
+def run_px4_demo(args: argparse.Namespace, config: FlightConfig) -> int:
+    """The link, PX4 (SIH), the wait for its position estimate, then the ground station; all stopped at the end.
+
+    Returns
+    -------
+    int
+        2 bad options; 130 interrupted; 4 a process died, PX4 did not become ready, no summary, or the link or
+        PX4 exited unclean; else the ground station's exit code.
+    """
+    from gcs.cli.px4_sitl import (
+        GCS_LOCAL_PORT,
+        GCS_REMOTE_PORT,
+        PX4_ENV,
+        UDP_PORTS_ANY_INTERFACE,
+        check_options,
+        px4_argv,
+        resolve_build,
+        without_realtime_priority,
+    )
+    from gcs.config import ConfigError
+
+    build = resolve_build(args.px4_sitl)
+    check_options(args, config)
+    if not _udp_port_free(GCS_REMOTE_PORT):
+        raise ConfigError(f"--px4-sitl: UDP 127.0.0.1:{GCS_REMOTE_PORT} is in use (a ground station such as "
+                          "QGroundControl?); PX4 sends its ground-station MAVLink there, so the link must listen on it")
+    workdir = Path(tempfile.mkdtemp(prefix="gcs-demo-px4-"))
+    argv = px4_argv(build, workdir)
+    ports = ", ".join(str(p) for p in UDP_PORTS_ANY_INTERFACE)
+    sitl = AutopilotSitl(
+        "px4", "PX4", "px4", argv, workdir, GCS_REMOTE_PORT, args.px4_ready_timeout, "px4_sitl",
+        {"build": str(build), "argv": argv, "env": PX4_ENV, "workdir": str(workdir),
+         "gcs_ports": {"px4_listens": GCS_LOCAL_PORT, "px4_sends_to": GCS_REMOTE_PORT},
+         "realtime_priority": "withheld (RLIMIT_RTPRIO 0, CAP_SYS_NICE dropped)"},
+        notes=(f"demo: PX4 {build} (SIH quadrotor, airframe {PX4_ENV['PX4_SYS_AUTOSTART']}) in {workdir}, "
+               f"MAVLink from UDP {GCS_LOCAL_PORT} to 127.0.0.1:{GCS_REMOTE_PORT}; no real-time priority",
+               f"demo: note: PX4 binds its MAVLink UDP ports ({ports}) on every interface and no option sets "
+               "their address: keep them off a network with a namespace (unshare -rn) or a firewall"),
+        env=PX4_ENV, preexec=without_realtime_priority, keep_logs=_keep_px4_logs)
+    return _run_autopilot_sitl(args, config, sitl)
+
+
+def _udp_port_free(port: int) -> bool:
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        probe.close()
+
+
+def _run_autopilot_sitl(args: argparse.Namespace, config: FlightConfig, sitl: AutopilotSitl) -> int:
+    """The link, the autopilot's SITL, the wait until it is ready, then the ground station; all stopped at the end."""
+    from gcs.cli.ardupilot_sitl import NotReady, wait_until_ready
+
+    out = config.out
+    out.mkdir(parents=True, exist_ok=True)
+    ground_port = free_udp_port()
+    uplink = config.controller.tau if args.uplink_delay is None else args.uplink_delay
+    link = _link_child(args, out, uplink, ground_port, sitl.vehicle_port, 1, vehicle_mode="udpin")
+    vehicle = Child(sitl.child, sitl.argv, None, out / f"{sitl.child}.log", cwd=sitl.workdir, env=sitl.env,
+                    preexec=sitl.preexec)
+    ground = _ground_child(args, config, [ground_port], sitl.autopilot, None)
+    for line in sitl.notes:
+        print(line, file=sys.stderr)
+    print(f"demo: link ground udpin:127.0.0.1:{ground_port} (uplink {uplink * 1000:.0f} ms, downlink "
+          f"{args.downlink_delay * 1000:.0f} ms), vehicle udpin:127.0.0.1:{sitl.vehicle_port}", file=sys.stderr)
     ready: dict = {}
 
     def wait() -> None:
@@ -651,44 +748,54 @@ def run_ardupilot_demo(args: argparse.Namespace, config: FlightConfig) -> int:
                     raise RuntimeError(_why(child))
 
         try:
-            ready.update(wait_until_ready(f"udpout:127.0.0.1:{ground_ports[0]}", args.ardupilot_ready_timeout,
-                                          check_alive, lambda line: print(line, file=sys.stderr, flush=True)))
+            ready.update(wait_until_ready(f"udpout:127.0.0.1:{ground_port}", sitl.ready_timeout_s, check_alive,
+                                          lambda line: print(line, file=sys.stderr, flush=True),
+                                          autopilot=sitl.autopilot))
         except NotReady as exc:
             raise RuntimeError(str(exc)) from None
 
     try:
-        run = run_processes(vehicle, [link], ground, "demo: ArduCopter ready; starting the ground station",
-                                 echo=not args.quiet, start_order=(link, vehicle), before_ground=wait)
+        run = run_processes(vehicle, [link], ground, f"demo: {sitl.label} ready; starting the ground station",
+                            echo=not args.quiet, start_order=(link, vehicle), before_ground=wait)
     finally:
-        logs = _keep_logs(workdir, out)
-        shutil.rmtree(workdir, ignore_errors=True)
-    record = {"executable": str(executable), "argv": argv, "defaults": str(defaults), "workdir": str(workdir),
-              "rc_in_port": rc_in_port, "ready": ready or None, "logs": str(logs) if logs else None}
-    (out / "ardupilot_sitl.json").write_text(json.dumps(record, indent=1) + "\n")
+        logs = sitl.keep_logs(sitl.workdir, out) if sitl.keep_logs else None
+        shutil.rmtree(sitl.workdir, ignore_errors=True)
+    record = dict(sitl.record, ready=ready or None, logs=str(logs) if logs else None)
+    (out / f"{sitl.key}.json").write_text(json.dumps(record, indent=1) + "\n")
     from gcs.report.results import write_json
 
     summary = _flown_summary(run, ground, out)
     if isinstance(summary, int):
         return summary
-    summary_path = out / "summary.json"
-    summary["ardupilot_sitl"] = record
+    summary[sitl.key] = record
     link_stats = out / "link_stats.json"
     if link_stats.exists():
         summary["link_stats"] = json.loads(link_stats.read_text())
-    write_json(summary_path, summary)
+    write_json(out / "summary.json", summary)
     rms = summary.get("rms_position_error_m")
     rms_text = "n/a" if rms is None else f"{rms * 1000:.1f} mm"
-    print(f"demo: ArduCopter: RMS position error {rms_text}, max "
+    print(f"demo: {sitl.label}: RMS position error {rms_text}, max "
           f"{(summary.get('max_position_error_m') or 0) * 1000:.1f} mm, max tilt "
           f"{summary.get('max_tilt_deg') or 0:.1f} deg, bounded {summary.get('bounded')}; exit codes {run.codes}; "
           f"results in {out}/")
-    return ardupilot_exit_code(run.codes)
+    return autopilot_sitl_exit_code(run.codes, sitl.child)
 
 
-def ardupilot_exit_code(codes: dict[str, int | None]) -> int:
-    """The ground station's code if the link exited 0 and ArduCopter 0 or by our SIGTERM; else 4."""
-    clean = codes.get("link") == 0 and codes.get("arducopter") in (0, -signal.SIGTERM)
+def autopilot_sitl_exit_code(codes: dict[str, int | None], child: str = "arducopter") -> int:
+    """The ground station's code if the link exited 0 and the autopilot 0 or by our SIGTERM; else 4."""
+    clean = codes.get("link") == 0 and codes.get(child) in (0, -signal.SIGTERM)
     return codes.get("gcs", 1) if clean else 4
+
+
+def _keep_px4_logs(workdir: Path, out: Path) -> Path | None:
+    """Move PX4's own logs (``log/`` of its working directory: ulogs) to ``out/px4-logs``."""
+    logs = workdir / "log"
+    if not logs.is_dir():
+        return None
+    target = out / "px4-logs"
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.move(str(logs), str(target))
+    return target
 
 
 def _keep_logs(workdir: Path, out: Path) -> Path | None:

@@ -135,9 +135,10 @@ def add_parsers(sub: argparse._SubParsersAction, add_controller_options: Callabl
         metavar="NAME=VALUE",
         help="a sitl_vehicle parameter at start (repeatable), e.g. ANGLE_MAX=8000",
     )
-    from gcs.cli.options import add_ardupilot_sitl_options
+    from gcs.cli.options import add_ardupilot_sitl_options, add_px4_sitl_options
 
     add_ardupilot_sitl_options(demo)
+    add_px4_sitl_options(demo)
 
 
 def _cpu(text: str) -> int:

@@ -416,3 +416,15 @@ def add_ardupilot_sitl_options(p: argparse.ArgumentParser) -> None:
                    "of the ArduPilot tree the executable was built in)")
     g.add_argument("--ardupilot-ready-timeout", type=positive_float, default=90.0, metavar="S",
                    help="how long to wait for ArduCopter's EKF to use GPS before giving up (default 90 s)")
+
+
+def add_px4_sitl_options(p: argparse.ArgumentParser) -> None:
+    """``gcs demo``'s options for flying a user's PX4 SITL build (:mod:`gcs.cli.px4_sitl`)."""
+    g = p.add_argument_group("a real PX4", "fly PX4's own flight stack with its SIH quadrotor in place of "
+                             "sitl_vehicle (README: Flying a real PX4)")
+    g.add_argument("--px4-sitl", nargs="?", const="", default=None, metavar="DIR",
+                   help="run the PX4 SITL of this build directory (PX4-Autopilot/build/px4_sitl_default) behind the "
+                   "link instead of sitl_vehicle; without DIR the PX4_SITL_DIR environment variable names it")
+    g.add_argument("--px4-ready-timeout", type=positive_float, default=90.0, metavar="S",
+                   help="how long to wait for PX4's position estimate and pre-arm checks before giving up "
+                   "(default 90 s)")
