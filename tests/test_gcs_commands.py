@@ -112,29 +112,36 @@ def test_the_autopilots_landed_state_is_read_and_a_bad_one_refused() -> None:
 
 
 def test_the_ground_keeps_its_heartbeat_while_it_waits_for_an_answer() -> None:
-    """A GCS HEARTBEAT per second whatever the ground station is doing (here: retrying an unanswered command
-    for 3.6 s), so that pre-flight over a lossy link never trips the autopilot's ground-station failsafe,
-    which counts from the ground's last HEARTBEAT (ArduPilot FS_GCS_TIMEOUT, PX4 COM_DL_LOSS_T)."""
+    """A GCS HEARTBEAT per period whatever the ground station is doing (here: retrying an unanswered command),
+    so that pre-flight over a lossy link never trips the autopilot's ground-station failsafe, which counts
+    from the ground's last HEARTBEAT (ArduPilot FS_GCS_TIMEOUT, PX4 COM_DL_LOSS_T).  1 Hz in flight; a
+    shorter period here keeps the test short."""
+    from gcs.flight.mavlink_client import GCS_HEARTBEAT_INTERVAL_S
+
+    assert GCS_HEARTBEAT_INTERVAL_S == 1.0  # as MAVLink ground stations send it
     port = free_udp_port()
     client = VehicleClient(f"udpout:127.0.0.1:{port}")
+    period = client.heartbeat_interval_s = 0.2
     vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
     try:
         with deadline(30):
             client.send_heartbeat()
             assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None  # peer learned
             vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3)
-            client.pump(0.2)  # the vehicle is heard
+            client.pump(0.1)  # the vehicle is heard
+            while vehicle.recv_match(blocking=False) is not None:
+                pass
             start = time.monotonic()
             with pytest.raises(ConnectionFailed):
-                client.command_long(ARM, (1.0,), timeout=0.6, retries=6)  # never answered
+                client.command_long(ARM, (1.0,), timeout=0.3, retries=5)  # never answered
             waited = time.monotonic() - start
             beats = []
             while (msg := vehicle.recv_match(blocking=False)) is not None:
                 if msg.get_type() == "HEARTBEAT":
                     beats.append(msg)
-            assert waited >= 3.5
-            # one per second of waiting (the first may fall due at once): never a gap longer than the period
-            assert int(waited) <= len(beats) <= int(waited) + 2
+            assert waited >= 1.4
+            # one per period of waiting, each up to one poll (50 ms) late: never a gap much longer than the period
+            assert waited / (period + 0.06) - 1 <= len(beats) <= waited / period + 2, (len(beats), waited)
     finally:
         vehicle.close()
         client.close()
