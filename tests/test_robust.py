@@ -259,3 +259,18 @@ def test_robust_survives_white_position_noise_on_the_ardupilot_emulator():
     assert result.metrics.bounded
     assert result.metrics.rms_position_error_m < 5e-3
     assert result.metrics.max_tilt_deg < 12.0
+
+
+@pytest.mark.unit
+def test_a_vehicle_tuned_otherwise_than_the_models_is_named() -> None:
+    """PX4's model was fitted on MC_ROLL_P = MC_PITCH_P = 4 (the recorded identification flight); a PX4 with its
+    stock 6.5 of another version has another attitude loop (docs/identification.md), and the ground says so."""
+    from gcs.control.robust import VEHICLE_MODELS, model_mismatch
+
+    px4 = VEHICLE_MODELS["px4"]
+    assert dict(px4.fitted_on) == {"MC_ROLL_P": 4.0, "MC_PITCH_P": 4.0}
+    assert model_mismatch(px4, {"MC_ROLL_P": 4.2, "MC_PITCH_P": 3.7}) == {}  # within 10 %
+    assert model_mismatch(px4, {"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5}) == {"MC_ROLL_P": (4.0, 6.5),
+                                                                          "MC_PITCH_P": (4.0, 6.5)}
+    assert model_mismatch(px4, {"MC_ROLL_P": None}) == {}  # not reported: nothing to say
+    assert model_mismatch(VEHICLE_MODELS["ardupilot"], {"MC_ROLL_P": 6.5}) == {}

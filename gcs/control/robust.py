@@ -60,6 +60,27 @@ class VehicleModel:
     latency_s: float
     drag_prior_per_s: float
     velocity_map: bool = False
+    #: The autopilot parameters of the vehicle the model was fitted on (name -> value): a vehicle whose
+    #: parameters differ by more than :data:`MODEL_PARAM_TOLERANCE` has another attitude loop, and the
+    #: ground says so before flight.
+    fitted_on: tuple[tuple[str, float], ...] = ()
+
+
+#: Relative difference of a ``fitted_on`` parameter beyond which the model is not this vehicle's.
+MODEL_PARAM_TOLERANCE = 0.1
+
+
+def model_mismatch(model: VehicleModel, vehicle_params: dict[str, float | None]) -> dict[str, tuple[float, float]]:
+    """The ``fitted_on`` parameters the vehicle reports with another value: name -> (fitted, vehicle's).
+
+    Parameters the vehicle did not report (None or absent) are not counted.
+    """
+    out = {}
+    for name, fitted in model.fitted_on:
+        value = vehicle_params.get(name)
+        if value is not None and abs(value - fitted) > MODEL_PARAM_TOLERANCE * abs(fitted):
+            out[name] = (fitted, float(value))
+    return out
 
 
 #: Fitted on the recorded identification flights (``gcs identify``, docs/identification.md) and the
@@ -69,7 +90,7 @@ class VehicleModel:
 VEHICLE_MODELS = {
     "paper": VehicleModel(0.0, 0.0, 0.0),
     "ardupilot": VehicleModel(0.0, 0.0248, 0.255, velocity_map=True),  # EKF3's map: paper-notes B7
-    "px4": VehicleModel(0.1868, 0.0309, 0.957),
+    "px4": VehicleModel(0.1868, 0.0309, 0.957, fitted_on=(("MC_ROLL_P", 4.0), ("MC_PITCH_P", 4.0))),
 }
 
 

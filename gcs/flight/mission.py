@@ -30,7 +30,7 @@ import numpy as np
 import link.rtmode as rtmode
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
-from gcs.control.robust import robust_controller, vehicle_model_for
+from gcs.control.robust import VehicleModel, model_mismatch, robust_controller, vehicle_model_for
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
@@ -861,6 +861,8 @@ class MissionFlight:
                                       "attitude_cascade": [ctrl_config.cascade_p_per_s, ctrl_config.cascade_delay_s],
                                       "vehicle_latency_s": ctrl_config.vehicle_latency_s,
                                       "drag_prior_per_s": ctrl_config.drag_per_s}
+            if ctrl_config.cascade_p_per_s <= 0.0:  # the built-in model: was it fitted on such a vehicle?
+                self._check_robust_model(vehicle_model_for(profile.name))
         controller = GroundController(ctrl_config, self.mission)
         rtt0 = client.measured_rtt()
         if config.measure_delay and rtt0 is not None:
@@ -870,6 +872,22 @@ class MissionFlight:
         if not attached:  # (re-attached: seeded in begin(), where the vehicle is at t0)
             controller.reset(0.0, start_state)
         self.controller = controller
+
+    def _check_robust_model(self, model: VehicleModel) -> None:
+        """Say in one line (and in summary.json) when the vehicle's attitude-loop parameters are not those the
+        ``--robust`` model was fitted on: its prediction is then another vehicle's (docs/robust.md)."""
+        if not model.fitted_on:
+            return
+        reported = {name: self.client.get_param(name, timeout=0.5, retries=1) for name, _ in model.fitted_on}
+        mismatch = model_mismatch(model, reported)
+        self.summary["robust"]["vehicle_params"] = reported
+        self.summary["robust"]["model_fitted_on"] = dict(model.fitted_on)
+        self.summary["robust"]["model_mismatch"] = sorted(mismatch)
+        if mismatch:
+            differs = ", ".join(f"{name} {mine:g} (model: {fitted:g})" for name, (fitted, mine) in mismatch.items())
+            self.say(f"warning: --robust's attitude model was fitted on another tuning than this vehicle's: {differs}; "
+                     "fit this vehicle (gcs identify FLIGHT.tlog --models cascade) and pass --attitude-cascade P,D "
+                     "or --config")
 
     def _attach_mission(self, start_state: list[float]) -> AttachMission:
         config = self.config
