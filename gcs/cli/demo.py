@@ -787,23 +787,22 @@ def autopilot_sitl_exit_code(codes: dict[str, int | None], child: str = "arducop
     return codes.get("gcs", 1) if clean else 4
 
 
-def _keep_px4_logs(workdir: Path, out: Path) -> Path | None:
-    """Move PX4's own logs (``log/`` of its working directory: ulogs) to ``out/px4-logs``."""
-    logs = workdir / "log"
+def _move_logs(workdir: Path, out: Path, source: str, target_name: str) -> Path | None:
+    """Move an autopilot's own logs (``workdir/source``) to ``out/target_name``; None if it wrote none."""
+    logs = workdir / source
     if not logs.is_dir():
         return None
-    target = out / "px4-logs"
+    target = out / target_name
     shutil.rmtree(target, ignore_errors=True)
     shutil.move(str(logs), str(target))
     return target
+
+
+def _keep_px4_logs(workdir: Path, out: Path) -> Path | None:
+    """PX4's own logs (``log/`` of its working directory: ulogs) to ``out/px4-logs``."""
+    return _move_logs(workdir, out, "log", "px4-logs")
 
 
 def _keep_logs(workdir: Path, out: Path) -> Path | None:
-    """Move ArduCopter's own logs (``logs/`` of its working directory) to ``out/ardupilot-logs``."""
-    logs = workdir / "logs"
-    if not logs.is_dir():
-        return None
-    target = out / "ardupilot-logs"
-    shutil.rmtree(target, ignore_errors=True)
-    shutil.move(str(logs), str(target))
-    return target
+    """ArduCopter's own logs (``logs/`` of its working directory) to ``out/ardupilot-logs``."""
+    return _move_logs(workdir, out, "logs", "ardupilot-logs")
