@@ -17,11 +17,12 @@ together (one wake-up per millisecond for the whole fleet).
 
 from __future__ import annotations
 
+import select
 import time
 from collections.abc import Callable, Sequence
 
 from sitl_vehicle.realtime import freeze_heap
-from sitl_vehicle.server import SitlServer, readable_servers, wait_for_datagrams
+from sitl_vehicle.server import SitlServer, wait_for_datagrams
 
 
 class SitlFleet:
@@ -41,6 +42,11 @@ class SitlFleet:
         self.servers = list(servers)
         self.clock_fn = clock
         self.stop_requested = False
+        # the vehicles that listen on a UDP socket of their own, by socket (fixed from here on): their socket
+        # is read only when select says it holds datagrams; the others (TCP, serial, udpout) every time
+        self._by_socket = {server.udp_socket: server for server in self.servers if server.udp_socket is not None}
+        self._sockets = list(self._by_socket)
+        self._always_read = frozenset(server for server in self.servers if server.udp_socket is None)
 
     def next_due(self) -> float:
         """Wall time at which the earliest next physics step of any vehicle is due [s]."""
@@ -52,8 +58,12 @@ class SitlFleet:
         One ``select`` says which sockets hold datagrams; only those are read (a fleet of N would
         otherwise make N empty reads per millisecond).
         """
-        readable = readable_servers(self.servers)
-        return sum(server.step_due(read=readable is None or id(server) in readable) for server in self.servers)
+        try:
+            readable = select.select(self._sockets, [], [], 0.0)[0] if self._sockets else []
+        except (OSError, ValueError):  # (cannot tell: read them all)
+            readable = self._sockets
+        holding = self._always_read.union(self._by_socket[sock] for sock in readable)
+        return sum(server.step_due(read=server in holding) for server in self.servers)
 
     def run_once(self) -> None:
         """Run what is due, then wait (one ``select``, answering datagrams) until the next step is due."""

@@ -230,28 +230,6 @@ def open_connection(url: str, sysid: int) -> Any:
     return conn
 
 
-def readable_servers(servers: Sequence[SitlServer]) -> set[int] | None:
-    """``id()`` of the servers whose socket holds datagrams now, by one ``select`` that does not wait.
-
-    Servers that do not listen on a UDP socket of their own (TCP, serial, udpout) are always in the set;
-    None when ``select`` fails (read them all).
-    """
-    by_handle: dict[Any, SitlServer] = {}
-    always: set[int] = set()
-    for server in servers:
-        if server.udp_socket is None:
-            always.add(id(server))
-        else:
-            by_handle[server.udp_socket] = server
-    if not by_handle:
-        return always
-    try:
-        readable, _, _ = select.select(list(by_handle), [], [], 0.0)
-    except (OSError, ValueError):
-        return None
-    return always | {id(by_handle[handle]) for handle in readable}
-
-
 def wait_for_datagrams(servers: Sequence[SitlServer], timeout: float) -> None:
     """Wait up to ``timeout`` [s] with one ``select`` over the servers' sockets; poll the readable ones.
 

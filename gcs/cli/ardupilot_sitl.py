@@ -77,6 +77,21 @@ PX4_READY_MESSAGES = {"LOCAL_POSITION_NED": 32, "GPS_RAW_INT": 24, "SYS_STATUS":
 READY_RATE_HZ = 2.0
 
 
+def named_path(given: str | None, env_var: str, how_to: str) -> tuple[str, Path]:
+    """What an option names (``given``) or, when it is empty, the environment variable ``env_var``: the text
+    and its path (``~`` expanded).
+
+    Raises
+    ------
+    ConfigError
+        Neither names anything (``how_to``, one line).
+    """
+    text = given or os.environ.get(env_var, "")
+    if not text:
+        raise ConfigError(how_to)
+    return text, Path(text).expanduser()
+
+
 def resolve_executable(given: str | None) -> Path:
     """The ArduCopter executable: ``given`` or, when it is empty, ``$ARDUPILOT_SITL``.
 
@@ -85,10 +100,7 @@ def resolve_executable(given: str | None) -> Path:
     ConfigError
         Neither names one (:data:`HOW_TO`), or the file is missing or not executable.
     """
-    text = given or os.environ.get(ENV_VAR, "")
-    if not text:
-        raise ConfigError(HOW_TO)
-    path = Path(text).expanduser()
+    text, path = named_path(given, ENV_VAR, HOW_TO)
     if not path.is_file():
         raise ConfigError(f"--ardupilot-sitl {text}: no such file; {HOW_TO}")
     if not os.access(path, os.X_OK):
@@ -169,7 +181,7 @@ def check_options(args: argparse.Namespace, config: FlightConfig) -> None:
     """
     refused = emulator_only_options(args, config, "the --ardupilot-defaults file")
     if getattr(args, "autopilot", "ardupilot") != "ardupilot":
-        refused.insert(1 if refused[:1] == ["--vehicles"] else 0, "--autopilot px4")
+        refused.append("--autopilot px4")
     if refused:
         raise ConfigError(f"--ardupilot-sitl runs ArduCopter, which these options do not configure: "
                           f"{', '.join(refused)}")
@@ -216,12 +228,13 @@ class ReadyState:
 
     def describe(self) -> str:
         """The reports in one line."""
-        flags = "none" if self.ekf_flags is None else f"0x{self.ekf_flags:04x} ({flag_names(self.ekf_flags)})"
         if self.autopilot == "px4":
-            flags = "local position " + ("valid" if self.position_seen else "none")
+            estimate = "local position " + ("valid" if self.position_seen else "none")
+        elif self.ekf_flags is None:
+            estimate = "EKF flags none"
         else:
-            flags = f"EKF flags {flags}"
-        return (f"{flags}, GPS fix_type {self.gps_fix_type}, {self.satellites} satellites, "
+            estimate = f"EKF flags 0x{self.ekf_flags:04x} ({flag_names(self.ekf_flags)})"
+        return (f"{estimate}, GPS fix_type {self.gps_fix_type}, {self.satellites} satellites, "
                 f"pre-arm {'pass' if self.prearm_healthy else 'fail' if self.prearm_healthy is False else '?'}")
 
 

@@ -690,12 +690,15 @@ def run_px4_demo(args: argparse.Namespace, config: FlightConfig) -> int:
         without_realtime_priority,
     )
     from gcs.config import ConfigError
+    from gcs.flight.mavlink_client import ConnectionFailed, probe_bind
 
     build = resolve_build(args.px4_sitl)
     check_options(args, config)
-    if not _udp_port_free(GCS_REMOTE_PORT):
-        raise ConfigError(f"--px4-sitl: UDP 127.0.0.1:{GCS_REMOTE_PORT} is in use (a ground station such as "
-                          "QGroundControl?); PX4 sends its ground-station MAVLink there, so the link must listen on it")
+    try:
+        probe_bind(f"udpin:127.0.0.1:{GCS_REMOTE_PORT}")
+    except ConnectionFailed as exc:
+        raise ConfigError(f"--px4-sitl: {exc} (a ground station such as QGroundControl?); PX4 sends its "
+                          "ground-station MAVLink there, so the link must listen on it") from None
     workdir = Path(tempfile.mkdtemp(prefix="gcs-demo-px4-"))
     argv = px4_argv(build, workdir)
     ports = ", ".join(str(p) for p in UDP_PORTS_ANY_INTERFACE)
@@ -710,17 +713,6 @@ def run_px4_demo(args: argparse.Namespace, config: FlightConfig) -> int:
                "their address: keep them off a network with a namespace (unshare -rn) or a firewall"),
         env=PX4_ENV, preexec=without_realtime_priority, keep_logs=_keep_px4_logs)
     return _run_autopilot_sitl(args, config, sitl)
-
-
-def _udp_port_free(port: int) -> bool:
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        probe.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        probe.close()
 
 
 def _run_autopilot_sitl(args: argparse.Namespace, config: FlightConfig, sitl: AutopilotSitl) -> int:

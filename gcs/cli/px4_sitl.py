@@ -62,10 +62,9 @@ def resolve_build(given: str | None) -> Path:
     ConfigError
         Neither names one (:data:`HOW_TO`), or it lacks an executable ``bin/px4`` or ``etc/``.
     """
-    text = given or os.environ.get(ENV_VAR, "")
-    if not text:
-        raise ConfigError(HOW_TO)
-    path = Path(text).expanduser()
+    from gcs.cli.ardupilot_sitl import named_path
+
+    text, path = named_path(given, ENV_VAR, HOW_TO)
     if not path.is_dir():
         raise ConfigError(f"--px4-sitl {text}: no such directory; {HOW_TO}")
     px4 = path / "bin" / "px4"

@@ -221,8 +221,9 @@ def parse_connection(url: str) -> str:
     )
 
 
-def _probe_bind(url: str) -> None:
-    """Fail clearly if a udpin address is taken (pymavlink's SO_REUSEADDR would share it silently)."""
+def probe_bind(url: str) -> None:
+    """Fail clearly (ConnectionFailed) if a udpin address is taken (pymavlink's SO_REUSEADDR would share it
+    silently)."""
     rest = url.split(":", 1)[1]
     host, _, port = rest.rpartition(":")
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -255,7 +256,7 @@ class VehicleClient:
     ) -> None:
         self.url = parse_connection(url)
         if self.url.startswith(("udpin:", "udp:")):
-            _probe_bind(self.url)
+            probe_bind(self.url)
         try:
             self.conn = mavutil.mavlink_connection(
                 self.url,
