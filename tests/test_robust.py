@@ -73,9 +73,10 @@ def test_drag_estimate_moves_against_the_velocity_error():
 
 @pytest.mark.unit
 def test_vehicle_models_are_the_calibrated_emulators_numbers():
-    """One set of numbers: the ground's --robust priors are the emulator's fitted constants."""
+    """One set of numbers: the ground's --robust priors are the emulator's fitted constants (ArduPilot's latency
+    apart: the recorded flights' attitude echo, tests/test_echo_delay.py, against the identification flight's)."""
     ap, px4 = VEHICLE_MODELS["ardupilot"], VEHICLE_MODELS["px4"]
-    assert ap.latency_s == response.ARDUPILOT_LATENCY_S
+    assert ap.latency_s < response.ARDUPILOT_LATENCY_S
     assert ap.drag_prior_per_s == response.AIRFRAME_DRAG_PER_S["ardupilot"]
     assert ap.attitude_lag_s == 0.0  # ArduCopter takes the body-rate feed-forward: no lag to predict
     assert px4.latency_s == response.PX4_LATENCY_S
@@ -103,6 +104,10 @@ def test_robust_controller_keeps_the_paper_gains_and_explicit_settings():
     assert robust_controller(ControllerConfig(tau=0.1, velocity_map=True), VEHICLE_MODELS["px4"]).velocity_map
     observer = GroundController(robust_controller(base, VEHICLE_MODELS["ardupilot"])).velocity_offset
     assert observer is not None and observer.velocity_map and (observer.scale, observer.rotation_rad) == (0.0, 0.0)
+    # the horizon measured in flight from the attitude's echo, not with a cascade
+    assert rob.measures_echo_delay and robust_controller(base, VEHICLE_MODELS["ardupilot"]).measures_echo_delay
+    assert not robust_controller(ControllerConfig(tau=0.1, cascade_p_per_s=6.0, cascade_delay_s=0.09),
+                                 VEHICLE_MODELS["px4"]).measures_echo_delay
     assert ctl.predictor.drag_gain > 0.0
 
 

@@ -124,9 +124,14 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    help="beyond the paper: with the velocity-offset observer, also estimate the scale and rotation "
                    "between the measured horizontal velocity and the measured position's rate (ArduCopter's EKF3: "
                    "1.5 %%, 1.1 deg) and map the velocity by them (with --velocity-offset or --robust; default off)")
+    p.add_argument("--estimate-horizon", action="store_true", default=None,
+                   help="beyond the paper: trim the prediction horizon in flight by the delay the predictor's "
+                   "position errors show against the measured velocity (within +-50 ms, never below the "
+                   "measured round trip; docs/robust.md; default off)")
     p.add_argument("--robust", action="store_true", default=None,
                    help="everything a real vehicle needs (docs/robust.md): --estimate-bias --estimate-drag "
-                   "--velocity-offset 0.2 --measure-delay (default off: the paper's scheme as published)")
+                   "--velocity-offset 0.2 --estimate-horizon --measure-delay (default off: the paper's scheme as "
+                   "published)")
     add_failure_options(p)
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default runs/<command>)")
 
@@ -282,6 +287,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
     velocity_offset = float(pick(getattr(args, "velocity_offset", None), table, "velocity_offset", 0.0))
     vehicle_latency = float(pick(getattr(args, "vehicle_latency", None), table, "vehicle_latency", 0.0))
     velocity_map = bool(pick(getattr(args, "velocity_map", None), table, "velocity_map", False))
+    estimate_horizon = bool(pick(getattr(args, "estimate_horizon", None), table, "estimate_horizon", False))
     cascade = pick(getattr(args, "attitude_cascade", None), table, "attitude_cascade", (0.0, 0.0))
     if isinstance(cascade, str):
         try:
@@ -292,7 +298,8 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         raise ConfigError(f"attitude_cascade needs [P, D], got {cascade!r}")
     unknown = set(table) - {"tau", "scheme", "k", "b", "c", "yaw_mode", "max_tilt_deg", "estimate_bias",
                             "attitude_lag", "measurement_filter", "drag", "estimate_drag", "drag_gain", "robust",
-                            "velocity_offset", "attitude_cascade", "vehicle_latency", "velocity_map"}
+                            "velocity_offset", "attitude_cascade", "vehicle_latency", "velocity_map",
+                            "estimate_horizon"}
     if unknown:
         raise ConfigError(f"unknown controller settings {sorted(unknown)}")
     return ControllerConfig(
@@ -313,6 +320,7 @@ def controller_config(args: argparse.Namespace, toml: dict) -> ControllerConfig:
         vehicle_latency_s=vehicle_latency,
         cascade_p_per_s=float(cascade[0]),
         cascade_delay_s=float(cascade[1]),
+        estimate_horizon=estimate_horizon,
     )
 
 

@@ -45,6 +45,10 @@ RATE_BLEND_HZ = 2.0
 YAW_MODES = ("paper", "desired")
 
 
+#: How fast :meth:`GroundController.steer_horizon` moves the horizon [s per s].
+HORIZON_SLEW_S_PER_S = 0.01
+
+
 @dataclass(frozen=True)
 class SafetyLimits:
     """Explicit limits of the ground station (docs/paper-notes.md C6), reported when they act.
@@ -125,6 +129,11 @@ class ControllerConfig:
         theta_sp(s) = theta_d(s - d) + theta_d'(s) / P, which makes theta(t) = theta_d(t - d) exactly, and
         the measured horizon gets d (:meth:`measured_horizon`).  Exclusive with ``attitude_lag_s``.
         0 (default): none.
+    estimate_horizon : bool
+        Beyond the paper (docs/paper-notes.md B9): measure the horizon in flight as the delay from the sent
+        attitude to the vehicle's (:mod:`gcs.control.echo_delay`, through the modelled attitude lag), and fly
+        with it once the attitude has moved enough to tell; until then the horizon is as given (or
+        :meth:`measured_horizon`).  Not with a cascade (``cascade_p_per_s``).  False (default): as given.
     """
 
     scheme: str = "paper"
@@ -146,6 +155,7 @@ class ControllerConfig:
     velocity_map: bool = False
     cascade_p_per_s: float = 0.0
     cascade_delay_s: float = 0.0
+    estimate_horizon: bool = False
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -195,6 +205,11 @@ class ControllerConfig:
     def measured_horizon(self, round_trip_s: float) -> float:
         """The horizon for a measured round trip [s]: it plus the vehicle's own latency and its cascade's delay."""
         return round_trip_s + self.vehicle_latency_s + self.cascade_delay_s
+
+    @property
+    def measures_echo_delay(self) -> bool:
+        """The horizon is measured in flight from the attitude's echo (``estimate_horizon``, B9)."""
+        return self.estimate_horizon and self.uses_predictor and not self.cascade_p_per_s > 0.0
 
     @property
     def blends_rates(self) -> bool:
@@ -306,6 +321,8 @@ class GroundController:
     _last_law_angles: tuple[float, float] | None = field(default=None, init=False)  # the cascade lead's difference
     _lead_remainder: tuple[float, float] = field(default=(0.0, 0.0), init=False)
     velocity_offset: VelocityOffsetObserver | None = field(default=None, init=False)
+    #: Where :meth:`steer_horizon` moves the horizon, at HORIZON_SLEW_S_PER_S (None: nowhere) [s].
+    horizon_target_s: float | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -346,6 +363,29 @@ class GroundController:
         if self.open_loop is not None:
             self.open_loop.tau = tau
 
+    def steer_horizon(self, target_s: float) -> None:
+        """Move the horizon to ``target_s`` [s] gradually, at :data:`HORIZON_SLEW_S_PER_S` of the ticks' time.
+
+        A step of the horizon moves the reference (evaluated at t + tau) and the prediction's meaning (the
+        state tau ahead) at once; a step of 20 ms cost 10-20 mm on the calibrated ArduPilot emulator where the
+        same change at this rate is followed by the predictor's injection.  The target is checked (Lemma 3,
+        the bias and filter conditions) here, before the first step; each step is then checked again.
+        """
+        replace(self.config, tau=target_s)  # raises on a horizon the conditions refuse
+        self.horizon_target_s = target_s
+
+    def _slew_horizon(self, dt: float) -> None:
+        target = self.horizon_target_s
+        if target is None:
+            return
+        tau = self.config.tau
+        step = HORIZON_SLEW_S_PER_S * dt
+        if abs(target - tau) <= step:
+            self.set_horizon(target)
+            self.horizon_target_s = None
+        else:
+            self.set_horizon(tau + math.copysign(step, target - tau))
+
     def set_attitude_lag(self, lag_s: float) -> None:
         """Start modelling the autopilot's first-order attitude lag (e.g. once identified in flight)."""
         self.config = replace(self.config, attitude_lag_s=lag_s)
@@ -385,6 +425,8 @@ class GroundController:
             self.reset(t, measured_state)
         dt = max(t - self._last_t, 0.0)
         t_m = t if measured_time is None else measured_time
+        if self.horizon_target_s is not None:
+            self._slew_horizon(dt)
         # advance the prediction to now with the input that was held since the last tick
         if self.predictor is not None:
             if dt > 0.0:

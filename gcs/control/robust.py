@@ -83,13 +83,19 @@ def model_mismatch(model: VehicleModel, vehicle_params: dict[str, float | None])
     return out
 
 
+#: ArduCopter's latency for the horizon (round trip + this): the recorded ground-station flights' attitude echo
+#: (roll against the sent roll, 8-45 s: 112 and 113 ms, :mod:`gcs.control.echo_delay`) less their TIMESYNC
+#: round trip (103.5 ms).  The identification flight's 24.8 ms (the emulator's SIM_ATT_LATENCY) is the delay
+#: of its chirps and doublets, which move faster than the lemniscate; the echo in flight corrects either.
+ARDUPILOT_ECHO_LATENCY_S = 0.009
+
 #: Fitted on the recorded identification flights (``gcs identify``, docs/identification.md) and the
 #: recorded ground-station flights (drag, docs/robust.md).  ``paper``: the reduced model itself.
-#: The same numbers are the calibrated emulator's (sitl_vehicle.response); tests/test_robust.py
-#: checks that the two agree.
+#: The same numbers are the calibrated emulator's (sitl_vehicle.response), but ArduPilot's latency (above);
+#: tests/test_robust.py checks that they agree.
 VEHICLE_MODELS = {
     "paper": VehicleModel(0.0, 0.0, 0.0),
-    "ardupilot": VehicleModel(0.0, 0.0248, 0.255, velocity_map=True),  # EKF3's map: paper-notes B7
+    "ardupilot": VehicleModel(0.0, ARDUPILOT_ECHO_LATENCY_S, 0.255, velocity_map=True),  # EKF3's map: B7
     "px4": VehicleModel(0.1868, 0.0309, 0.957, fitted_on=(("MC_ROLL_P", 4.0), ("MC_PITCH_P", 4.0))),
 }
 
@@ -107,8 +113,9 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
 
     Bias and drag estimation on, the drag estimate starting at the model's prior unless ``config``
     already gives a drag, the attitude lag unless ``config`` gives one or models a cascade
-    (``--attitude-cascade``), and the vehicle's latency for the measured horizon unless ``config``
-    gives one (``--vehicle-latency``).  Only the ``paper`` scheme has a predictor to extend; the others are
+    (``--attitude-cascade``), the vehicle's latency for the measured horizon unless ``config``
+    gives one (``--vehicle-latency``), and the horizon then measured in flight from the attitude's echo
+    (``estimate_horizon``, not with a cascade).  Only the ``paper`` scheme has a predictor to extend; the others are
     returned unchanged.
     """
     if config.scheme != "paper":
@@ -123,4 +130,5 @@ def robust_controller(config: ControllerConfig, model: VehicleModel) -> Controll
         vehicle_latency_s=config.vehicle_latency_s if config.vehicle_latency_s > 0.0 else model.latency_s,
         velocity_offset_hz=config.velocity_offset_hz if config.velocity_offset_hz > 0.0 else ROBUST_VELOCITY_OFFSET_HZ,
         velocity_map=config.velocity_map or model.velocity_map,
+        estimate_horizon=True,
     )

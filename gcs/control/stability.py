@@ -10,6 +10,7 @@ Re W0(n) < 0 iff -pi/2 < n < 0: the predictor converges iff tau k < pi/2.
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -237,6 +238,15 @@ def default_drag_gain(k: float) -> float:
     return 0.5 * default_bias_gain(k) / (DRAG_REFERENCE_SPEED_M_S * DRAG_REFERENCE_SPEED_M_S)
 
 
+@functools.lru_cache(maxsize=512)
+def _rightmost_bias_root_scaled(k_tau: float, l_tau2: float) -> complex | None:
+    """The rightmost root of mu^2 + (k tau mu + l tau^2) e^-mu (lambda = mu / tau): the channel depends on
+    k tau and l tau^2 alone, so a horizon that changes with the gains' defaults (k = e^-1/tau, l = 0.4 k^2)
+    is checked once."""
+    roots = bias_channel_roots(1.0, k_tau, l_tau2)
+    return roots[0] if roots else None
+
+
 def check_bias_gains(tau: float, velocity_gains: Sequence[float], bias_gains: Sequence[float]) -> None:
     """Refuse bias gains whose channel lambda^2 + (k lambda + l) e^(-tau lambda) has a root with Re >= 0.
 
@@ -248,11 +258,12 @@ def check_bias_gains(tau: float, velocity_gains: Sequence[float], bias_gains: Se
     for name, k, l in zip(names, velocity_gains, bias_gains):
         if not (l > 0 and math.isfinite(l)):
             raise UnstablePredictorGains(f"bias gain l_{name} must be positive, got {l}")
-        roots = bias_channel_roots(tau, k, l)
-        if roots and roots[0].real >= 0.0:
+        t = max(tau, 1e-9)
+        scaled = _rightmost_bias_root_scaled(float(f"{k * t:.12g}"), float(f"{l * t * t:.12g}"))
+        if scaled is not None and scaled.real >= 0.0:
             raise UnstablePredictorGains(
                 f"bias estimator unstable on {name}: lambda^2 + (k lambda + l) e^(-tau lambda) has a root at "
-                f"{roots[0]:.3g} (tau={tau:g} s, k={k:g}, l={l:g}); lower l"
+                f"{scaled / t:.3g} (tau={tau:g} s, k={k:g}, l={l:g}); lower l"
             )
 
 

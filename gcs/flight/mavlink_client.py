@@ -105,6 +105,12 @@ class SampleClock:
             self._push(self._samples, raw - self.rate * stamp_s)
         return min(stamp_s * (1.0 + self.rate) + self._offsets[0][1], arrival)
 
+    def map_time(self, stamp_s: float, arrival: float) -> float:
+        """Like :meth:`ground_time`, for another stream of the same vehicle clock: maps without learning."""
+        if stamp_s <= 0.0 or not math.isfinite(stamp_s) or not self._offsets:
+            return arrival
+        return min(stamp_s * (1.0 + self.rate) + self._offsets[0][1], arrival)
+
     def _push(self, number: int, offset: float) -> None:
         offsets = self._offsets
         while offsets and offsets[-1][1] >= offset:  # never the minimum again while this one is in the window
@@ -155,6 +161,8 @@ class Telemetry:
     sample_clock: SampleClock = field(default_factory=lambda: SampleClock())
     attitude: tuple[float, float, float, float, float, float] | None = None  # roll pitch yaw p q r
     attitude_time: float = -math.inf
+    #: When the vehicle took the latest ATTITUDE, on the ground clock (its stamp mapped as LOCAL_POSITION_NED's)
+    attitude_sample_time: float = -math.inf
     yaw_unwrapped: float | None = None
     heartbeat_time: float = -math.inf
     custom_mode: int | None = None
@@ -477,6 +485,7 @@ class VehicleClient:
                 return False
             tel.attitude = values
             tel.attitude_time = now
+            tel.attitude_sample_time = tel.sample_clock.map_time(msg.time_boot_ms / 1000.0, now)
             tel.yaw_unwrapped = msg.yaw if tel.yaw_unwrapped is None else unwrap_to(msg.yaw, tel.yaw_unwrapped)
         elif mtype == "TIMESYNC":
             if msg.tc1 != 0 and msg.ts1 > 0:

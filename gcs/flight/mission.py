@@ -30,6 +30,7 @@ import numpy as np
 import link.rtmode as rtmode
 from gcs.control.attitude import quaternion_from_euler
 from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
+from gcs.control.echo_delay import EchoDelayEstimator, echo_summary
 from gcs.control.robust import VehicleModel, model_mismatch, robust_controller, vehicle_model_for
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
@@ -790,6 +791,7 @@ class MissionFlight:
         self.controller: GroundController | None = None
         self.identified: dict | None = None
         self.horizons: list[tuple[float, float]] = []
+        self.echo: EchoDelayEstimator | None = None  # the attitude's echo delay (B9), with estimate_horizon
         self.armed_by_us = False
         self.attached = False
         self.t0 = 0.0
@@ -856,7 +858,8 @@ class MissionFlight:
                      f"{ctrl_config.vehicle_latency_s * 1000:.0f} ms, drag estimate from "
                      f"{ctrl_config.drag_per_s:.2f} 1/s, "
                      f"bias estimated, velocity offset observed at {ctrl_config.velocity_offset_hz:g} Hz, "
-                     "horizon = measured round trip + latency")
+                     "horizon = measured round trip + latency"
+                     + (", then the attitude's measured echo delay" if ctrl_config.measures_echo_delay else ""))
             self.summary["robust"] = {"autopilot_model": profile.name, "attitude_lag_s": ctrl_config.attitude_lag_s,
                                       "attitude_cascade": [ctrl_config.cascade_p_per_s, ctrl_config.cascade_delay_s],
                                       "vehicle_latency_s": ctrl_config.vehicle_latency_s,
@@ -872,6 +875,8 @@ class MissionFlight:
         if not attached:  # (re-attached: seeded in begin(), where the vehicle is at t0)
             controller.reset(0.0, start_state)
         self.controller = controller
+        if ctrl_config.measures_echo_delay:
+            self.echo = EchoDelayEstimator(lag_s=ctrl_config.attitude_lag_s)
 
     def _check_robust_model(self, model: VehicleModel) -> None:
         """Say in one line (and in summary.json) when the vehicle's attitude-loop parameters are not those the
@@ -946,6 +951,8 @@ class MissionFlight:
         if step is None:
             return False
         thrust = self._send_setpoint(step.command)
+        if self.echo is not None:
+            self._follow_echo(t, step.command)
         tilt, desired_meas = self._record(t, measured, step, late, age, thrust, t_meas)
         if self._tilted_over(t, tilt) or self._failed_in_flight(t, measured, desired_meas, tilt):
             return False
@@ -1156,12 +1163,34 @@ class MissionFlight:
                          f"(gain {identified['gain']:.2f}): predicting and leading it from t={t:.1f} s")
             self.identified = identified or {}
 
+    def _follow_echo(self, t: float, cmd: AttitudeCommand) -> None:
+        """The sent and the vehicle's attitude on the ground clock to the echo estimator; its estimate, once
+        there and until the lemniscate ends, is where the horizon is steered (B9)."""
+        echo, tel, controller = self.echo, self.client.telemetry, self.controller
+        echo.add_sent(t, cmd.roll, cmd.pitch)
+        if tel.attitude is not None:
+            echo.add_measured(tel.attitude_sample_time - self.t0, tel.attitude[0], tel.attitude[1])
+        if t > self.mission.end_s:
+            return
+        before = echo.estimate_s
+        estimate = echo.update(t)
+        if estimate is None:
+            return
+        if abs(estimate - (controller.horizon_target_s or controller.config.tau)) > 0.003:
+            controller.steer_horizon(estimate)
+            self.horizons.append((t, estimate))
+        if before is None and not self.config.quiet:
+            self.say(f"\nattitude echo delay {estimate * 1000:.1f} ms measured at t={t:.1f} s: steering the horizon "
+                     f"there from {controller.config.tau * 1000:.1f} ms")
+
     def _keep_link_alive(self, t: float) -> None:
         """Once a second: follow the measured round trip (``measure_delay``), TIMESYNC, HEARTBEAT, flush."""
         config, client, controller = self.config, self.client, self.controller
         if t >= self.next_sync:
             rtt_now = client.measured_rtt()
             horizon = None if rtt_now is None else config.controller.measured_horizon(rtt_now)
+            if self.echo is not None and self.echo.estimate_s is not None:
+                horizon = None  # the attitude's measured echo delay has replaced round trip + latency (B9)
             if config.measure_delay and horizon is not None and abs(horizon - controller.config.tau) > 0.003:
                 controller.set_horizon(horizon)
                 self.horizons.append((t, horizon))
@@ -1248,6 +1277,8 @@ class MissionFlight:
         summary["rejected"] = client.rejection_counts()
         summary["setpoints_sent"] = client.sent_counts.get("SET_ATTITUDE_TARGET", 0)
         summary["horizon_changes"] = self.horizons
+        if self.echo is not None:
+            summary["echo_delay"] = echo_summary(self.echo)
         summary["horizon_s"] = controller.config.tau
         summary["tilt_limited"] = controller.tilt_limit_count
         summary["thrust_limited"] = controller.thrust_limit_count

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from gcs.control.controller import ControllerConfig, GroundController
+from gcs.control.echo_delay import EchoDelayEstimator, echo_summary
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.report.metrics import COLUMNS, FailureCriterion, FlightMetrics, compute_metrics
@@ -267,7 +268,10 @@ class _ReferenceLoop:
         self.sensors = None if config.measurement is None else \
             MeasurementModel(config.measurement, self.dt, self.state, seed=config.seed + 2)
         self.uplink: deque[tuple[float, AttitudeTarget]] = deque()
-        self.downlink: deque[tuple[float, list[float]]] = deque()
+        self.downlink: deque[tuple[float, list[float], tuple[float, float]]] = deque()
+        # the attitude's echo delay (B9): the sent roll and pitch against the vehicle's, as in flight
+        self.echo = EchoDelayEstimator(lag_s=config.controller.attitude_lag_s) \
+            if config.controller.measures_echo_delay else None
         self.ctrl_input: tuple[float, list[float]] | None = None
         self.rows: list[SeriesRow] = []
 
@@ -289,20 +293,35 @@ class _ReferenceLoop:
     def ground_tick(self, t: float) -> None:
         """One tick of the ground: downlink arrivals, GroundController.update, the command on the uplink."""
         measured = self.measure()
-        self.downlink.append((t + self.down_delay, measured))
+        self.downlink.append((t + self.down_delay, measured, (self.state[6], self.state[7])))
         latest = None
         while self.downlink and self.downlink[0][0] <= t + 1e-9:
             latest = self.downlink.popleft()
+            if self.echo is not None:
+                self.echo.add_measured(latest[0] - self.stamp_offset, *latest[2])  # as the position's time
         if latest is not None:
-            self.ctrl_input = latest
+            self.ctrl_input = latest[:2]
         elif self.ctrl_input is None:
             self.ctrl_input = (t, measured)  # the first tick, before anything arrived
         arrival, received = self.ctrl_input
         step = self.ctrl.update(t, received, measured_time=arrival - self.stamp_offset)
         self.send(t, target_from_command(step.command))
         cmd = step.command
+        if self.echo is not None:
+            self._follow_echo(t, cmd.roll, cmd.pitch)
         self.rows.append(series_row(t, self.state, step.desired_now, step.fed_state, cmd.roll, cmd.pitch,
                                     cmd.thrust_accel, step.control.u1[1]))
+
+    def _follow_echo(self, t: float, roll: float, pitch: float) -> None:
+        """The sent attitude to the echo estimator; its estimate, once there, as the horizon (B9)."""
+        echo = self.echo
+        echo.add_sent(t, roll, pitch)
+        if t > self.config.mission.end_s:
+            return
+        estimate = echo.update(t)
+        ctrl = self.ctrl
+        if estimate is not None and abs(estimate - (ctrl.horizon_target_s or ctrl.config.tau)) > 0.003:
+            ctrl.steer_horizon(estimate)
 
     def send(self, t: float, target: AttitudeTarget) -> None:
         """Put a command on the uplink: it arrives up_delay (+ jitter, FIFO kept) later."""
@@ -354,6 +373,9 @@ class _ReferenceLoop:
                 estimates["bias_estimate"] = list(ctrl.predictor.bias)
             if ctrl.config.models_drag:
                 estimates["drag_estimate_per_s"] = ctrl.predictor.drag_per_s
+        if self.echo is not None:  # B9: the horizon flown at the end is the estimate (once there is one)
+            estimates["echo_delay"] = echo_summary(self.echo)
+            estimates["horizon_final_s"] = ctrl.config.tau
         if ctrl.velocity_offset is not None:
             estimates["velocity_offset_m_s"] = list(ctrl.velocity_offset.offset)
             if ctrl.velocity_offset.velocity_map:
