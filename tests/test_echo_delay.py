@@ -117,7 +117,7 @@ def _rms_after(result, t0: float) -> float:  # noqa: ANN001
 def test_the_horizon_is_steered_at_its_slew_rate_and_lands_on_the_target() -> None:
     ctl = GroundController(ControllerConfig(tau=0.13, estimate_bias=True))
     ctl.reset(0.0, [0.0] * 8)
-    ctl.steer_horizon(0.11)
+    assert ctl.steer_horizon(0.11) and not ctl.steer_horizon(0.112)  # within the deadband: the same target
     taus = []
     for k in range(1, 400):
         ctl.update(0.01 * k, [0.0] * 8)

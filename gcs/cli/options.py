@@ -125,9 +125,9 @@ def add_controller_options(p: argparse.ArgumentParser, flight: bool = False) -> 
                    "between the measured horizontal velocity and the measured position's rate (ArduCopter's EKF3: "
                    "1.5 %%, 1.1 deg) and map the velocity by them (with --velocity-offset or --robust; default off)")
     p.add_argument("--estimate-horizon", action="store_true", default=None,
-                   help="beyond the paper: trim the prediction horizon in flight by the delay the predictor's "
-                   "position errors show against the measured velocity (within +-50 ms, never below the "
-                   "measured round trip; docs/robust.md; default off)")
+                   help="beyond the paper: measure the horizon in flight as the delay from the sent attitude to "
+                   "the vehicle's ATTITUDE (4 s fits) and steer the horizon there at 10 ms/s once three fits count; "
+                   "not with --attitude-cascade (docs/paper-notes.md B9; default off)")
     p.add_argument("--robust", action="store_true", default=None,
                    help="everything a real vehicle needs (docs/robust.md): --estimate-bias --estimate-drag "
                    "--velocity-offset 0.2 --estimate-horizon --measure-delay (default off: the paper's scheme as "

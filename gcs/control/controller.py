@@ -45,8 +45,10 @@ RATE_BLEND_HZ = 2.0
 YAW_MODES = ("paper", "desired")
 
 
-#: How fast :meth:`GroundController.steer_horizon` moves the horizon [s per s].
+#: How fast :meth:`GroundController.steer_horizon` moves the horizon [s per s], and the change of target below
+#: which it keeps the one it has [s] (the measured round trip's follow-up uses the same 3 ms).
 HORIZON_SLEW_S_PER_S = 0.01
+HORIZON_DEADBAND_S = 0.003
 
 
 @dataclass(frozen=True)
@@ -363,22 +365,25 @@ class GroundController:
         if self.open_loop is not None:
             self.open_loop.tau = tau
 
-    def steer_horizon(self, target_s: float) -> None:
+    def steer_horizon(self, target_s: float) -> bool:
         """Move the horizon to ``target_s`` [s] gradually, at :data:`HORIZON_SLEW_S_PER_S` of the ticks' time.
 
         A step of the horizon moves the reference (evaluated at t + tau) and the prediction's meaning (the
         state tau ahead) at once; a step of 20 ms cost 10-20 mm on the calibrated ArduPilot emulator where the
         same change at this rate is followed by the predictor's injection.  The target is checked (Lemma 3,
         the bias and filter conditions) here, before the first step; each step is then checked again.
+        Returns False (nothing changed) for a target within :data:`HORIZON_DEADBAND_S` of where the horizon is
+        going already.
         """
+        going = self.config.tau if self.horizon_target_s is None else self.horizon_target_s
+        if abs(target_s - going) <= HORIZON_DEADBAND_S:
+            return False
         replace(self.config, tau=target_s)  # raises on a horizon the conditions refuse
         self.horizon_target_s = target_s
+        return True
 
     def _slew_horizon(self, dt: float) -> None:
-        target = self.horizon_target_s
-        if target is None:
-            return
-        tau = self.config.tau
+        target, tau = self.horizon_target_s, self.config.tau
         step = HORIZON_SLEW_S_PER_S * dt
         if abs(target - tau) <= step:
             self.set_horizon(target)

@@ -117,7 +117,7 @@ def lagged(t: np.ndarray, u: np.ndarray, lag_s: float) -> np.ndarray:
 def fit_echo_delay(t_sent: np.ndarray, sent: np.ndarray, t_meas: np.ndarray, measured: np.ndarray,
                    lag_s: float = 0.0, delay_range_s: tuple[float, float] = DELAY_RANGE_S,
                    step_s: float = GRID_STEP_S) -> EchoFit | None:
-    """Fit theta(t) = g L[theta_s](t - D) (module docstring) by D on a grid, refined by a parabola.
+    """Fit theta(t) = g L[theta_s](t - D) + c (module docstring) by D on a grid, refined by a parabola.
 
     Parameters
     ----------
@@ -151,8 +151,6 @@ def fit_echo_delay(t_sent: np.ndarray, sent: np.ndarray, t_meas: np.ndarray, mea
     tm, meas = t_meas[keep][::stride], measured[keep][::stride]
     u = lagged(t_sent, sent, lag_s)
     excitation = float(np.degrees(np.sqrt(np.mean(np.var(sent[t_sent >= tm[0] - hi], axis=0)))))
-    delays = np.arange(lo, hi + 0.5 * step_s, step_s)
-
     meas = meas - meas.mean(axis=0)  # a steady offset per axis (an estimator's attitude bias) is no delay
     axes = sent.shape[1]
 
@@ -204,6 +202,7 @@ class EchoDelayEstimator:
     _measured: deque = field(default_factory=deque)
     _next_fit: float = -math.inf
     _counted: deque = field(default_factory=lambda: deque(maxlen=MEDIAN_OF))
+    _estimate: float | None = None
 
     def add_sent(self, t: float, roll: float, pitch: float) -> None:
         """A setpoint's roll and pitch [rad] sent at ground time t [s]."""
@@ -220,14 +219,12 @@ class EchoDelayEstimator:
     @property
     def estimate_s(self) -> float | None:
         """The median of the latest counted fits' D [s], or None."""
-        if len(self._counted) < MIN_COUNTED:
-            return None
-        return float(np.median(self._counted))
+        return self._estimate
 
     def update(self, t: float) -> float | None:
         """Fit the window ending at t [s] when one is due; the estimate (or None)."""
         if t < self._next_fit:
-            return self.estimate_s
+            return self._estimate
         self._next_fit = t + EVERY_S
         keep_from = t - self.window_s - DELAY_RANGE_S[1] - 0.1
         for buf in (self._sent, self._measured):
@@ -235,7 +232,7 @@ class EchoDelayEstimator:
                 buf.popleft()
         meas = [m for m in self._measured if m[0] >= t - self.window_s]
         if len(meas) < 20 or len(self._sent) < 20:
-            return self.estimate_s
+            return self._estimate
         s = np.array(self._sent)
         m = np.array(meas)
         fit = fit_echo_delay(s[:, 0], s[:, 1:], m[:, 0], m[:, 1:], self.lag_s)
@@ -243,7 +240,9 @@ class EchoDelayEstimator:
             self.fits.append((t, fit))
             if fit.counts:
                 self._counted.append(fit.delay_s)
-        return self.estimate_s
+                if len(self._counted) >= MIN_COUNTED:
+                    self._estimate = float(np.median(self._counted))
+        return self._estimate
 
 
 def echo_summary(estimator: EchoDelayEstimator) -> dict:

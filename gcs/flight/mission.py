@@ -29,7 +29,13 @@ import numpy as np
 
 import link.rtmode as rtmode
 from gcs.control.attitude import quaternion_from_euler
-from gcs.control.controller import AttitudeCommand, ControllerConfig, ControllerStep, GroundController
+from gcs.control.controller import (
+    HORIZON_DEADBAND_S,
+    AttitudeCommand,
+    ControllerConfig,
+    ControllerStep,
+    GroundController,
+)
 from gcs.control.echo_delay import EchoDelayEstimator, echo_summary
 from gcs.control.robust import VehicleModel, model_mismatch, robust_controller, vehicle_model_for
 from gcs.control.stability import check_sampled_predictor
@@ -1176,8 +1182,7 @@ class MissionFlight:
         estimate = echo.update(t)
         if estimate is None:
             return
-        if abs(estimate - (controller.horizon_target_s or controller.config.tau)) > 0.003:
-            controller.steer_horizon(estimate)
+        if controller.steer_horizon(estimate):
             self.horizons.append((t, estimate))
         if before is None and not self.config.quiet:
             self.say(f"\nattitude echo delay {estimate * 1000:.1f} ms measured at t={t:.1f} s: steering the horizon "
@@ -1191,7 +1196,8 @@ class MissionFlight:
             horizon = None if rtt_now is None else config.controller.measured_horizon(rtt_now)
             if self.echo is not None and self.echo.estimate_s is not None:
                 horizon = None  # the attitude's measured echo delay has replaced round trip + latency (B9)
-            if config.measure_delay and horizon is not None and abs(horizon - controller.config.tau) > 0.003:
+            if (config.measure_delay and horizon is not None
+                    and abs(horizon - controller.config.tau) > HORIZON_DEADBAND_S):
                 controller.set_horizon(horizon)
                 self.horizons.append((t, horizon))
             client.send_timesync()

@@ -319,9 +319,8 @@ class _ReferenceLoop:
         if t > self.config.mission.end_s:
             return
         estimate = echo.update(t)
-        ctrl = self.ctrl
-        if estimate is not None and abs(estimate - (ctrl.horizon_target_s or ctrl.config.tau)) > 0.003:
-            ctrl.steer_horizon(estimate)
+        if estimate is not None:
+            self.ctrl.steer_horizon(estimate)
 
     def send(self, t: float, target: AttitudeTarget) -> None:
         """Put a command on the uplink: it arrives up_delay (+ jitter, FIFO kept) later."""
