@@ -40,7 +40,7 @@ def test_no_prediction_through_the_three_processes_is_reported_failed(tmp_path: 
 
 
 def test_on_failure_continue_flies_the_mission_on(tmp_path: Path) -> None:
-    """``--on-failure continue``: the same failed flight runs its whole duration and is still reported failed."""
+    """``--on-failure continue``: the same failed flight flies on past the criterion and is still reported failed."""
     out = tmp_path / "none"
     proc = subprocess.run(
         [sys.executable, "-m", "gcs", "demo", "--scheme", "none", "--no-offline", "--duration", "20",
@@ -50,4 +50,10 @@ def test_on_failure_continue_flies_the_mission_on(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] is False and proc.returncode == 3
     series = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
-    assert series["t"][-1] > 19.5 > summary["diverged_at_s"]
+    end, failed_at = series["t"][-1], summary["diverged_at_s"]
+    # flown on past the criterion's time (where ``land`` would have ended it): to the mission's end, or until
+    # the vehicle tipped past 80 deg -- the hard stop that ``continue`` keeps; a diverging flight reaches
+    # 60-80 deg of tilt, so which of the two comes first is the VM's timing.  Either way reported failed
+    # at the criterion's time, with the later stop named after it.
+    assert failed_at < 19.5 and end > failed_at + 0.5, (end, summary["failure"])
+    assert end > 19.5 or "then tilt past 80 deg" in summary["failure"], (end, summary["failure"])
