@@ -250,6 +250,12 @@ class Autopilot:
         #: vehicle time of arming, and since when PX4's land detector's conditions have held (None: not)
         self.armed_at = -math.inf
         self.landed_conditions_since: float | None = None
+        #: ArduCopter: when the take-off's spool-up began (None: not yet), whether it is done
+        #: (``FlavourSettings.arming_delay_s``), and its land detector's land_complete: set at arming,
+        #: cleared when a take-off's thrust is first applied
+        self.spool_started: float | None = None
+        self.spooled = False
+        self.land_complete = True
         self.refresh_params()
         self.reference = AttitudeReference.for_gains(self.gains)
         self.shaping.reset()
@@ -325,9 +331,16 @@ class Autopilot:
 
     @property
     def landed_state(self) -> int:
-        """MAV_LANDED_STATE for EXTENDED_SYS_STATE: ON_GROUND, LANDING (land modes) or IN_AIR."""
+        """MAV_LANDED_STATE for EXTENDED_SYS_STATE: ON_GROUND, LANDING (land modes) or IN_AIR.
+
+        On the ground ON_GROUND, but for ArduCopter's take-off from the first thrust applied (after the
+        spool-up, if SIM_ARM_DELAY emulates one: land_complete cleared) to the lift-off."""
         if self.landed:
-            return LANDED_STATE_ON_GROUND
+            # ArduCopter clears land_complete once its take-off has spooled up, still on the ground
+            taking_off = (self.flavour.land_complete_until_takeoff and self.armed and not self.land_complete
+                          and not self.has_flown)
+            if not taking_off:
+                return LANDED_STATE_ON_GROUND
         if self.mode in self.flavour.land_modes:
             return LANDED_STATE_LANDING
         return LANDED_STATE_IN_AIR
@@ -483,6 +496,7 @@ class Autopilot:
         self.landed_since = now if self.landed else None
         self.armed_at = now
         self.landed_conditions_since = None
+        self.spool_started, self.spooled, self.land_complete = None, self.cfg.arming_delay_s <= 0.0, True
         self.counters["arm"] += 1
         self.say(SEV_INFO, "Arming motors")
         return MAV_RESULT_ACCEPTED
@@ -665,6 +679,11 @@ class Autopilot:
             self.vertical.reset()
             self.throttle_in = 0.0
             return 0.0, _ZERO3
+        if not self.spooled and self._spooling(now):
+            self.vertical.reset()
+            self.throttle_in = 0.0
+            return 0.0, _ZERO3
+        self.land_complete = False  # a take-off's (or a flight's) thrust is applied
         ref = self.reference
         if demand.rate_only:
             r, p, y = ref.angles
@@ -710,6 +729,22 @@ class Autopilot:
         else:
             shaped = eq3_reference(ref, self.shaping, self.dt)  # command filter (docs/noise.md), response stage
         return onboard_control(s, shaped, b, self.gains)
+
+    def _spooling(self, now: float) -> bool:
+        """ArduCopter's motor start, landed with a take-off asked for: True while no thrust is applied yet.
+
+        No motor interlock for ``arming_delay_s`` after arming (``motors.cpp``), then GUIDED's take-off
+        branch spools up for ``spool_up_s`` before it clears land_complete (``mode_guided.cpp``).
+        """
+        cfg = self.cfg
+        if now < self.armed_at + cfg.arming_delay_s:
+            return True
+        if self.spool_started is None:
+            self.spool_started = now
+        if now - self.spool_started < cfg.spool_up_s:
+            return True
+        self.spooled = True
+        return False
 
     def _hold_attitude(self, hold_xy: tuple[float, float], nu_z: float) -> None:
         """Position hold: PD on (x, y) -> accelerations -> eq. (4) angles at the current yaw target."""

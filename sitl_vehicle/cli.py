@@ -285,7 +285,8 @@ def settings_from_args(argv: list[str] | None) -> Settings:
             if response in AIRFRAMES:  # the preset's airframe (an explicit --drag / --mass-error comes later and wins)
                 params[:0] = [("SIM_DRAG", AIRFRAMES[response].drag_per_s),
                               ("SIM_MASS_ERR", AIRFRAMES[response].mass_error),
-                              ("SIM_CLK_DRIFT", AIRFRAMES[response].clock_drift)]
+                              ("SIM_CLK_DRIFT", AIRFRAMES[response].clock_drift),
+                              ("SIM_ARM_DELAY", AIRFRAMES[response].arming_delay_s)]
         except ValueError as exc:
             raise UsageError(f"--attitude-response {response}: {exc}") from None
     model = args.measurement_model or data.get("measurement_model")

@@ -161,6 +161,11 @@ class FlavourSettings:
         PX4's land detector also needs the thrust setpoint at or below this, in a mode with climb-rate
         control (MPC_THR_MIN + 10 % of the way to MPC_THR_HOVER) and without (OFFBOARD attitude:
         MPC_MANTHR_MIN + 0.01); ArduPilot: no limit.
+    arming_delay_s, spool_up_s : float
+        ArduCopter: no motor output for ARMING_DELAY_SEC (``config.h``, 2 s) after arming, then, when a
+        take-off is asked for on the ground, MOT_SPOOL_TIME of spool-up before land_complete clears and
+        the thrust is applied (``motors.cpp``, ``mode_guided.cpp`` angle_control_run); emulated when
+        SIM_ARM_DELAY > 0 (the ``ardupilot`` response preset: 2 s); 0: thrust at once (PX4 always).
     """
 
     thrust_as_thrust: bool
@@ -194,6 +199,8 @@ class FlavourSettings:
     land_detect_s: float = 0.0
     landed_thrust_max_climb: float = math.inf
     landed_thrust_max_attitude: float = math.inf
+    arming_delay_s: float = 0.0
+    spool_up_s: float = 0.0
 
 
 def _get(p, name: str, default: float) -> float:
@@ -276,6 +283,10 @@ class Flavour:
     #: PX4's failsafe state machine (``failsafe/framework.cpp``): the failsafe action, not the mode the
     #: user asked for, decides the mode shown; see :class:`~sitl_vehicle.autopilot.Autopilot`.
     failsafe_framework = False
+    #: ArduCopter's land detector: land_complete (EXTENDED_SYS_STATE ON_GROUND) from arming until a take-off
+    #: is asked for and the motors give thrust, then cleared though the vehicle still stands (PX4: landed
+    #: while on the ground)
+    land_complete_until_takeoff = True
 
     def response_params(self, model) -> list[tuple[str, float]]:
         """The parameters that set an attitude-response model (:class:`sitl_vehicle.response.ResponseParams`).
@@ -383,6 +394,8 @@ class Flavour:
             gcs_loss_timeout_s=p.get("FS_GCS_TIMEOUT"),
             gcs_sysid=int(p.get("MAV_GCS_SYSID")),
             failsafe_options=int(p.get("FS_OPTIONS")),
+            arming_delay_s=_get(p, "SIM_ARM_DELAY", 0.0),
+            spool_up_s=_get(p, "MOT_SPOOL_TIME", 0.5),
         )
 
     # ------------------------------------------------------------------ commands
@@ -529,6 +542,7 @@ class Px4Flavour(Flavour):
     timeout_changes_mode = True
     stream_outside_guided = True
     failsafe_framework = True
+    land_complete_until_takeoff = False
     force_arm_skips_checks = False
     has_gps = True  # PX4's SITL simulates one (SIH: SENS_EN_GPSSIM)
     disarm_refusal_text = "Disarming denied: not landed"

@@ -2,7 +2,7 @@
 
 Each autopilot flavour has its own names for what it shares with the real
 autopilot.  ArduPilot (:data:`SPECS`): GUID_OPTIONS, GUID_TIMEOUT,
-MOT_THST_HOVER, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED, DISARM_DELAY,
+MOT_THST_HOVER, MOT_SPOOL_TIME, WPNAV_SPEED_UP/DN, ANGLE_MAX, LAND_SPEED, DISARM_DELAY,
 PSC_POSZ_P, PSC_VELZ_P, WPNAV_ACCEL_Z.  PX4 (:data:`PX4_SPECS`): COM_OF_LOSS_T,
 COM_OBL_RC_ACT, COM_FAIL_ACT_T, COM_SPOOLUP_TIME, LNDMC_TRIG_TIME, MPC_THR_MIN, MPC_MANTHR_MIN,
 MPC_THR_HOVER, COM_DISARM_LAND, COM_DISARM_PRFLT,
@@ -87,6 +87,9 @@ SPECS: tuple[ParamSpec, ...] = (
               "lean angle limit on SET_ATTITUDE_TARGET [centideg]"),
     ParamSpec("DISARM_DELAY", 10, INT8, 0, 127,
               "auto-disarm after this long landed while armed [s], 0 = never"),
+    ParamSpec("MOT_SPOOL_TIME", 0.5, REAL32, 0.05, 2.0,
+              "after the 2 s arming delay (ArduCopter's ARMING_DELAY_SEC), the motors spool up this long "
+              "before a take-off's thrust is applied [s]"),
     ParamSpec("FS_GCS_ENABLE", 0, INT8, 0, 7,
               "ground-station failsafe: 0 off, 1-4 and 6 RTL/SmartRTL (land here: no return flight), "
               "5 land, 7 brake or land"),
@@ -124,6 +127,10 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_CLK_DRIFT", 0.0, REAL32, -0.1, 0.1,
               "rate error of the vehicle's clock: time_boot_ms and TIMESYNC run (1 + F) times true time "
               "(PX4's SITL with SIH ran at F = -0.017 in the recorded flights)"),
+    ParamSpec("SIM_ARM_DELAY", 0.0, REAL32, 0.0, 10.0,
+              "ArduCopter's motor start: no thrust for this long after arming (its ARMING_DELAY_SEC, 2 s), "
+              "then MOT_SPOOL_TIME of spool-up on take-off [s]; 0 = thrust at once (the emulator's default; "
+              "the ardupilot response preset sets 2)"),
     ParamSpec("SIM_DRAG", _V.drag_per_s, REAL32, 0.0, 99.0,
               "linear air drag of the airframe [1/s] (acceleration -c v; 0 = the paper's eq. 1)"),
     ParamSpec("SIM_GPS1_LCKTIME", 0, INT16, 0, 3600,

@@ -460,11 +460,14 @@ class Airframe(NamedTuple):
         (MOT_THST_HOVER, MPC_THR_HOVER) but needs nominal x (1 + F).
     clock_drift : float
         The vehicle clock's rate error (SIM_CLK_DRIFT): its stamps run (1 + F) times true time.
+    arming_delay_s : float
+        No thrust this long after arming, then the spool-up (SIM_ARM_DELAY; ArduCopter's 2 s) [s].
     """
 
     drag_per_s: float
     mass_error: float
     clock_drift: float = 0.0
+    arming_delay_s: float = 0.0
 
 
 #: The airframe of each preset (``--plant-drag`` and ``--mass-error`` defaults), fitted on the recorded
@@ -477,8 +480,10 @@ class Airframe(NamedTuple):
 #: its MOT_THST_HOVER said 0.39 (0.369 / 0.39 - 1 = -0.054), PX4 at 0.496 with MPC_THR_HOVER 0.5 (-0.008).
 #: Clock: PX4's SITL stamps ran 1.7 % slow against the ground's clock in every recorded PX4 flight (a line
 #: through time_boot_ms against the arrival times: slope 1.0173 of arrival per stamp, tests/data/drag_flights.npz);
-#: ArduCopter's kept the ground's rate (1.0001).
-AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054), "px4": Airframe(0.957, -0.008, 1.0 / 1.0173 - 1.0)}
+#: ArduCopter's kept the ground's rate (1.0001).  Motor start: ArduCopter gives no thrust for ARMING_DELAY_SEC
+#: (2 s, ArduCopter/config.h) after arming and spools up for MOT_SPOOL_TIME after it; its recorded flights,
+#: whose missions began at arming, left the ground 1.6 s in, at 0.48 thrust (hover 0.37).
+AIRFRAMES = {"ardupilot": Airframe(0.255, -0.054, 0.0, 2.0), "px4": Airframe(0.957, -0.008, 1.0 / 1.0173 - 1.0)}
 AIRFRAMES["px4-cascade"] = AIRFRAMES["px4"]  # the same SIH airframe, the cascade's attitude
 #: The presets' drag alone (what the ground's --robust prior must equal; tests/test_robust.py).
 AIRFRAME_DRAG_PER_S = {name: a.drag_per_s for name, a in AIRFRAMES.items()}

@@ -56,6 +56,7 @@ def _step_response(*options: str) -> tuple[np.ndarray, np.ndarray]:
     """Hover, then a 10 deg pitch step by SET_ATTITUDE_TARGET; ATTITUDE (time_boot_ms, pitch) after it."""
     with deadline(40), vehicle(*options, "--param", "GUID_OPTIONS=8") as (_, v):
         v.guided_armed()
+        v.stream(2.6, thrust=0.05)  # ArduCopter's motor start (the ardupilot preset's SIM_ARM_DELAY 2 + spool-up)
         v.stream(1.0, thrust=0.6)  # off the ground
         v.stream(0.5, thrust=0.5)  # hover thrust
         q = quat_from_euler(0.0, math.radians(10.0), 0.0)

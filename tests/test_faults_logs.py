@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs.flight.autopilot import SPOOL_THRUST
 from tests.support import (
     PY,
     MavClient,
@@ -66,7 +67,9 @@ def test_sigkill_mid_flight_leaves_readable_logs_and_the_vehicle_fails_safe(tmp_
     setpoints = [t for t, m in tlog if m.get_type() == "SET_ATTITUDE_TARGET"]
     telemetry = [t for t, m in tlog if m.get_type() == "LOCAL_POSITION_NED"]
     data = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
-    flight_start = setpoints[0]
+    # the mission's first setpoint: after the idle ones and those of the motor start (thrust SPOOL_THRUST)
+    flight_start = next(t for t, m in tlog if m.get_type() == "SET_ATTITUDE_TARGET"
+                        and m.thrust not in (0.0, float(np.float32(SPOOL_THRUST))))
     csv_end_wall = flight_start + data["t"][-1]
     print(f"\nSIGKILL: tlog {len(tlog)} frames up to {kill_wall - max(setpoints):.3f} s before the kill, "
           f"CSV {len(data)} rows up to {kill_wall - csv_end_wall:.3f} s before it; failsafe "

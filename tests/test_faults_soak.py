@@ -37,7 +37,7 @@ def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
         link = start_link(ground_port, vehicle_port, "--uplink-delay", "0.1")
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--laps", str(LAPS))
         procs.extend([sitl, link, gcs])
-        t0, _ = gcs.wait_line("armed in", 30.0)  # mission time 0
+        t0, _ = gcs.wait_line("motors running", 30.0)  # mission time 0 (ArduCopter profile: after the motor start)
         while gcs.alive():
             t = time.monotonic() - t0
             for p in (gcs, sitl, link):

@@ -10,6 +10,8 @@ import pytest
 from gcs.protocol.feed_forward import arducopter_flown_rates
 from sitl_vehicle.autopilot import (
     FORCE_DISARM_MAGIC,
+    LANDED_STATE_IN_AIR,
+    LANDED_STATE_ON_GROUND,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_FAILED,
     SEV_CRITICAL,
@@ -248,6 +250,30 @@ def test_autopilot_idle_until_positive_thrust_then_climbs() -> None:
     t = _run(ap, t, 0.5)
     assert ap.state[5] == pytest.approx(vz, abs=1e-3)  # no vertical acceleration at hover
     assert ap.throttle_in == pytest.approx(0.5)
+
+
+def test_autopilot_arducopter_motor_start_holds_the_thrust_then_clears_land_complete() -> None:
+    """SIM_ARM_DELAY (ArduCopter's ARMING_DELAY_SEC) and MOT_SPOOL_TIME: no thrust for the delay after
+    arming, then the take-off's spool-up; the land detector reports ON_GROUND until the spool-up ends
+    and then IN_AIR while the vehicle still stands (land_complete cleared), as ArduCopter's does."""
+    ap, t = _guided_armed(GUID_OPTIONS=8, SIM_ARM_DELAY=2.0, MOT_SPOOL_TIME=0.5)
+    assert ap.handle_setpoint(t, _thrust(0.6))
+    while t < 2.49:
+        t = _run(ap, t, 0.01)
+        ap.handle_setpoint(t, _thrust(0.6))
+        assert ap.state[2] == 0.0 and ap.thrust_n == 0.0, t  # 0.2 g asked for, nothing given
+        assert ap.landed_state == LANDED_STATE_ON_GROUND
+    t = _run(ap, t, 0.02)
+    assert ap.landed_state == LANDED_STATE_IN_AIR and ap.thrust_n > 0.0
+    ap.handle_setpoint(t, _thrust(0.6))
+    t = _run(ap, t, 1.0)
+    # 0.2 g from the spool-up's end on: 2 s of delay and 0.5 s of spool-up after arming at 0
+    assert ap.state[2] == pytest.approx(-0.5 * 0.2 * 9.81 * (t - 2.5) ** 2, abs=0.01)
+    # not emulated by default (SIM_ARM_DELAY 0): thrust from the first setpoint
+    ap, t = _guided_armed(GUID_OPTIONS=8)
+    ap.handle_setpoint(t, _thrust(0.6))
+    t = _run(ap, t, 0.1)
+    assert ap.thrust_n > 0.0 and ap.state[2] < 0.0
 
 
 def test_autopilot_disarm_refused_in_flight_and_timeout_levels() -> None:

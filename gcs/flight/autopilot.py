@@ -49,6 +49,10 @@ MIN_TILT_COSINE = 0.2
 #: ``custom_mode`` bits that name a mode: all of them (ArduPilot), or PX4's main-mode byte (bits 16-23).
 ALL_MODE_BITS = 0xFFFFFFFF
 PX4_MAIN_MODE_BITS = 0xFF << 16
+#: Normalised thrust the ground streams, level, while it waits for the motors after arming
+#: (:func:`gcs.flight.mission.wait_for_motors`): positive, so that ArduCopter's GUIDED takes it as a
+#: take-off and spools up, and far below any hover thrust; ``gcs replay`` skips these setpoints.
+SPOOL_THRUST = 0.05
 #: MAV_CMD_DO_SET_MODE fields after param1 (base mode), as (shift, mask) of ``custom_mode``: ArduPilot puts the
 #: whole number in param2; PX4's commander reads param2 as the main mode and param3 as the sub mode.
 SET_MODE_WHOLE = ((0, ALL_MODE_BITS),)
@@ -240,6 +244,13 @@ class AutopilotProfile:
         stream, then switch.
     stream_before_mode_s : float
         How long to stream before asking for the mode [s] (PX4 wants more than 1 s).
+    motor_start_delay_s : float
+        After arming, how long the autopilot keeps its motors stopped whatever the setpoints say [s]
+        (ArduCopter's ARMING_DELAY_SEC, 2 s; 0: none).  With ``spool_param``'s spool-up after it, the
+        vehicle cannot leave the ground before; the mission starts once it could
+        (:func:`gcs.flight.mission.wait_for_motors`).
+    spool_param, default_spool_s : str, float
+        Parameter holding the motors' spool-up time after that delay, and its default [s] ("": none).
     """
 
     name: str
@@ -262,6 +273,9 @@ class AutopilotProfile:
     rate_feed_forward: str
     stream_before_mode: bool
     stream_before_mode_s: float
+    motor_start_delay_s: float
+    spool_param: str
+    default_spool_s: float
 
     def __post_init__(self) -> None:
         if self.rate_feed_forward not in RATE_FEED_FORWARD:
@@ -382,6 +396,12 @@ class ArduPilotProfile(AutopilotProfile):
     rate_feed_forward: str = "arducopter_body_rates"
     stream_before_mode: bool = False
     stream_before_mode_s: float = 0.0
+    # ArduCopter motors.cpp: no motor interlock for ARMING_DELAY_SEC (config.h, 2 s) after arming; then
+    # GUIDED's take-off branch (mode_guided.cpp angle_control_run) spools up for MOT_SPOOL_TIME before
+    # it clears land_complete and applies the thrust
+    motor_start_delay_s: float = 2.0
+    spool_param: str = "MOT_SPOOL_TIME"
+    default_spool_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -428,6 +448,9 @@ class Px4Profile(AutopilotProfile):
     rate_feed_forward: str = "yaw_rate"
     stream_before_mode: bool = True
     stream_before_mode_s: float = 1.5
+    motor_start_delay_s: float = 0.0  # OFFBOARD attitude applies the thrust from the first setpoint on
+    spool_param: str = ""
+    default_spool_s: float = 0.0
 
 
 PROFILES: dict[str, AutopilotProfile] = {"ardupilot": ArduPilotProfile(), "px4": Px4Profile()}

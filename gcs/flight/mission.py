@@ -41,7 +41,7 @@ from gcs.control.robust import VehicleModel, model_mismatch, robust_controller, 
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
-from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
+from gcs.flight.autopilot import SPOOL_THRUST, AutopilotProfile, ParamRequirement, profile_for
 from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, autopilot_on_ground, resting_on_ground
 from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
@@ -570,6 +570,57 @@ def set_mode_and_arm(client: VehicleClient, profile, config: FlightConfig) -> No
     _say(config, f"armed in {profile.attitude_mode}")
 
 
+#: How long past the autopilot's own motor start (delay + spool-up) a landed-state report may take [s]
+#: (EXTENDED_SYS_STATE at LANDED_STATE_RATE_HZ, plus the downlink).
+MOTOR_START_SLACK_S = 1.0
+
+
+def wait_for_motors(client: VehicleClient, profile, config: FlightConfig, spool_s: float) -> dict | None:  # noqa: ANN001
+    """After arming, stream level setpoints at :data:`SPOOL_THRUST` until the motors give thrust.
+
+    ArduCopter keeps its motors stopped for ARMING_DELAY_SEC after arming and then spools up for
+    MOT_SPOOL_TIME before it applies any thrust (``profile.motor_start_delay_s``); a mission clock
+    started at arming climbs its reference 2.5 s ahead of a vehicle held on the ground, and the thrust
+    that error builds up throws it 0.3-0.4 m past the take-off (recorded flights and ArduPilot's own
+    SITL).  Done when the autopilot's land detector reports the vehicle no longer landed
+    (EXTENDED_SYS_STATE, ArduCopter clears land_complete once spooled up), or after the delay, the
+    spool-up and :data:`MOTOR_START_SLACK_S` without such a report.
+
+    Parameters
+    ----------
+    spool_s : float
+        The spool-up time read from the vehicle (``profile.spool_param``) [s].
+
+    Returns
+    -------
+    dict or None
+        What was waited for (``summary.json`` ``motor_start``); None when the profile has no delay.
+    """
+    if profile.motor_start_delay_s <= 0.0:
+        return None
+    tel = client.telemetry
+    start = time.monotonic()
+    limit = profile.motor_start_delay_s + spool_s + MOTOR_START_SLACK_S
+    period = 1.0 / config.rate_hz
+    cleared = False
+    while time.monotonic() - start < limit:
+        yaw = tel.attitude[2] if tel.attitude is not None else 0.0
+        type_mask, rates = profile.setpoint_fields(0.0, 0.0, yaw, (0.0, 0.0, 0.0))
+        client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, SPOOL_THRUST, type_mask)
+        client.pump(period)
+        if (tel.landed_state is not None and tel.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
+                and tel.landed_state_time > start):
+            cleared = True
+            break
+    waited = time.monotonic() - start
+    how = ("the autopilot's land detector cleared" if cleared
+           else "no landed-state report left ON_GROUND; starting after the autopilot's own delay")
+    _say(config, f"motors running after {waited:.2f} s ({how}; motor start {profile.motor_start_delay_s:g} s "
+                 f"+ {profile.spool_param} {spool_s:g} s)")
+    return {"waited_s": round(waited, 3), "land_detector_cleared": cleared,
+            "motor_start_delay_s": profile.motor_start_delay_s, "spool_s": spool_s}
+
+
 def _loop_cpu_percent(start: tuple[float, float] | None, elapsed: float) -> float | None:
     """CPU used by this process during the mission loop, in % of one core."""
     if start is None or elapsed <= 0:
@@ -835,8 +886,13 @@ class MissionFlight:
                 f"{profile.attitude_mode} to re-attach (--on-attach), or land it first"
             )
         if not attached:
+            spool_s = profile.default_spool_s
+            if profile.spool_param:
+                read = client.get_param(profile.spool_param, timeout=0.5, retries=1)
+                spool_s = read if read is not None and math.isfinite(read) and 0.0 <= read <= 5.0 else spool_s
             set_mode_and_arm(client, profile, config)
             self.armed_by_us = True
+            self.summary["motor_start"] = wait_for_motors(client, profile, config, spool_s)
         start_state = tel.reduced_state()
         self.attached = attached
         if attached:  # a restarted ground station: no arming, no take-off, start where the vehicle is

@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.control.attitude import euler_from_quaternion, unwrap_to
 from gcs.control.trajectory import LemniscateMission
+from gcs.flight.autopilot import SPOOL_THRUST
 from gcs.report.metrics import compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
@@ -292,13 +293,19 @@ class Replay:
 
 
 def _mission_start(flight: TlogFlight) -> tuple[int | None, int | None]:
-    """(first, last) index of the mission's setpoint stream: from the first with thrust (after the idle,
-    zero-thrust ones, if any) to the last before the closing run of idle ones (on the ground after landing)."""
+    """(first, last) index of the mission's setpoint stream: from the first after the idle (zero-thrust) and
+    motor-start (:data:`SPOOL_THRUST`) ones, if any, to the last with thrust before the closing run of idle
+    ones (on the ground after landing)."""
     sp = flight.setpoints
     if len(sp) == 0:
         return None, None
     thrust = sp[:, 4]
+    waiting = (thrust == 0.0) | (thrust == np.float32(SPOOL_THRUST))  # (sent as float32)
+    begun = np.flatnonzero(~waiting)
+    if len(begun) == 0:
+        return None, None
     after = np.flatnonzero(thrust > 0.0)
+    after = after[after >= begun[0]]
     if len(after) == 0:
         return None, None
     first, last = int(after[0]), int(after[-1])
