@@ -27,7 +27,7 @@ ALLOWED: dict[str, set[str]] = {
     "gcs.protocol": set(),
     "gcs.control": set(),
     "gcs": {"gcs.control"},
-    "gcs.report": {"gcs.control", "gcs.config"},
+    "gcs.report": {"gcs.control", "gcs.protocol", "gcs.config"},
     "gcs.flight": {"gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "link.rtmode"},
     "gcs.sim": {"gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "sitl_vehicle"},
     "gcs.cli": {"gcs", "gcs.control", "gcs.report", "gcs.protocol", "gcs.config", "gcs.flight", "gcs.sim",

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.flight.autopilot import SPOOL_THRUST
+from gcs.protocol.setpoints import SPOOL_THRUST
 from tests.support import (
     PY,
     MavClient,

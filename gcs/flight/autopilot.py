@@ -49,10 +49,6 @@ MIN_TILT_COSINE = 0.2
 #: ``custom_mode`` bits that name a mode: all of them (ArduPilot), or PX4's main-mode byte (bits 16-23).
 ALL_MODE_BITS = 0xFFFFFFFF
 PX4_MAIN_MODE_BITS = 0xFF << 16
-#: Normalised thrust the ground streams, level, while it waits for the motors after arming
-#: (:func:`gcs.flight.mission.wait_for_motors`): positive, so that ArduCopter's GUIDED takes it as a
-#: take-off and spools up, and far below any hover thrust; ``gcs replay`` skips these setpoints.
-SPOOL_THRUST = 0.05
 #: MAV_CMD_DO_SET_MODE fields after param1 (base mode), as (shift, mask) of ``custom_mode``: ArduPilot puts the
 #: whole number in param2; PX4's commander reads param2 as the main mode and param3 as the sub mode.
 SET_MODE_WHOLE = ((0, ALL_MODE_BITS),)

@@ -41,11 +41,12 @@ from gcs.control.robust import VehicleModel, model_mismatch, robust_controller, 
 from gcs.control.stability import check_sampled_predictor
 from gcs.control.trajectory import LemniscateMission
 from gcs.flight.attach import AttachMission, attach_mission, coast, is_airborne, metrics_window
-from gcs.flight.autopilot import SPOOL_THRUST, AutopilotProfile, ParamRequirement, profile_for
+from gcs.flight.autopilot import AutopilotProfile, ParamRequirement, profile_for
 from gcs.flight.link_loss import LINK_LOSS_ACTIONS, after_link_loss, autopilot_on_ground, resting_on_ground
 from gcs.flight.live import start_live
 from gcs.flight.mavlink_client import ConnectionFailed, VehicleClient, mavlink, wait_any_readable
 from gcs.flight.stream_watch import FAIL, REASSERT, WATCHED_STREAMS, StreamRateWatch
+from gcs.protocol.setpoints import IDLE_THRUST, SPOOL_THRUST
 from gcs.report.metrics import COLUMNS, FailureCriterion, check_failure, compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
@@ -482,7 +483,7 @@ def _idle_setpoint(client: VehicleClient, profile) -> None:  # noqa: ANN001
     """Level at the current heading, idle (zero) thrust: what streams before the mission starts."""
     yaw = client.telemetry.attitude[2] if client.telemetry.attitude is not None else 0.0
     type_mask, rates = profile.setpoint_fields(0.0, 0.0, yaw, (0.0, 0.0, 0.0))
-    client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, 0.0, type_mask)
+    client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, IDLE_THRUST, type_mask)
 
 
 def _stream_idle(client: VehicleClient, profile, config: FlightConfig, seconds: float,  # noqa: ANN001

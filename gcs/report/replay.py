@@ -31,7 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.control.attitude import euler_from_quaternion, unwrap_to
 from gcs.control.trajectory import LemniscateMission
-from gcs.flight.autopilot import SPOOL_THRUST
+from gcs.protocol.setpoints import IDLE_THRUST, SPOOL_THRUST
 from gcs.report.metrics import compute_metrics
 from gcs.report.results import write_figures, write_json, write_series
 
@@ -300,7 +300,7 @@ def _mission_start(flight: TlogFlight) -> tuple[int | None, int | None]:
     if len(sp) == 0:
         return None, None
     thrust = sp[:, 4]
-    waiting = (thrust == 0.0) | (thrust == np.float32(SPOOL_THRUST))  # (sent as float32)
+    waiting = (thrust == IDLE_THRUST) | (thrust == np.float32(SPOOL_THRUST))  # (sent as float32)
     begun = np.flatnonzero(~waiting)
     if len(begun) == 0:
         return None, None
