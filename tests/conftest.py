@@ -22,6 +22,7 @@ from collections.abc import Iterator
 import pytest
 
 from tests.support import procs as _procs
+from tests.support.witness import SleepWitness
 
 LAYERS = ("unit", "sim", "process", "realtime", "autopilot")
 
@@ -36,6 +37,14 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     found = os.environ.get("ARDUPILOT_SITL") or os.environ.get("PX4_SITL_DIR")
     if item.get_closest_marker("autopilot") and not found:
         pytest.skip("no real autopilot SITL: set ARDUPILOT_SITL or PX4_SITL_DIR")
+
+
+@pytest.fixture
+def machine() -> Iterator[SleepWitness]:
+    """A 100 Hz sleeper beside a real-time test (:class:`tests.support.witness.SleepWitness`): how late the
+    machine itself woke up, so that a VM stall is not read as the loop's own lateness."""
+    with SleepWitness() as witness:
+        yield witness
 
 
 @pytest.fixture(autouse=True)

@@ -14,12 +14,13 @@ from pathlib import Path
 import pytest
 
 from tests.support import MavClient, free_udp_port, no_stray_processes, run_demo, run_module, running, start_sitl
+from tests.support.witness import SleepWitness
 
 pytestmark = pytest.mark.process
 
 
 @pytest.mark.realtime
-def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: Path) -> None:
+def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: Path, machine: SleepWitness) -> None:
     out = tmp_path / "fleet"
     proc = run_demo(out, "--vehicles", "3", "--spacing", "4", "--duration", "12", "--no-offline", timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -32,15 +33,18 @@ def test_three_vehicles_fly_shifted_missions_from_one_ground_station(tmp_path: P
     # each flies its own copy of the mission, centred where it stands: 4 m apart east
     easts = sorted(v["origin"][1] for v in per)
     assert easts == pytest.approx([0.0, 4.0, 8.0], abs=0.05)
+    # what the machine's own stalls took (a VM stall of a second made CI see 93 Hz and 227 skipped ticks)
+    t0s = [json.loads((out / v["dir"] / "summary.json").read_text())["mission_t0_unix_s"] for v in per]
+    stalled = max(machine.late_fraction_wall(t0, 12.0) for t0 in t0s)
     for v in per:
         # take-off and 7 s of the lemniscate through a 0.1 s uplink each: centimetre tracking
         assert v["rms_position_error_m"] < 0.02, v
-        assert 95.0 < v["achieved_rate_hz"] < 105.0, v
+        assert 95.0 - 200.0 * stalled < v["achieved_rate_hz"] < 105.0, (v, stalled)
         assert v["measured_rtt_s"] == pytest.approx(0.1, abs=0.006), v
         assert (out / v["dir"] / "timeseries.csv").exists()
         assert (out / v["dir"] / "flight.tlog").stat().st_size > 10_000
-    assert summary["skipped_ticks"] < 10
-    assert summary["late_ticks"] < 0.05 * 3 * 12 * 100
+    assert summary["skipped_ticks"] < 10 + 2.0 * stalled * 3 * 12 * 100, stalled
+    assert summary["late_ticks"] < (0.05 + 2.0 * stalled) * 3 * 12 * 100, stalled
     assert summary["exit_codes"] == {"gcs": 0, "link": 0, "sitl_vehicle": 0}  # three processes
     assert set(summary["cpu_percent"]) == set(summary["exit_codes"])
     # each vehicle had its own link: its own statistics, its own uplink delay

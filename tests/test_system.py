@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.support import no_stray_processes, run_demo, run_module, tlog_messages
+from tests.support.witness import SleepWitness
 
 pytestmark = pytest.mark.process
 
@@ -26,7 +27,7 @@ def tlog_message_types(path: Path) -> dict[str, int]:
 
 
 @pytest.mark.realtime
-def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
+def test_short_demo_flies_through_three_processes(tmp_path: Path, machine: SleepWitness) -> None:
     out = tmp_path / "demo"
     proc = run_demo(out, "--duration", "14")
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -40,9 +41,11 @@ def test_short_demo_flies_through_three_processes(tmp_path: Path) -> None:
     # take-off and 9 s of the lemniscate: centimetre tracking through a 0.1 s uplink delay
     assert summary["rms_position_error_m"] < 0.02
     assert summary["rms_yaw_error_rad"] < 0.05
-    # real time: the loop ran at its rate without a storm of late ticks
-    assert 95.0 < summary["achieved_rate_hz"] < 105.0
-    assert summary["late_ticks"] < 0.05 * 14 * 100
+    # real time: the loop ran at its rate without a storm of late ticks, beyond what the machine's own
+    # stalls took (the witness beside it)
+    stalled = machine.late_fraction_wall(summary["mission_t0_unix_s"], 14.0)
+    assert 95.0 - 200.0 * stalled < summary["achieved_rate_hz"] < 105.0, stalled
+    assert summary["late_ticks"] < (0.05 + 2.0 * stalled) * 14 * 100, stalled
     # TIMESYNC through the link: uplink 0.1 s + downlink 0 s, within a few ms
     assert summary["measured_rtt_s"] == pytest.approx(0.1, abs=0.006)
     # every process ended cleanly

@@ -23,6 +23,9 @@ class SleepWitness:
 
     def __init__(self, period_s: float = 0.01, late_s: float = 0.005) -> None:
         self.period_s, self.late_s = period_s, late_s
+        #: time.time() - time.monotonic() when made: turns a wall-clock stamp (summary.json's
+        #: ``mission_t0_unix_s``) into this witness's clock
+        self.wall_offset_s = time.time() - time.monotonic()
         self._times: list[float] = []
         self._late: list[float] = []
         self._stop = threading.Event()
@@ -54,6 +57,11 @@ class SleepWitness:
         times, late = np.array(self._times), np.array(self._late)
         inside = (times >= start) & (times < end)
         return float((late[inside] > self.late_s).mean()) if inside.any() else 0.0
+
+    def late_fraction_wall(self, start_unix: float, seconds: float) -> float:
+        """:meth:`late_fraction` over ``seconds`` [s] from the wall-clock time ``start_unix`` [s since the epoch]."""
+        start = start_unix - self.wall_offset_s
+        return self.late_fraction(start, start + seconds)
 
     @property
     def ticks(self) -> int:
