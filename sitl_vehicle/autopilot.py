@@ -675,11 +675,8 @@ class Autopilot:
             if was_external:
                 self.say(SEV_WARNING, "Guided: setpoint timeout, level and hold")
         assert demand is not None
-        if self.landed and not demand.positive:
-            self.vertical.reset()
-            self.throttle_in = 0.0
-            return 0.0, _ZERO3
-        if not self.spooled and self._spooling(now):
+        # idle on the ground until a take-off is asked for, and through ArduCopter's motor start after it
+        if (self.landed and not demand.positive) or (not self.spooled and self._spooling(now)):
             self.vertical.reset()
             self.throttle_in = 0.0
             return 0.0, _ZERO3

@@ -27,12 +27,12 @@ LAP_S = 40.0
 
 
 @pytest.mark.slow
-def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
+def test_soak_ten_minutes_of_laps(tmp_path: Path, machine: SleepWitness) -> None:
     vehicle_port, ground_port = free_udp_port(), free_udp_port()
     out = tmp_path / "soak"
     mission_s = 10.0 + LAP_S * LAPS
     rss: dict[str, list[tuple[float, int]]] = {"gcs": [], "sitl_vehicle": [], "link": []}
-    with processes() as procs, SleepWitness() as witness:
+    with processes() as procs:
         sitl = start_sitl(vehicle_port)
         link = start_link(ground_port, vehicle_port, "--uplink-delay", "0.1")
         gcs = start_fly(f"udpout:127.0.0.1:{ground_port}", out, "--laps", str(LAPS))
@@ -58,8 +58,8 @@ def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
     windows = [late[(t >= a) & (t < a + 10.0)].mean() for a in starts]
     # the machine's own stalls in the same windows (mission time 0 is t0 on this clock, to within the
     # start-up line's transit: a second's margin either side)
-    machine = [witness.late_fraction(t0 + a - 1.0, t0 + a + 11.0) for a in starts]
-    machine_flight = witness.late_fraction(t0, t0 + t[-1])
+    stalled = [machine.late_fraction(t0 + a - 1.0, t0 + a + 11.0) for a in starts]
+    machine_flight = machine.late_fraction(t0, t0 + t[-1])
     growth = {}
     for name, samples in rss.items():
         arr = np.array(samples, dtype=float)
@@ -71,7 +71,7 @@ def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
           f"{[round(v * 1000, 3) for v in laps]}, late ticks {summary['late_ticks']} "
           f"(worst 10 s window {max(windows) * 100:.1f} %), skipped {summary['skipped_ticks']}, lateness "
           f"{summary['lateness_ms']}, RSS [kB] {growth}; the machine's own sleeper late in "
-          f"{machine_flight * 100:.2f} % of its ticks (worst window {max(machine) * 100:.1f} %)")
+          f"{machine_flight * 100:.2f} % of its ticks (worst window {max(stalled) * 100:.1f} %)")
     assert rc == 0 and summary["bounded"] is True and summary["ended"] == "landed"
     # to the mission's end, or into its landing where the autopilot's land detector ended it (touchdown)
     assert t[-1] > mission_s - 1.0 or (summary.get("touchdown") is not None and t[-1] > mission_s - 5.0)
@@ -83,8 +83,8 @@ def test_soak_ten_minutes_of_laps(tmp_path: Path) -> None:
     # no late-tick storm of the loop's own: what the machine's stalls made late too (the witness, a 100 Hz
     # sleeper in this process, late in the same windows) is the VM's, not the ground station's
     assert summary["late_ticks"] < (0.01 + 2.0 * machine_flight) * len(t), (summary["late_ticks"], machine_flight)
-    excess = [w - 2.0 * m for w, m in zip(windows, machine, strict=True)]
-    assert max(excess) < 0.05, [(float(a), round(w, 3), round(m, 3)) for a, w, m in zip(starts, windows, machine,
+    excess = [w - 2.0 * m for w, m in zip(windows, stalled, strict=True)]
+    assert max(excess) < 0.05, [(float(a), round(w, 3), round(m, 3)) for a, w, m in zip(starts, windows, stalled,
                                                                                          strict=True) if w >= 0.05]
     # memory
     for name, (_, _, frac) in growth.items():

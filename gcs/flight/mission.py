@@ -479,20 +479,21 @@ def _last_text(client: VehicleClient) -> str:
     return f"; vehicle says: {texts[-1][2]!r}" if texts else ""
 
 
-def _idle_setpoint(client: VehicleClient, profile) -> None:  # noqa: ANN001
-    """Level at the current heading, idle (zero) thrust: what streams before the mission starts."""
+def _idle_setpoint(client: VehicleClient, profile, thrust: float = IDLE_THRUST) -> None:  # noqa: ANN001
+    """Level at the current heading, idle (zero) thrust or ``thrust``: what streams before the mission starts."""
     yaw = client.telemetry.attitude[2] if client.telemetry.attitude is not None else 0.0
     type_mask, rates = profile.setpoint_fields(0.0, 0.0, yaw, (0.0, 0.0, 0.0))
-    client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, IDLE_THRUST, type_mask)
+    client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, thrust, type_mask)
 
 
 def _stream_idle(client: VehicleClient, profile, config: FlightConfig, seconds: float,  # noqa: ANN001
-                 until=None) -> bool:  # noqa: ANN001
-    """Send idle setpoints at the loop rate for ``seconds`` or until ``until()``; True if it became true."""
+                 until=None, thrust: float = IDLE_THRUST) -> bool:  # noqa: ANN001
+    """Send level setpoints (idle thrust, or ``thrust``) at the loop rate for ``seconds`` or until ``until()``;
+    True if it became true."""
     period = 1.0 / config.rate_hz
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        _idle_setpoint(client, profile)
+        _idle_setpoint(client, profile, thrust)
         client.pump(period)
         if until is not None and until():
             return True
@@ -602,17 +603,9 @@ def wait_for_motors(client: VehicleClient, profile, config: FlightConfig, spool_
     tel = client.telemetry
     start = time.monotonic()
     limit = profile.motor_start_delay_s + spool_s + MOTOR_START_SLACK_S
-    period = 1.0 / config.rate_hz
-    cleared = False
-    while time.monotonic() - start < limit:
-        yaw = tel.attitude[2] if tel.attitude is not None else 0.0
-        type_mask, rates = profile.setpoint_fields(0.0, 0.0, yaw, (0.0, 0.0, 0.0))
-        client.send_attitude_target(quaternion_from_euler(0.0, 0.0, yaw), rates, SPOOL_THRUST, type_mask)
-        client.pump(period)
-        if (tel.landed_state is not None and tel.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
-                and tel.landed_state_time > start):
-            cleared = True
-            break
+    # a report since the wait began that no longer says ON_GROUND (before any, its time is -inf)
+    cleared = _stream_idle(client, profile, config, limit, thrust=SPOOL_THRUST, until=lambda: (
+        tel.landed_state_time > start and tel.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND))
     waited = time.monotonic() - start
     how = ("the autopilot's land detector cleared" if cleared
            else "no landed-state report left ON_GROUND; starting after the autopilot's own delay")
@@ -620,6 +613,13 @@ def wait_for_motors(client: VehicleClient, profile, config: FlightConfig, spool_
                  f"+ {profile.spool_param} {spool_s:g} s)")
     return {"waited_s": round(waited, 3), "land_detector_cleared": cleared,
             "motor_start_delay_s": profile.motor_start_delay_s, "spool_s": spool_s}
+
+
+def _spool_time(client: VehicleClient, profile) -> float:  # noqa: ANN001
+    """The motors' spool-up time [s] the vehicle reports (``profile.spool_param``), else the profile's default
+    (no such parameter, no answer, or a value outside 0-5 s)."""
+    read = client.get_param(profile.spool_param, timeout=0.5, retries=1) if profile.spool_param else None
+    return read if read is not None and math.isfinite(read) and 0.0 <= read <= 5.0 else profile.default_spool_s
 
 
 def _loop_cpu_percent(start: tuple[float, float] | None, elapsed: float) -> float | None:
@@ -887,10 +887,7 @@ class MissionFlight:
                 f"{profile.attitude_mode} to re-attach (--on-attach), or land it first"
             )
         if not attached:
-            spool_s = profile.default_spool_s
-            if profile.spool_param:
-                read = client.get_param(profile.spool_param, timeout=0.5, retries=1)
-                spool_s = read if read is not None and math.isfinite(read) and 0.0 <= read <= 5.0 else spool_s
+            spool_s = _spool_time(client, profile)  # read before arming: the wait must not block on it
             set_mode_and_arm(client, profile, config)
             self.armed_by_us = True
             self.summary["motor_start"] = wait_for_motors(client, profile, config, spool_s)

@@ -301,15 +301,10 @@ def _mission_start(flight: TlogFlight) -> tuple[int | None, int | None]:
         return None, None
     thrust = sp[:, 4]
     waiting = (thrust == IDLE_THRUST) | (thrust == np.float32(SPOOL_THRUST))  # (sent as float32)
-    begun = np.flatnonzero(~waiting)
+    begun = np.flatnonzero(~waiting)  # (every one of these has thrust: it is neither idle nor spooling)
     if len(begun) == 0:
         return None, None
-    after = np.flatnonzero(thrust > 0.0)
-    after = after[after >= begun[0]]
-    if len(after) == 0:
-        return None, None
-    first, last = int(after[0]), int(after[-1])
-    return first, last
+    return int(begun[0]), int(np.flatnonzero(thrust > 0.0)[-1])
 
 
 def _tick_period(sent: np.ndarray) -> float:
